@@ -1,0 +1,101 @@
+"""The simulator interface and its factory. Torch-free.
+
+Every backend answers the same questions about one scene: where can an agent stand
+(navigability), how to walk from a to b (geodesic shortest paths), which floor and room a point
+is in, and what a pinhole camera sees (RGB + z-depth). Poses are camera-to-world 4x4 in OpenCV
+axes, world frame Y-up, metres.
+"""
+from __future__ import annotations
+
+import abc
+import dataclasses
+import importlib
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from ..scenes.base import SceneDescription
+
+
+class SimulatorError(RuntimeError):
+    """A scene that cannot be opened or a request a backend cannot honour."""
+
+
+@dataclass(frozen=True)
+class NavSettings:
+    """Navigation settings, named as habitat-sim's NavMeshSettings."""
+
+    agent_height: float = 1.5
+    agent_radius: float = 0.1
+    agent_max_climb: float = 0.2
+    agent_max_slope: float = 45.0  # degrees
+    cell_size: float = 0.05
+    cell_height: float = 0.2
+
+
+class Simulator(abc.ABC):
+    """One open scene. Use as a context manager or call `close()`."""
+
+    scene: SceneDescription
+    nav: NavSettings
+
+    @abc.abstractmethod
+    def sample_navigable(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """(n, 3) random navigable points (on the floor, world frame)."""
+
+    @abc.abstractmethod
+    def snap(self, point: np.ndarray) -> np.ndarray:
+        """Nearest navigable point (3,) to `point`."""
+
+    @abc.abstractmethod
+    def is_navigable(self, point: np.ndarray) -> bool:
+        """Whether an agent can stand at `point` (a floor point)."""
+
+    @abc.abstractmethod
+    def geodesic_distance(self, a: np.ndarray, b: np.ndarray) -> float:
+        """Shortest walkable distance in metres; inf where b is unreachable from a."""
+
+    @abc.abstractmethod
+    def shortest_path(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(M, 3) waypoints from a to b (metres, world frame); empty (0, 3) if unreachable."""
+
+    @abc.abstractmethod
+    def floor_height(self, point: np.ndarray) -> float:
+        """Height (world y) of the walkable floor under `point`."""
+
+    @abc.abstractmethod
+    def region_of(self, point: np.ndarray) -> int:
+        """Region (room) id of `point` from the semantic annotations; -1 where unknown."""
+
+    @abc.abstractmethod
+    def render(self, K: np.ndarray, width: int, height: int, cam2world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """RGB uint8 (H, W, 3) and z-depth float32 (H, W) in metres, 0 where nothing was hit."""
+
+    def close(self) -> None:
+        """Release the backend's resources."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+_BACKENDS = {
+    "builtin": "datagen.sim.builtin:BuiltinSimulator",
+    "habitat": "datagen.sim.habitat:HabitatSimulator",
+}
+
+
+def open_scene(scene: SceneDescription, backend: str = "builtin", **nav_settings) -> Simulator:
+    """Open `scene` with a backend. `nav_settings` are NavSettings fields (habitat's names)."""
+    if backend not in _BACKENDS:
+        raise SimulatorError(f"unknown simulator backend '{backend}'; choose one of {sorted(_BACKENDS)}")
+    fields = {f.name for f in dataclasses.fields(NavSettings)}
+    unknown = sorted(set(nav_settings) - fields)
+    if unknown:
+        raise SimulatorError(f"unknown navigation setting(s) {unknown}; valid: {sorted(fields)}")
+    module_name, cls_name = _BACKENDS[backend].split(":")
+    cls = getattr(importlib.import_module(module_name), cls_name)
+    return cls(scene, NavSettings(**nav_settings))
