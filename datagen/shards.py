@@ -1,0 +1,291 @@
+"""The shard format: the contract between datagen (and the real-dataset converters) and the
+training reader. Torch-free.
+
+A dataset folder holds `manifest.json` and `shards/<split>-NNNNNN.tar` (WebDataset tar files).
+One WebDataset sample = one frame, key `<sequence_id>/<frame:06d>`, members
+`rgb.jpg` | `rgb.png` (uint8 RGB), `depth.png` (uint16 millimetres) | `depth.npy` (float32
+metres), and `json` (per frame: `K`, `cam2world`, `width`, `height`, `timestamp`,
+`is_keyframe`, plus anything in `Frame.meta`, e.g. the unperturbed pose and the perturbation of
+synthetic keyframes). Depth 0 = invalid. A sequence is never split across shards and its frames
+are stored in order.
+
+Everything that encodes or decodes a member lives here, so the writer and every reader agree.
+Shards are written to a hidden temporary file and renamed when complete: an interrupted writer
+never leaves a visible, truncated shard.
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+import re
+import tarfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Sequence
+
+import cv2
+import numpy as np
+
+from slamformer.core.io import atomic_path, atomic_write_json
+
+FORMAT_VERSION = 1
+SHARD_DIR = "shards"
+MANIFEST = "manifest.json"
+_SEQUENCE_ID = re.compile(r"^[A-Za-z0-9_\-]+$")
+DEPTH_PNG_MAX_M = 65.535  # uint16 millimetres
+
+
+class ShardFormatError(ValueError):
+    """A sample, shard or manifest that does not follow the format."""
+
+
+@dataclass
+class Frame:
+    """One frame to write. `cam2world` is OpenCV axes, world Y-up; `depth_m` z-depth, 0 = invalid."""
+
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth_m: np.ndarray  # (H, W) float32 metres
+    K: np.ndarray  # (3, 3)
+    cam2world: np.ndarray  # (4, 4)
+    timestamp: float = 0.0
+    is_keyframe: bool = True
+    meta: dict = field(default_factory=dict)
+
+
+def shard_name(split: str, index: int) -> str:
+    return f"{split}-{index:06d}.tar"
+
+
+def sample_key(sequence_id: str, frame_index: int) -> str:
+    if not _SEQUENCE_ID.match(sequence_id):
+        raise ShardFormatError(f"sequence id '{sequence_id}' may only hold letters, digits, '_' and '-'")
+    return f"{sequence_id}/{frame_index:06d}"
+
+
+def split_key(key: str) -> tuple[str, int]:
+    """`<sequence_id>/<frame:06d>` -> (sequence_id, frame index)."""
+    seq, _, frame = key.rpartition("/")
+    if not seq or not frame.isdigit():
+        raise ShardFormatError(f"sample key '{key}' is not <sequence_id>/<frame:06d>")
+    return seq, int(frame)
+
+
+def _to_jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        return value.item()
+    if isinstance(value, dict):
+        return {k: _to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_to_jsonable(v) for v in value]
+    return value
+
+
+def encode_frame(frame: Frame, rgb_format: str = "jpg", depth_format: str = "png", jpeg_quality: int = 95) -> dict[str, bytes]:
+    """Frame -> {member extension: bytes} (without the key)."""
+    rgb = np.asarray(frame.rgb)
+    depth = np.asarray(frame.depth_m, dtype=np.float32)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ShardFormatError(f"rgb must be uint8 (H, W, 3), got {rgb.dtype} {rgb.shape}")
+    if depth.shape != rgb.shape[:2]:
+        raise ShardFormatError(f"depth shape {depth.shape} does not match rgb {rgb.shape[:2]}")
+    K = np.asarray(frame.K, dtype=np.float64)
+    T = np.asarray(frame.cam2world, dtype=np.float64)
+    if K.shape != (3, 3) or T.shape != (4, 4):
+        raise ShardFormatError(f"K must be 3x3 and cam2world 4x4, got {K.shape} and {T.shape}")
+    if not (np.isfinite(K).all() and np.isfinite(T).all()):
+        raise ShardFormatError("K or cam2world holds non-finite values")
+    out: dict[str, bytes] = {}
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    if rgb_format == "jpg":
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    elif rgb_format == "png":
+        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    else:
+        raise ShardFormatError(f"rgb_format must be 'jpg' or 'png', got '{rgb_format}'")
+    if not ok:
+        raise ShardFormatError("opencv failed to encode rgb")
+    out[f"rgb.{rgb_format}"] = buf.tobytes()
+    depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+    if depth_format == "png":
+        mm = np.round(depth * 1000.0)
+        mm[mm > 65535] = 0  # beyond the uint16 range: invalid rather than clipped to a wrong value
+        ok, buf = cv2.imencode(".png", mm.astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if not ok:
+            raise ShardFormatError("opencv failed to encode depth")
+        out["depth.png"] = buf.tobytes()
+    elif depth_format == "npy":
+        bio = io.BytesIO()
+        np.save(bio, depth, allow_pickle=False)
+        out["depth.npy"] = bio.getvalue()
+    else:
+        raise ShardFormatError(f"depth_format must be 'png' or 'npy', got '{depth_format}'")
+    info = {
+        "K": K.tolist(),
+        "cam2world": T.tolist(),
+        "width": int(rgb.shape[1]),
+        "height": int(rgb.shape[0]),
+        "timestamp": float(frame.timestamp),
+        "is_keyframe": bool(frame.is_keyframe),
+    }
+    for k, v in frame.meta.items():
+        if k in info:
+            raise ShardFormatError(f"frame meta key '{k}' collides with a reserved field")
+        info[k] = _to_jsonable(v)
+    out["json"] = json.dumps(info).encode()
+    return out
+
+
+@dataclass
+class DecodedFrame:
+    sequence_id: str
+    frame_index: int
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth_m: np.ndarray  # (H, W) float32, 0 = invalid
+    K: np.ndarray  # (3, 3) float64
+    cam2world: np.ndarray  # (4, 4) float64
+    info: dict  # the whole per-frame json
+
+
+def decode_sample(sample: dict[str, Any]) -> DecodedFrame:
+    """A raw WebDataset sample ({"__key__": ..., "rgb.jpg": bytes, ...}) -> DecodedFrame.
+
+    Errors name the sample key and, where webdataset provides it, the shard (`__url__`)."""
+    key = sample.get("__key__", "?")
+    where = f"{sample.get('__url__', '?')}: sample '{key}'"
+    try:
+        seq, idx = split_key(key)
+        rgb_bytes = sample.get("rgb.jpg", sample.get("rgb.png"))
+        if rgb_bytes is None:
+            raise ShardFormatError("no rgb.jpg or rgb.png member")
+        bgr = cv2.imdecode(np.frombuffer(rgb_bytes, np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ShardFormatError("rgb does not decode")
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        if "depth.png" in sample:
+            mm = cv2.imdecode(np.frombuffer(sample["depth.png"], np.uint8), cv2.IMREAD_UNCHANGED)
+            if mm is None or mm.dtype != np.uint16:
+                raise ShardFormatError("depth.png is not a uint16 PNG")
+            depth = mm.astype(np.float32) / 1000.0
+        elif "depth.npy" in sample:
+            depth = np.load(io.BytesIO(sample["depth.npy"]), allow_pickle=False).astype(np.float32)
+        elif "depth.exr" in sample:
+            depth = cv2.imdecode(np.frombuffer(sample["depth.exr"], np.uint8), cv2.IMREAD_ANYDEPTH)
+            if depth is None:
+                raise ShardFormatError("depth.exr does not decode (opencv needs OPENCV_IO_ENABLE_OPENEXR=1)")
+            depth = depth.astype(np.float32)
+        else:
+            raise ShardFormatError("no depth.png, depth.npy or depth.exr member")
+        if "json" not in sample:
+            raise ShardFormatError("no json member")
+        info = json.loads(sample["json"])
+        K = np.asarray(info["K"], dtype=np.float64)
+        T = np.asarray(info["cam2world"], dtype=np.float64)
+    except ShardFormatError as exc:
+        raise ShardFormatError(f"{where}: {exc}") from None
+    except (KeyError, ValueError) as exc:
+        raise ShardFormatError(f"{where}: malformed: {exc}") from None
+    if depth.shape != rgb.shape[:2] or K.shape != (3, 3) or T.shape != (4, 4):
+        raise ShardFormatError(f"{where}: inconsistent shapes rgb {rgb.shape} depth {depth.shape} K {K.shape} cam2world {T.shape}")
+    depth[~np.isfinite(depth)] = 0.0
+    return DecodedFrame(seq, idx, rgb, depth, K, T, info)
+
+
+def write_shard(path: str | os.PathLike, sequences: Iterable[tuple[str, Iterable[Frame]]], rgb_format: str = "jpg",
+                depth_format: str = "png", jpeg_quality: int = 95) -> list[dict]:
+    """Write whole sequences into one tar shard, atomically. Returns per-sequence summaries
+    ({"id", "num_frames"}). Member mtimes are fixed so the same frames give identical bytes."""
+    summaries = []
+    with atomic_path(path) as tmp:
+        with tarfile.open(tmp, "w", format=tarfile.USTAR_FORMAT) as tar:
+            for sequence_id, frames in sequences:
+                n = 0
+                for i, frame in enumerate(frames):
+                    key = sample_key(sequence_id, i)
+                    for ext, data in encode_frame(frame, rgb_format, depth_format, jpeg_quality).items():
+                        ti = tarfile.TarInfo(f"{key}.{ext}")
+                        ti.size = len(data)
+                        ti.mtime = 0
+                        ti.mode = 0o444
+                        tar.addfile(ti, io.BytesIO(data))
+                    n += 1
+                summaries.append({"id": sequence_id, "num_frames": n})
+    return summaries
+
+
+def iter_shard(path: str | os.PathLike) -> Iterator[dict[str, Any]]:
+    """Raw samples of one local shard in stored order, as webdataset would group them
+    (used by validation tools; training reads through webdataset)."""
+    path = Path(path)
+    current: dict[str, Any] | None = None
+    try:
+        with tarfile.open(path, "r") as tar:
+            for member in tar:
+                if not member.isfile():
+                    continue
+                base = member.name.rsplit("/", 1)
+                stem, _, ext = base[-1].partition(".")
+                key = (base[0] + "/" if len(base) > 1 else "") + stem
+                if current is None or current["__key__"] != key:
+                    if current is not None:
+                        yield current
+                    current = {"__key__": key, "__url__": str(path)}
+                current[ext] = tar.extractfile(member).read()
+    except tarfile.TarError as exc:
+        raise ShardFormatError(f"{path}: not a readable tar shard: {exc}") from None
+    if current is not None:
+        yield current
+
+
+# ---------------------------------------------------------------- manifest
+_MANIFEST_SEQUENCE_KEYS = ("id", "shard", "num_frames")
+
+
+def write_manifest(dataset_dir: str | os.PathLike, manifest: dict) -> Path:
+    """Write `manifest.json` atomically, filling `format_version`, totals and the write time."""
+    dataset_dir = Path(dataset_dir)
+    manifest = dict(manifest)
+    manifest.setdefault("format_version", FORMAT_VERSION)
+    seqs = manifest.setdefault("sequences", [])
+    manifest["totals"] = {
+        "sequences": len(seqs),
+        "frames": int(sum(s["num_frames"] for s in seqs)),
+        "shards": len({s["shard"] for s in seqs}),
+    }
+    manifest.setdefault("skipped", [])
+    manifest.setdefault("written_at", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+    path = dataset_dir / MANIFEST
+    atomic_write_json(path, _to_jsonable(manifest))
+    return path
+
+
+def read_manifest(dataset_dir: str | os.PathLike) -> dict:
+    """Read and check `manifest.json`; errors name the file and the problem."""
+    path = Path(dataset_dir) / MANIFEST
+    if not path.is_file():
+        raise ShardFormatError(f"{path}: no manifest (is this a dataset folder?)")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ShardFormatError(f"{path}: not valid JSON: {exc}") from None
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise ShardFormatError(f"{path}: format_version {manifest.get('format_version')!r}, this reader knows {FORMAT_VERSION}")
+    for i, seq in enumerate(manifest.get("sequences", [])):
+        missing = [k for k in _MANIFEST_SEQUENCE_KEYS if k not in seq]
+        if missing:
+            raise ShardFormatError(f"{path}: sequences[{i}] lacks {missing}")
+    return manifest
+
+
+def shard_paths(dataset_dir: str | os.PathLike, manifest: dict | None = None) -> list[Path]:
+    """Shard files of a dataset in manifest order (each listed once)."""
+    dataset_dir = Path(dataset_dir)
+    manifest = manifest or read_manifest(dataset_dir)
+    names: list[str] = []
+    for seq in manifest["sequences"]:
+        if seq["shard"] not in names:
+            names.append(seq["shard"])
+    return [dataset_dir / SHARD_DIR / n for n in names]
