@@ -88,8 +88,13 @@ _BACKENDS = {
 }
 
 
-def open_scene(scene: SceneDescription, backend: str = "builtin", **nav_settings) -> Simulator:
-    """Open `scene` with a backend. `nav_settings` are NavSettings fields (habitat's names)."""
+def open_scene(scene: SceneDescription, backend: str = "builtin", backend_options: Optional[dict] = None,
+               **nav_settings) -> Simulator:
+    """Open `scene` with a backend. `nav_settings` are NavSettings fields (habitat's names).
+
+    backend_options: keyword arguments for the backend's constructor, e.g.
+    {"render_threads": 2} (builtin) or {"gpu_device_id": 0} (habitat).
+    """
     if backend not in _BACKENDS:
         raise SimulatorError(f"unknown simulator backend '{backend}'; choose one of {sorted(_BACKENDS)}")
     fields = {f.name for f in dataclasses.fields(NavSettings)}
@@ -98,4 +103,4 @@ def open_scene(scene: SceneDescription, backend: str = "builtin", **nav_settings
         raise SimulatorError(f"unknown navigation setting(s) {unknown}; valid: {sorted(fields)}")
     module_name, cls_name = _BACKENDS[backend].split(":")
     cls = getattr(importlib.import_module(module_name), cls_name)
-    return cls(scene, NavSettings(**nav_settings))
+    return cls(scene, NavSettings(**nav_settings), **(backend_options or {}))

@@ -1,0 +1,220 @@
+"""CPU RGB + z-depth rendering by ray casting: Embree (embreex) finds the first hit of one ray
+per pixel, a compiled numba kernel shades it. Torch-free.
+
+Why this design (see reference/RENDERING.md, measured on the 2-core target machine):
+- Rays are built in the camera frame with z = 1, so Embree's hit distance *is* the z-depth;
+  no division, exact to float32 rounding. Pixel (u, v) is the ray through
+  ((u - cx) / fx, (v - cy) / fy, 1): pixel centres at integer coordinates (OpenCV).
+- `EmbreeScene.run(..., output=1)` returns primitive id, barycentrics and distance in one call
+  and releases the GIL; texture lookup in numpy costs more than the casting, so the lookup is
+  one fused nogil numba kernel.
+- Ray directions are rotated inside a numba kernel rather than with a numpy matmul: a small
+  BLAS call wakes OpenBLAS worker threads that then spin on the other core.
+- Threads split the image into row bands (both Embree and the kernels drop the GIL). For the
+  highest throughput run one single-threaded renderer per process instead.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+import numba
+import numpy as np
+
+from .render_mesh import KIND_TEXTURE, KIND_VERTEX_COLOR, RenderMesh
+
+log = logging.getLogger(__name__)
+
+
+@numba.njit(nogil=True, cache=True)
+def _camera_rays(fx, fy, cx, cy, skew, width, row0, row1, rot, dirs_out):
+    """World-frame directions for pixel rows [row0, row1): R @ (x, y, 1), camera z = 1."""
+    k = 0
+    for v in range(row0, row1):
+        y = (v - cy) / fy
+        for u in range(width):
+            x = (u - cx - skew * y) / fx
+            dirs_out[k, 0] = rot[0, 0] * x + rot[0, 1] * y + rot[0, 2]
+            dirs_out[k, 1] = rot[1, 0] * x + rot[1, 1] * y + rot[1, 2]
+            dirs_out[k, 2] = rot[2, 0] * x + rot[2, 1] * y + rot[2, 2]
+            k += 1
+
+
+@numba.njit(nogil=True, cache=True)
+def _shade(prim, bu, bv, tfar, faces, uv, vertex_colors, face_colors, face_material,
+           material_kind, material_texture, material_factor, tex_data, tex_offset, tex_width,
+           tex_height, rgb_out, depth_out):
+    """Colour and z-depth of each ray's hit; misses get depth 0 and black.
+
+    Embree's barycentrics: hit = (1 - u - v) * p0 + u * p1 + v * p2.
+    Textures are sampled bilinearly with wrap-around (glTF's default REPEAT), texel centres at
+    half-integers, row = (1 - v) * height (trimesh's V points up, images start at the top).
+    """
+    n = prim.shape[0]
+    for i in range(n):
+        f = prim[i]
+        if f < 0:
+            depth_out[i] = 0.0
+            rgb_out[i, 0] = 0
+            rgb_out[i, 1] = 0
+            rgb_out[i, 2] = 0
+            continue
+        depth_out[i] = tfar[i]
+        b1 = bu[i]
+        b2 = bv[i]
+        b0 = 1.0 - b1 - b2
+        i0 = faces[f, 0]
+        i1 = faces[f, 1]
+        i2 = faces[f, 2]
+        m = face_material[f]
+        kind = material_kind[m]
+        if kind == 1:  # KIND_TEXTURE
+            t = material_texture[m]
+            w = tex_width[t]
+            h = tex_height[t]
+            off = tex_offset[t]
+            tu = b0 * uv[i0, 0] + b1 * uv[i1, 0] + b2 * uv[i2, 0]
+            tv = b0 * uv[i0, 1] + b1 * uv[i1, 1] + b2 * uv[i2, 1]
+            x = tu * w - 0.5
+            y = (1.0 - tv) * h - 0.5
+            xf = math.floor(x)
+            yf = math.floor(y)
+            ax = x - xf
+            ay = y - yf
+            x0 = int(xf) % w
+            y0 = int(yf) % h
+            if x0 < 0:
+                x0 += w
+            if y0 < 0:
+                y0 += h
+            x1 = x0 + 1
+            if x1 == w:
+                x1 = 0
+            y1 = y0 + 1
+            if y1 == h:
+                y1 = 0
+            p00 = off + (y0 * w + x0) * 3
+            p01 = off + (y0 * w + x1) * 3
+            p10 = off + (y1 * w + x0) * 3
+            p11 = off + (y1 * w + x1) * 3
+            for c in range(3):
+                top = tex_data[p00 + c] * (1.0 - ax) + tex_data[p01 + c] * ax
+                bot = tex_data[p10 + c] * (1.0 - ax) + tex_data[p11 + c] * ax
+                val = (top * (1.0 - ay) + bot * ay) * material_factor[m, c] + 0.5
+                if val > 255.0:
+                    val = 255.0
+                rgb_out[i, c] = np.uint8(val)
+        elif kind == 2:  # KIND_VERTEX_COLOR
+            for c in range(3):
+                val = (b0 * vertex_colors[i0, c] + b1 * vertex_colors[i1, c] + b2 * vertex_colors[i2, c]) + 0.5
+                if val > 255.0:
+                    val = 255.0
+                if val < 0.0:
+                    val = 0.0
+                rgb_out[i, c] = np.uint8(val)
+        else:
+            rgb_out[i, 0] = face_colors[f, 0]
+            rgb_out[i, 1] = face_colors[f, 1]
+            rgb_out[i, 2] = face_colors[f, 2]
+
+
+assert KIND_TEXTURE == 1 and KIND_VERTEX_COLOR == 2  # the kernel's literal branches
+
+
+def check_intrinsics(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Validate a 3x3 pinhole matrix and image size; returns K as float64."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise ValueError(f"K must be a finite 3x3 matrix, got shape {K.shape}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or np.any(K[1:, 0] != 0) or K[2, 1] != 0 or K[2, 2] != 1:
+        raise ValueError(f"K is not a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0: {K.tolist()}")
+    if int(width) != width or int(height) != height or width <= 0 or height <= 0:
+        raise ValueError(f"image size must be positive integers, got {width}x{height}")
+    return K
+
+
+def check_pose(cam2world: np.ndarray) -> np.ndarray:
+    """Validate a 4x4 rigid camera-to-world pose; returns it as float64."""
+    T = np.asarray(cam2world, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"cam2world must be a finite 4x4 matrix, got shape {T.shape}")
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise ValueError("cam2world is not a rigid transform (rotation must be orthonormal, det +1, last row 0 0 0 1)")
+    return T
+
+
+class RayCaster:
+    """Renders a RenderMesh: `rgb, depth = caster.render(K, width, height, cam2world)`.
+
+    threads: row bands rendered in parallel (1 = the calling thread only).
+    """
+
+    def __init__(self, mesh: RenderMesh, threads: int = 1):
+        from embreex import mesh_construction, rtcore_scene
+
+        self.mesh = mesh
+        self.threads = max(1, int(threads))
+        # robust=False: about 5-10 % faster, and primary rays from inside a room do not graze
+        # edges often enough to matter (the conformance tests check surface accuracy).
+        self._scene = rtcore_scene.EmbreeScene()
+        self._geometry = mesh_construction.TriangleMesh(self._scene, mesh.vertices, mesh.faces)
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self._buffers: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._lock = threading.Lock()
+        self._committed = False
+
+    def _band_buffers(self, band: int, rows: int, width: int):
+        key = (band, rows, width)
+        buf = self._buffers.get(key)
+        if buf is None:
+            n = rows * width
+            buf = (np.empty((n, 3), np.float32), np.empty((n, 3), np.float32))
+            self._buffers[key] = buf
+        return buf
+
+    def _render_band(self, band, row0, row1, width, K, cam2world, rgb, depth):
+        origins, dirs = self._band_buffers(band, row1 - row0, width)
+        origins[:] = cam2world[:3, 3].astype(np.float32)
+        _camera_rays(K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1], width, row0, row1,
+                     np.ascontiguousarray(cam2world[:3, :3]), dirs)
+        hit = self._scene.run(origins, dirs, output=1)
+        m = self.mesh
+        _shade(hit["primID"], hit["u"], hit["v"], hit["tfar"], m.faces, m.uv, m.vertex_colors,
+               m.face_colors, m.face_material, m.material_kind, m.material_texture,
+               m.material_factor, m.tex_data, m.tex_offset, m.tex_width, m.tex_height,
+               rgb[row0 * width:row1 * width], depth[row0 * width:row1 * width])
+
+    def render(self, K: np.ndarray, width: int, height: int, cam2world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """RGB uint8 (H, W, 3) and z-depth float32 (H, W) in metres (0 = no hit).
+        K: 3x3 pinhole (any principal point, optional skew); cam2world: 4x4 OpenCV axes."""
+        K = check_intrinsics(K, width, height)
+        cam2world = check_pose(cam2world)
+        width, height = int(width), int(height)
+        rgb = np.empty((height * width, 3), np.uint8)
+        depth = np.empty(height * width, np.float32)
+        with self._lock:  # the ray buffers are reused between calls
+            if not self._committed:
+                # Embree builds its BVH on the first query; do it once, on one thread.
+                self._render_band(0, 0, 1, width, K, cam2world, rgb, depth)
+                self._committed = True
+            n_bands = min(self.threads, height)
+            edges = np.linspace(0, height, n_bands + 1).astype(int)
+            if self._pool is None or n_bands == 1:
+                self._render_band(0, 0, height, width, K, cam2world, rgb, depth)
+            else:
+                futures = [self._pool.submit(self._render_band, b, edges[b], edges[b + 1], width, K,
+                                             cam2world, rgb, depth) for b in range(n_bands)]
+                for fut in futures:
+                    fut.result()
+        return rgb.reshape(height, width, 3), depth.reshape(height, width)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+        self._buffers.clear()
+        self._scene = None
+        self._geometry = None

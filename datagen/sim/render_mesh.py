@@ -1,0 +1,211 @@
+"""Flatten a textured glTF/GLB scene into the arrays the ray caster shades from. Torch-free.
+
+A scene (HM3D's "glb" release, our procedural scenes) is a graph of many geometries, each with
+its own material: a base-colour texture (times the base-colour factor), a constant colour, or
+per-vertex colours. Merging the textures into one atlas would resample them, so each triangle
+keeps a material id and each material points at its own texture, stored once in one flat byte
+buffer. Node transforms are applied, so vertices are in the world frame (glTF Y-up, metres).
+
+UV convention: trimesh flips glTF's V on load (v points up, OBJ style) while images are stored
+top row first, so texel row = (1 - v) * height.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+# Material kinds understood by the shading kernel (datagen.sim.raycast).
+KIND_FACE_COLOR = 0  # constant colour per triangle (base-colour factor or face colours)
+KIND_TEXTURE = 1  # bilinear texture lookup times the base-colour factor
+KIND_VERTEX_COLOR = 2  # barycentric interpolation of per-vertex colours
+
+DEFAULT_COLOR = (180, 180, 180)  # geometry with no material at all
+
+
+@dataclass
+class RenderMesh:
+    """One triangle soup with everything needed to shade a hit.
+
+    vertices (V, 3) float32 world frame; faces (F, 3) int32; uv (V, 2) float32 (zeros where a
+    geometry has none); vertex_colors (V, 3) uint8; face_colors (F, 3) uint8;
+    face_material (F,) int32 into the material arrays: material_kind (M,) int32,
+    material_texture (M,) int32 texture index (-1 for none), material_factor (M, 3) float32 in
+    [0, 1]; textures: tex_data flat uint8 RGB, tex_offset (T,) int64 into it, tex_width /
+    tex_height (T,) int32.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray
+    vertex_colors: np.ndarray
+    face_colors: np.ndarray
+    face_material: np.ndarray
+    material_kind: np.ndarray
+    material_texture: np.ndarray
+    material_factor: np.ndarray
+    tex_data: np.ndarray
+    tex_offset: np.ndarray
+    tex_width: np.ndarray
+    tex_height: np.ndarray
+
+    @property
+    def num_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+    def to_trimesh(self):
+        """The geometry alone as a trimesh.Trimesh (world frame), e.g. for navigation."""
+        import trimesh
+
+        return trimesh.Trimesh(self.vertices.astype(np.float64), self.faces, process=False)
+
+
+def _rgb_of(color) -> np.ndarray:
+    c = np.asarray(color, dtype=np.float64).reshape(-1)[:3]
+    if c.max(initial=0.0) <= 1.0 and np.asarray(color).dtype.kind == "f":
+        c = c * 255.0
+    return np.clip(np.round(c), 0, 255).astype(np.uint8)
+
+
+def _image_to_rgb(image) -> np.ndarray:
+    """PIL image (any mode) or array -> contiguous (H, W, 3) uint8."""
+    if hasattr(image, "convert"):
+        image = image.convert("RGB")
+    arr = np.asarray(image)
+    if arr.ndim == 2:
+        arr = np.repeat(arr[..., None], 3, axis=2)
+    if arr.dtype != np.uint8:
+        arr = np.clip(arr * (255.0 if arr.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(arr[..., :3])
+
+
+def _material_of(geom):
+    """(kind, image or None, factor rgb uint8, vertex colours or None, face colours or None)."""
+    visual = geom.visual
+    n_v = len(geom.vertices)
+    kind_name = getattr(visual, "kind", None)
+    if kind_name == "texture" or hasattr(visual, "material"):
+        mat = getattr(visual, "material", None)
+        image = None
+        factor = np.array(DEFAULT_COLOR, np.uint8)
+        if mat is not None:
+            # PBRMaterial (what glTF loads as) or SimpleMaterial (built in code).
+            image = getattr(mat, "baseColorTexture", None)
+            if image is None:
+                image = getattr(mat, "image", None)
+            f = getattr(mat, "baseColorFactor", None)
+            if f is None:
+                f = getattr(mat, "diffuse", None)
+            if f is not None:
+                factor = _rgb_of(f)
+            elif image is not None:
+                factor = np.array([255, 255, 255], np.uint8)
+        uv = getattr(visual, "uv", None)
+        if image is not None and uv is not None and len(uv) == n_v:
+            return KIND_TEXTURE, image, factor, None, None
+        return KIND_FACE_COLOR, None, factor, None, None
+    if kind_name == "vertex":
+        return KIND_VERTEX_COLOR, None, np.array([255, 255, 255], np.uint8), _rgb_rows(visual.vertex_colors), None
+    if kind_name == "face":
+        return KIND_FACE_COLOR, None, np.array([255, 255, 255], np.uint8), None, _rgb_rows(visual.face_colors)
+    return KIND_FACE_COLOR, None, np.array(DEFAULT_COLOR, np.uint8), None, None
+
+
+def _rgb_rows(colors) -> np.ndarray:
+    c = np.asarray(colors)
+    return np.ascontiguousarray(c[:, :3].astype(np.uint8))
+
+
+def from_trimesh_scene(scene) -> RenderMesh:
+    """Flatten a trimesh.Scene (or a single Trimesh) into a RenderMesh in the world frame."""
+    import trimesh
+
+    if isinstance(scene, trimesh.Trimesh):
+        scene = trimesh.Scene(scene)
+    verts, faces, uvs, vcols, fcols, fmats = [], [], [], [], [], []
+    kinds, tex_ids, factors = [], [], []
+    textures: list[np.ndarray] = []
+    tex_index_of: dict[int, int] = {}  # id(PIL image) -> texture index; parts often share one
+    n_vert = 0
+    for node in scene.graph.nodes_geometry:
+        transform, geom_name = scene.graph[node]
+        geom = scene.geometry[geom_name]
+        if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
+            continue  # point clouds, lines: nothing a camera ray can hit
+        v = np.asarray(geom.vertices, dtype=np.float64)
+        if not np.allclose(transform, np.eye(4)):
+            v = v @ transform[:3, :3].T + transform[:3, 3]
+        f = np.asarray(geom.faces, dtype=np.int64)
+        kind, image, factor, vc, fc = _material_of(geom)
+        mat_id = len(kinds)
+        tex_id = -1
+        if kind == KIND_TEXTURE:
+            key = id(image)
+            if key not in tex_index_of:
+                tex_index_of[key] = len(textures)
+                textures.append(_image_to_rgb(image))
+            tex_id = tex_index_of[key]
+            uv = np.asarray(geom.visual.uv, dtype=np.float32)
+        else:
+            uv = np.zeros((len(v), 2), np.float32)
+        kinds.append(kind)
+        tex_ids.append(tex_id)
+        factors.append(factor.astype(np.float32) / 255.0)
+        verts.append(v.astype(np.float32))
+        faces.append((f + n_vert).astype(np.int32))
+        uvs.append(uv)
+        vcols.append(vc if vc is not None else np.zeros((len(v), 3), np.uint8))
+        fcols.append(fc if fc is not None else np.broadcast_to(factor, (len(f), 3)).astype(np.uint8))
+        fmats.append(np.full(len(f), mat_id, np.int32))
+        n_vert += len(v)
+    if not faces:
+        raise ValueError("scene has no triangles")
+    sizes = [t.size for t in textures]
+    tex_offset = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64) if textures else np.zeros(0, np.int64)
+    tex_data = np.concatenate([t.reshape(-1) for t in textures]) if textures else np.zeros(3, np.uint8)
+    return RenderMesh(
+        vertices=np.ascontiguousarray(np.concatenate(verts)),
+        faces=np.ascontiguousarray(np.concatenate(faces)),
+        uv=np.ascontiguousarray(np.concatenate(uvs)),
+        vertex_colors=np.ascontiguousarray(np.concatenate(vcols)),
+        face_colors=np.ascontiguousarray(np.concatenate(fcols)),
+        face_material=np.ascontiguousarray(np.concatenate(fmats)),
+        material_kind=np.asarray(kinds, np.int32),
+        material_texture=np.asarray(tex_ids, np.int32),
+        material_factor=np.ascontiguousarray(np.stack(factors).astype(np.float32)),
+        tex_data=tex_data,
+        tex_offset=tex_offset,
+        tex_width=np.asarray([t.shape[1] for t in textures], np.int32),
+        tex_height=np.asarray([t.shape[0] for t in textures], np.int32),
+    )
+
+
+def load_render_mesh(path: str | Path) -> RenderMesh:
+    """Load a glTF/GLB (or any trimesh-readable mesh) into a RenderMesh. Raises ValueError
+    naming the file when it cannot be read or holds no triangles."""
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: mesh file not found")
+    if path.name.endswith(".basis.glb"):
+        raise ValueError(
+            f"{path}: Basis-compressed textures (HM3D 'habitat' release) are readable by habitat-sim only; "
+            "use the HM3D 'glb' release with the builtin backend, or backend='habitat'"
+        )
+    try:
+        # process=False keeps vertex order and per-vertex UVs exactly as stored.
+        scene = trimesh.load(str(path), force="scene", process=False)
+    except Exception as exc:  # trimesh raises many types for malformed files
+        raise ValueError(f"{path}: cannot load mesh: {exc}") from exc
+    try:
+        mesh = from_trimesh_scene(scene)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from exc
+    log.info("%s: %d triangles, %d materials, %d textures", path.name, mesh.num_faces,
+             len(mesh.material_kind), len(mesh.tex_width))
+    return mesh

@@ -1,0 +1,472 @@
+"""Conformance of every simulator backend to the interface in datagen/sim/base.py.
+
+The same tests run against each backend present: "builtin" always, "habitat" where habitat_sim
+imports. Test scenes are built here with trimesh and written as GLB: a closed textured box room
+(analytic depth, surface accuracy, reprojection, texture orientation) and two rooms joined by a
+doorway (paths). Expected values come from independent computation: plane intersections done by
+hand, trimesh's closest-point queries, trimesh's own ray caster for wall clearance.
+"""
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+
+from datagen.scenes.base import SceneDescription
+from datagen.sim import SimulatorError, open_scene
+from slamformer.core.geometry import depth_to_world_points, make_intrinsics, project_points
+
+HABITAT = importlib.util.find_spec("habitat_sim") is not None
+NAVIGATION = importlib.util.find_spec("datagen.sim.navigation") is not None
+BACKENDS = [
+    "builtin",
+    pytest.param("habitat", marks=pytest.mark.skipif(not HABITAT, reason="habitat_sim does not import here "
+                                                     "(conda install habitat-sim headless -c conda-forge -c aihabitat)")),
+]
+needs_nav = pytest.mark.skipif(not NAVIGATION, reason="datagen.sim.navigation (NavGrid) is not in the tree yet")
+
+# Room interior: x in [-2, 2], y (up) in [0, 2.5], z in [-3, 3]; walls 0.1 m thick outside it.
+ROOM_X, ROOM_H, ROOM_Z = 2.0, 2.5, 3.0
+WALL = 0.1
+TOP_COLOR, BOTTOM_COLOR = (220, 40, 40), (40, 40, 220)  # far-wall texture halves (V orientation)
+LEFT_COLOR, RIGHT_COLOR = (30, 200, 30), (230, 230, 30)  # side-wall texture halves (U orientation)
+
+
+# ---------------------------------------------------------------- scene construction helpers
+def _planar_uv_box(extents, center, image, uv_fn=None) -> trimesh.Trimesh:
+    """A box with per-face-corner UVs from the axis plane each face lies in (1 UV unit = 1 m),
+    or from uv_fn(points, normals) -> (n, 2)."""
+    box = trimesh.creation.box(extents=extents)
+    box.apply_translation(center)
+    box = box.copy()
+    box.unmerge_vertices()
+    corners = box.vertices
+    vertex_face = np.empty(len(corners), np.int64)
+    vertex_face[box.faces.reshape(-1)] = np.repeat(np.arange(len(box.faces)), 3)
+    normals = box.face_normals[vertex_face]
+    if uv_fn is None:
+        axis = np.abs(normals).argmax(axis=1)
+        uv = np.where(axis[:, None] == 0, corners[:, [2, 1]],
+                      np.where(axis[:, None] == 1, corners[:, [0, 2]], corners[:, [0, 1]]))
+    else:
+        uv = uv_fn(corners, normals)
+    material = trimesh.visual.material.PBRMaterial(baseColorTexture=image, baseColorFactor=[255, 255, 255, 255])
+    box.visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
+    return box
+
+
+def _noise_texture(seed: int, size: int = 64) -> Image.Image:
+    """Smooth random texture (bilinear-upsampled noise) so two views' colours can be compared."""
+    rng = np.random.default_rng(seed)
+    small = rng.integers(30, 225, (size // 8, size // 8, 3)).astype(np.uint8)
+    return Image.fromarray(small).resize((size, size), Image.BILINEAR)
+
+
+def _halves_texture(first, second, split_rows: bool) -> Image.Image:
+    arr = np.zeros((64, 64, 3), np.uint8)
+    if split_rows:  # top rows `first`, bottom rows `second`
+        arr[:32], arr[32:] = first, second
+    else:  # left columns `first`, right columns `second`
+        arr[:, :32], arr[:, 32:] = first, second
+    return Image.fromarray(arr)
+
+
+def _far_wall_uv(points, normals):
+    # u across the wall (x from -2..2 -> 0..1), v up (y 0..2.5 -> 0..1): texture top = ceiling side.
+    return np.c_[(points[:, 0] + ROOM_X) / (2 * ROOM_X), points[:, 1] / ROOM_H]
+
+
+def _side_wall_uv(points, normals):
+    # u along z (-3..3 -> 0..1), v up.
+    return np.c_[(points[:, 2] + ROOM_Z) / (2 * ROOM_Z), points[:, 1] / ROOM_H]
+
+
+def build_box_room(path) -> trimesh.Scene:
+    """Closed room; the far wall (z = +3) and the x = +2 wall carry orientation textures."""
+    parts = {
+        "floor": _planar_uv_box([2 * ROOM_X + 2 * WALL, WALL, 2 * ROOM_Z + 2 * WALL], [0, -WALL / 2, 0], _noise_texture(1)),
+        "ceiling": _planar_uv_box([2 * ROOM_X + 2 * WALL, WALL, 2 * ROOM_Z + 2 * WALL], [0, ROOM_H + WALL / 2, 0], _noise_texture(2)),
+        "wall_far": _planar_uv_box([2 * ROOM_X, ROOM_H, WALL], [0, ROOM_H / 2, ROOM_Z + WALL / 2],
+                                   _halves_texture(TOP_COLOR, BOTTOM_COLOR, split_rows=True), _far_wall_uv),
+        "wall_near": _planar_uv_box([2 * ROOM_X, ROOM_H, WALL], [0, ROOM_H / 2, -ROOM_Z - WALL / 2], _noise_texture(3)),
+        "wall_right": _planar_uv_box([WALL, ROOM_H, 2 * ROOM_Z], [ROOM_X + WALL / 2, ROOM_H / 2, 0],
+                                     _halves_texture(LEFT_COLOR, RIGHT_COLOR, split_rows=False), _side_wall_uv),
+        "wall_left": _planar_uv_box([WALL, ROOM_H, 2 * ROOM_Z], [-ROOM_X - WALL / 2, ROOM_H / 2, 0], _noise_texture(4)),
+    }
+    scene = trimesh.Scene()
+    for name, mesh in parts.items():
+        scene.add_geometry(mesh, geom_name=name)
+    scene.export(str(path))
+    return scene
+
+
+def build_two_rooms(path) -> trimesh.Scene:
+    """Rooms x in [-4, 0] and [0, 4], z in [-2, 2], height 2.5, joined by a 1 m wide, 2.1 m high
+    doorway in the wall x = 0 at z in [-1.5, -0.5]."""
+    tex = _noise_texture(5)
+    L, D, H = 4.0, 2.0, 2.5
+    boxes = [
+        ([2 * L + 2 * WALL, WALL, 2 * D + 2 * WALL], [0, -WALL / 2, 0]),  # floor
+        ([2 * L + 2 * WALL, WALL, 2 * D + 2 * WALL], [0, H + WALL / 2, 0]),  # ceiling
+        ([2 * L, H, WALL], [0, H / 2, D + WALL / 2]),
+        ([2 * L, H, WALL], [0, H / 2, -D - WALL / 2]),
+        ([WALL, H, 2 * D], [L + WALL / 2, H / 2, 0]),
+        ([WALL, H, 2 * D], [-L - WALL / 2, H / 2, 0]),
+        # dividing wall at x = 0 with the doorway z in [-1.5, -0.5], y in [0, 2.1]
+        ([WALL, H, 0.5], [0, H / 2, -1.75]),
+        ([WALL, H, 2.5], [0, H / 2, 0.75]),
+        ([WALL, H - 2.1, 1.0], [0, 2.1 + (H - 2.1) / 2, -1.0]),
+    ]
+    scene = trimesh.Scene()
+    for i, (ext, c) in enumerate(boxes):
+        scene.add_geometry(_planar_uv_box(ext, c, tex), geom_name=f"part{i}")
+    scene.export(str(path))
+    return scene
+
+
+def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
+    """OpenCV cam2world (x right, y down, z forward) looking from eye to target, world Y-up."""
+    eye, target, up = (np.asarray(a, np.float64) for a in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)  # right = forward x up for a y-down camera
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
+    return T
+
+
+# ---------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def box_room(tmp_path_factory):
+    path = tmp_path_factory.mktemp("box_room") / "box_room.glb"
+    scene = build_box_room(path)
+    return SceneDescription(scene_id="test-box-room", mesh_path=path), scene.to_geometry()
+
+
+@pytest.fixture(scope="module")
+def two_rooms(tmp_path_factory):
+    path = tmp_path_factory.mktemp("two_rooms") / "two_rooms.glb"
+    scene = build_two_rooms(path)
+    return SceneDescription(scene_id="test-two-rooms", mesh_path=path), scene.to_geometry()
+
+
+_SIMS: dict = {}
+
+
+def _room_sim(backend, box_room):
+    key = (backend, str(box_room[0].mesh_path))
+    if key not in _SIMS:
+        _SIMS[key] = open_scene(box_room[0], backend=backend)
+    return _SIMS[key]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _close_sims():
+    yield
+    for sim in _SIMS.values():
+        sim.close()
+    _SIMS.clear()
+
+
+# ---------------------------------------------------------------- analytic depth
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_depth_facing_wall_is_exact(backend, box_room):
+    """Fronto-parallel wall at 3 m: every wall pixel's z-depth is 3 (z-depth, not ray length)."""
+    sim = _room_sim(backend, box_room)
+    W, H = 64, 48
+    K = make_intrinsics(40.0, 40.0, (W - 1) / 2, (H - 1) / 2)
+    cam2world = look_at([0.0, 1.25, 0.0], [0.0, 1.25, 1.0])
+    rgb, depth = sim.render(K, W, H, cam2world)
+    assert rgb.shape == (H, W, 3) and rgb.dtype == np.uint8
+    assert depth.shape == (H, W) and depth.dtype == np.float32
+    # Rays within the wall's angular extent: |x| <= 2/3 and |y| <= 1.25/3 at z = 1.
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    x, y = (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
+    on_wall = (np.abs(x) < 2 / 3 - 0.02) & (np.abs(y) < 1.25 / 3 - 0.02)
+    assert on_wall.sum() > 0.5 * W * H
+    np.testing.assert_allclose(depth[on_wall], ROOM_Z, atol=1e-5)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_depth_offcentre_pixel_on_floor(backend, box_room):
+    """A camera 1.2 m above the floor looking along +z: pixel row v sees the floor at
+    z = 1.2 fy / (v - cy); with an off-centre principal point and fx != fy."""
+    sim = _room_sim(backend, box_room)
+    W, H = 80, 60
+    fx, fy, cx, cy = 50.0, 45.0, 0.3 * W, 0.35 * H
+    if backend == "habitat":  # habitat's pinhole has square pixels and half-pixel principal points
+        fy, cx, cy = fx, 24.0, 21.0
+    K = make_intrinsics(fx, fy, cx, cy)
+    h = 1.2
+    cam2world = look_at([0.5, h, -2.0], [0.5, h, 0.0])
+    rgb, depth = sim.render(K, W, H, cam2world)
+    checked = 0
+    for v in range(int(np.ceil(cy)) + 1, H):
+        yv = (v - cy) / fy
+        z = h / yv
+        if z > 5.0 - 0.05:  # beyond the far wall (z_world = 3, camera at -2)
+            continue
+        for u in (3, int(cx) + 7, W - 4):
+            xw = 0.5 - (u - cx) / fx * z  # camera x points to world -x here
+            if abs(xw) < ROOM_X - 0.05:
+                assert depth[v, u] == pytest.approx(z, abs=1e-5), (u, v)
+                checked += 1
+    assert checked > 20
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_depth_offcentre_principal_point_on_wall(backend, box_room):
+    """Principal point far off centre on a tilted-up view of the far wall: z-depth along the
+    optical axis equals the plane intersection computed by hand for every pixel."""
+    sim = _room_sim(backend, box_room)
+    W, H = 60, 50
+    K = make_intrinsics(35.0, 38.0, 12.0, 40.0) if backend == "builtin" else make_intrinsics(35.0, 35.0, 12.0, 40.0)
+    eye = np.array([0.3, 1.0, 0.5])
+    cam2world = look_at(eye, eye + [0.2, 0.25, 1.0])
+    _, depth = sim.render(K, W, H, cam2world)
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    rays_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    rays_world = rays_cam @ cam2world[:3, :3].T
+    t = (ROOM_Z - eye[2]) / rays_world[..., 2]  # plane z = 3; t is the z-depth (camera z = 1)
+    hit = eye + t[..., None] * rays_world
+    inside = (np.abs(hit[..., 0]) < ROOM_X - 0.05) & (hit[..., 1] > 0.05) & (hit[..., 1] < ROOM_H - 0.05)
+    assert inside.sum() > 500
+    np.testing.assert_allclose(depth[inside], t[inside], rtol=0, atol=1e-5)
+
+
+# ---------------------------------------------------------------- surface accuracy, reprojection
+def _random_room_poses(n, rng):
+    poses = []
+    for _ in range(n):
+        eye = rng.uniform([-1.5, 0.4, -2.5], [1.5, 2.1, 2.5])
+        target = rng.uniform([-2, 0, -3], [2, 2.5, 3])
+        if np.linalg.norm(target - eye) < 0.5 or abs((target - eye)[1]) > 0.95 * np.linalg.norm(target - eye):
+            target = eye + [1.0, 0.1, 0.3]
+        poses.append(look_at(eye, target))
+    return poses
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_unprojected_depth_lies_on_mesh(backend, box_room):
+    """Unproject 224x224 renders with pose and K; points lie on the mesh (trimesh proximity)."""
+    sim = _room_sim(backend, box_room)
+    mesh = box_room[1]
+    W = H = 224
+    K = make_intrinsics(180.0, 180.0, 111.5, 111.5) if backend == "habitat" else make_intrinsics(190.0, 175.0, 100.3, 120.7)
+    rng = np.random.default_rng(0)
+    dists = []
+    for cam2world in _random_room_poses(3, rng):
+        _, depth = sim.render(K, W, H, cam2world)
+        valid = depth > 0
+        assert valid.mean() > 0.99  # a closed room: every ray hits something
+        pts = depth_to_world_points(depth, K, cam2world)[valid]
+        pts = pts[rng.choice(len(pts), 1500, replace=False)]
+        _, d, _ = trimesh.proximity.closest_point(mesh, pts)
+        dists.append(d)
+    d = np.concatenate(dists)
+    assert np.median(d) < 5e-3
+    assert np.percentile(d, 99) < 2e-2
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_two_views_agree_after_reprojection(backend, box_room):
+    """Points unprojected from view A, projected into view B, match B's depth (bilinear) and
+    colour: the room is convex, so nothing seen by A is occluded in B."""
+    sim = _room_sim(backend, box_room)
+    W, H = 160, 120
+    K = make_intrinsics(120.0, 120.0, 79.5, 59.5) if backend == "habitat" else make_intrinsics(120.0, 110.0, 75.0, 62.0)
+    pose_a = look_at([-0.5, 1.3, -1.0], [0.8, 1.0, 3.0])
+    pose_b = look_at([0.6, 1.5, -0.4], [0.2, 0.9, 3.0])
+    rgb_a, depth_a = sim.render(K, W, H, pose_a)
+    rgb_b, depth_b = sim.render(K, W, H, pose_b)
+    pts = depth_to_world_points(depth_a, K, pose_a)[depth_a > 0]
+    cols_a = rgb_a[depth_a > 0].astype(np.float64)
+    uv, z = project_points(pts, K, pose_b)
+    inb = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1.001) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1.001)
+    assert inb.mean() > 0.5
+    uv, z, cols_a = uv[inb], z[inb], cols_a[inb]
+    x0, y0 = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    ax, ay = uv[:, 0] - x0, uv[:, 1] - y0
+
+    def bilinear(img):
+        img = img.astype(np.float64)
+        if img.ndim == 2:
+            img = img[..., None]
+        a = (1 - ax)[:, None]
+        b = ax[:, None]
+        top = img[y0, x0] * a + img[y0, x0 + 1] * b
+        bot = img[y0 + 1, x0] * a + img[y0 + 1, x0 + 1] * b
+        return top * (1 - ay)[:, None] + bot * ay[:, None]
+
+    err = np.abs(bilinear(depth_b)[:, 0] - z)
+    assert np.median(err) < 1e-3
+    assert np.percentile(err, 95) < 1e-2  # bilinear across a wall corner is the only large error
+    col_err = np.abs(bilinear(rgb_b) - cols_a).mean(axis=1)
+    assert np.median(col_err) < 6.0
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_texture_orientation(backend, box_room):
+    """The far wall's texture has its first rows on the ceiling side; the side wall's first
+    columns at -z. Catches a V flip (row = (1 - v) * H) or a U flip."""
+    sim = _room_sim(backend, box_room)
+    W, H = 64, 64
+    K = make_intrinsics(40.0, 40.0, 31.5, 31.5)
+    rgb, _ = sim.render(K, W, H, look_at([0.0, 1.25, 0.0], [0.0, 1.25, 1.0]))
+    # Wall spans rows cy +- 1.25 / 3 * fy: upper quarter of the image top colour, lower the bottom.
+    np.testing.assert_array_equal(rgb[20, 32], TOP_COLOR)
+    np.testing.assert_array_equal(rgb[44, 32], BOTTOM_COLOR)
+    # Look at the x = +2 wall: camera right is world +z, where the texture's u > 0.5.
+    rgb, _ = sim.render(K, W, H, look_at([0.0, 1.25, 0.0], [1.0, 1.25, 0.0]))
+    np.testing.assert_array_equal(rgb[32, 10], LEFT_COLOR)
+    np.testing.assert_array_equal(rgb[32, 54], RIGHT_COLOR)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_renders_are_deterministic(backend, box_room):
+    sim = _room_sim(backend, box_room)
+    K = make_intrinsics(100.0, 95.0, 50.0, 41.0) if backend == "builtin" else make_intrinsics(100.0, 100.0, 50.0, 41.0)
+    pose = look_at([0.2, 1.1, -1.5], [-1.0, 0.7, 2.0])
+    a = sim.render(K, 96, 80, pose)
+    b = sim.render(make_intrinsics(60.0, 60.0, 20.0, 20.0), 40, 40, look_at([0, 1, 0], [1, 1, 1]))
+    c = sim.render(K, 96, 80, pose)
+    np.testing.assert_array_equal(a[0], c[0])
+    np.testing.assert_array_equal(a[1], c[1])
+    assert not np.array_equal(a[1][:40, :40], b[1])
+
+
+def test_builtin_threads_match_single_thread(box_room):
+    """Row bands rendered on two threads give the same image as one thread."""
+    K = make_intrinsics(100.0, 95.0, 50.0, 41.0)
+    pose = look_at([0.2, 1.1, -1.5], [-1.0, 0.7, 2.0])
+    one = _room_sim("builtin", box_room).render(K, 96, 81, pose)
+    with open_scene(box_room[0], backend="builtin", backend_options={"render_threads": 2}) as sim2:
+        two = sim2.render(K, 96, 81, pose)
+    np.testing.assert_array_equal(one[0], two[0])
+    np.testing.assert_array_equal(one[1], two[1])
+
+
+def test_nothing_hit_gives_zero_depth(tmp_path):
+    """Rays that miss every triangle get depth 0 and black; a single quad in front is hit."""
+    quad = _planar_uv_box([1.0, 1.0, 0.01], [0, 0, 2.0], _noise_texture(9))
+    path = tmp_path / "quad.glb"
+    trimesh.Scene(quad).export(str(path))
+    with open_scene(SceneDescription("quad", path)) as sim:
+        K = make_intrinsics(20.0, 20.0, 15.5, 15.5)
+        rgb, depth = sim.render(K, 32, 32, np.eye(4))
+    assert depth[15, 15] == pytest.approx(2.0 - 0.005, abs=1e-5)
+    assert depth[0, 0] == 0 and not rgb[0, 0].any()
+    assert 0.05 < (depth > 0).mean() < 0.5
+
+
+def test_builtin_rejects_bad_camera(box_room):
+    sim = _room_sim("builtin", box_room)
+    with pytest.raises(SimulatorError, match="K"):
+        sim.render(np.eye(2), 10, 10, np.eye(4))
+    with pytest.raises(SimulatorError, match="rigid"):
+        sim.render(make_intrinsics(10, 10, 5, 5), 10, 10, np.diag([1.0, 2.0, 1.0, 1.0]))
+
+
+def test_builtin_untextured_materials(tmp_path):
+    """Base-colour-only and vertex-coloured parts render their own colours."""
+    a = trimesh.creation.box((1, 1, 0.1))
+    a.apply_translation([-0.6, 0, 2])
+    a.visual = trimesh.visual.TextureVisuals(material=trimesh.visual.material.PBRMaterial(baseColorFactor=[200, 10, 10, 255]))
+    b = trimesh.creation.box((1, 1, 0.1))
+    b.apply_translation([0.6, 0, 2])
+    b.visual.vertex_colors = [0, 255, 0, 255]
+    path = tmp_path / "colors.glb"
+    trimesh.Scene([a, b]).export(str(path))
+    with open_scene(SceneDescription("colors", path)) as sim:
+        rgb, depth = sim.render(make_intrinsics(30.0, 30.0, 31.5, 15.5), 64, 32, np.eye(4))
+    np.testing.assert_array_equal(rgb[15, 18], [200, 10, 10])  # x = -0.6 m at z = 1.95
+    np.testing.assert_array_equal(rgb[15, 45], [0, 255, 0])
+
+
+def test_missing_mesh_is_a_clear_error(tmp_path):
+    with pytest.raises(SimulatorError, match="not found"):
+        open_scene(SceneDescription("nope", tmp_path / "missing.glb"))
+
+
+# ---------------------------------------------------------------- navigation
+@pytest.fixture(scope="module")
+def nav_sim(request, two_rooms):
+    sims = {}
+    yield lambda backend: sims.setdefault(backend, open_scene(two_rooms[0], backend=backend, agent_radius=0.15,
+                                                              agent_height=1.5, cell_size=0.05))
+    for s in sims.values():
+        s.close()
+
+
+def _polyline_length(path):
+    return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+
+
+@needs_nav
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_navigable_samples_on_floor(backend, nav_sim):
+    sim = nav_sim(backend)
+    pts = sim.sample_navigable(200, np.random.default_rng(0))
+    assert pts.shape == (200, 3)
+    assert np.all(np.abs(pts[:, 1]) < 0.05)  # the floor is y = 0
+    assert np.all(np.abs(pts[:, 0]) <= 4.0) and np.all(np.abs(pts[:, 2]) <= 2.0)
+    # none inside the dividing wall's footprint (x in [-0.05, 0.05] outside the doorway)
+    in_wall = (np.abs(pts[:, 0]) < 0.05) & ~((pts[:, 2] > -1.5) & (pts[:, 2] < -0.5))
+    assert not in_wall.any()
+    assert all(sim.is_navigable(p) for p in pts[:20])
+    assert sim.floor_height(pts[0] + [0, 1.0, 0]) == pytest.approx(0.0, abs=0.05)
+
+
+@needs_nav
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_shortest_path_through_doorway(backend, nav_sim, two_rooms):
+    sim = nav_sim(backend)
+    mesh = two_rooms[1]
+    a = sim.snap(np.array([-2.5, 0.0, 1.2]))
+    b = sim.snap(np.array([2.5, 0.0, 1.2]))
+    path = sim.shortest_path(a, b)
+    assert path.ndim == 2 and path.shape[1] == 3 and len(path) >= 3
+    np.testing.assert_allclose(path[0], a, atol=0.05)
+    np.testing.assert_allclose(path[-1], b, atol=0.05)
+    assert all(sim.is_navigable(p) for p in path)
+    geo = sim.geodesic_distance(a, b)
+    assert geo >= np.linalg.norm(b - a) - 1e-6
+    assert geo == pytest.approx(_polyline_length(path), rel=1e-3, abs=1e-3)
+    # The straight line is blocked, so the path detours via the doorway (z in [-1.5, -0.5]).
+    crossing = path[np.argmin(np.abs(path[:, 0]))]
+    assert -1.5 < crossing[2] < -0.5
+    assert geo > np.linalg.norm(b - a) + 1.0
+    # Clearance at agent height: segments between waypoints hit nothing at several heights.
+    caster = trimesh.ray.ray_triangle.RayMeshIntersector(mesh)
+    for h in (0.3, 0.9, 1.4):
+        o = path[:-1] + [0, h, 0]
+        d = path[1:] - path[:-1]
+        seg_len = np.linalg.norm(d, axis=1)
+        keep = seg_len > 1e-6
+        locs, ray_idx, _ = caster.intersects_location(o[keep], d[keep] / seg_len[keep, None])
+        if len(locs):
+            hit_t = np.linalg.norm(locs - o[keep][ray_idx], axis=1)
+            assert np.all(hit_t > seg_len[keep][ray_idx] - 1e-6), f"path crosses a wall at height {h}"
+    # And it keeps (roughly) the agent radius from the walls.
+    dense = np.concatenate([np.linspace(p, q, 20) for p, q in zip(path[:-1], path[1:])]) + [0, 0.9, 0]
+    _, dist, _ = trimesh.proximity.closest_point(mesh, dense)
+    assert dist.min() > 0.15 - 0.05 - 1e-6
+
+
+@needs_nav
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_geodesic_properties_random_pairs(backend, nav_sim):
+    sim = nav_sim(backend)
+    rng = np.random.default_rng(3)
+    pts = sim.sample_navigable(12, rng)
+    for a, b in zip(pts[:6], pts[6:]):
+        geo = sim.geodesic_distance(a, b)
+        path = sim.shortest_path(a, b)
+        assert np.isfinite(geo)
+        assert geo >= np.linalg.norm(b - a) - 1e-6
+        assert geo == pytest.approx(_polyline_length(path), rel=1e-3, abs=1e-3)
