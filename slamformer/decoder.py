@@ -1,0 +1,75 @@
+"""The decoder ("backbone f"): blocks alternating frame attention (even) and global attention
+(odd), whose last frame block and last global block are concatenated into the map tokens.
+
+`Decoder` is an `nn.ModuleList` so its state-dict keys are `decoder.<i>.*` as published.
+Two entry points:
+- `forward(tokens, rope, mask)`: the batched pass over all N frames of a sequence, global
+  blocks masked by a `FrameMask` (causal / mixed / full);
+- `forward_cached(tokens, rope, past)`: the streaming pass over n new frames whose global
+  blocks attend to per-block cached keys/values plus their own (no mask inside the n frames,
+  so n = 2 is the initialisation pair and n = all keyframes is the backend). It returns the
+  new frames' keys/values per global block; the caller owns the cache.
+Imports only torch.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from slamformer.layers import Block
+from slamformer.masks import FrameMask
+
+
+class Decoder(nn.ModuleList):
+    def __init__(self, dim: int, depth: int, num_heads: int, mlp_ratio: float = 4.0,
+                 init_values: float = 0.01) -> None:
+        if depth < 2 or depth % 2:
+            raise ValueError(f"decoder depth must be even and >= 2 (frame/global pairs), got {depth}")
+        super().__init__([
+            Block(dim, num_heads, mlp_ratio, qkv_bias=True, qk_norm=True, init_values=init_values)
+            for _ in range(depth)
+        ])
+        self.dim = dim
+        self.grad_checkpointing = False
+
+    @property
+    def num_global_blocks(self) -> int:
+        return len(self) // 2
+
+    def _run(self, blk, *args):
+        if self.grad_checkpointing and torch.is_grad_enabled():
+            return torch.utils.checkpoint.checkpoint(blk, *args, use_reentrant=False)
+        return blk(*args)
+
+    def forward(self, tokens: torch.Tensor, rope, mask: FrameMask | None) -> torch.Tensor:
+        """tokens (B, N, P, C) -> map tokens (B, N, P, 2C)."""
+        B, N, P, C = tokens.shape
+        x = tokens
+        frame_out = x
+        for i, blk in enumerate(self):
+            if i % 2 == 0:
+                x = self._run(blk, x.reshape(B * N, P, C), rope)
+            else:
+                x = self._run(blk, x.reshape(B, N * P, C), rope, mask)
+            if i == len(self) - 2:
+                frame_out = x
+        return torch.cat([frame_out.reshape(B, N, P, C), x.reshape(B, N, P, C)], dim=-1)
+
+    def forward_cached(self, tokens: torch.Tensor, rope, past: list | None):
+        """tokens (B, n, P, C); past: per global block (k, v) of shape (B, heads, L, D), or None.
+
+        Returns (map tokens (B, n, P, 2C), [(k_new, v_new)] per global block)."""
+        B, n, P, C = tokens.shape
+        x = tokens
+        frame_out = x
+        new_kv = []
+        for i, blk in enumerate(self):
+            if i % 2 == 0:
+                x = blk(x.reshape(B * n, P, C), rope)
+            else:
+                past_k, past_v = past[i // 2] if past is not None else (None, None)
+                x, k, v = blk.forward_cached(x.reshape(B, n * P, C), rope, past_k, past_v)
+                new_kv.append((k, v))
+            if i == len(self) - 2:
+                frame_out = x
+        return torch.cat([frame_out.reshape(B, n, P, C), x.reshape(B, n, P, C)], dim=-1), new_kv
