@@ -1,0 +1,185 @@
+"""Import published SLAM-Former / Pi3 checkpoints (and our own) into `SLAMFormer`, strictly.
+
+Containers: torch files (`.pth`, `.pt`, `checkpoint-10.pth.model`; `{"model": sd}` or a bare
+state dict) read with `torch.load(weights_only=True)`, and `.safetensors` (Pi3). Loading never
+executes code from the file: pickles carrying arbitrary objects are refused. Every key rename
+lives in `checkpoint_filter_fn`. The head variant (linear point head v1 / conv point head
+V1.1) is detected from the keys. Anything missing, unexpected or of the wrong shape raises
+`CheckpointError` naming the file; there is no partial load.
+Imports torch and safetensors; never `datagen` or `training`.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+
+log = logging.getLogger(__name__)
+
+CONV_HEAD_KEY = "point_head.upsample_blocks.0.0.0.weight"
+LINEAR_HEAD_KEY = "point_head.proj.weight"
+# Prefixes added by wrappers around the saved model: DDP (`module.`), torch.compile (`_orig_mod.`).
+STRIP_PREFIXES = ("module.", "_orig_mod.")
+# Keys of stock DINOv2 weights that this network does not have.
+DROP_KEYS = ("encoder.mask_token",)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be loaded: unreadable, unsafe, or not this network."""
+
+
+@dataclass
+class LoadReport:
+    path: str
+    container: str = ""
+    head_variant: str = ""
+    renamed: list[tuple[str, str]] = field(default_factory=list)
+    dropped: list[str] = field(default_factory=list)
+    missing: list[str] = field(default_factory=list)
+    unexpected: list[str] = field(default_factory=list)
+    mismatched: list[tuple[str, tuple, tuple]] = field(default_factory=list)
+
+    def summary(self) -> str:
+        def few(items, n=8):
+            items = list(items)
+            return ", ".join(map(str, items[:n])) + (f" ... (+{len(items) - n})" if len(items) > n else "")
+        renamed_prefixes = sorted({old[: len(old) - len(new)] for old, new in self.renamed})
+        parts = [f"{self.path}: {self.container}, {self.head_variant} point head",
+                 f"renamed {len(self.renamed)} (stripped {renamed_prefixes or 'nothing'})",
+                 f"dropped {len(self.dropped)}" + (f" ({few(self.dropped)})" if self.dropped else ""),
+                 f"missing {len(self.missing)}" + (f" ({few(self.missing)})" if self.missing else ""),
+                 f"unexpected {len(self.unexpected)}" + (f" ({few(self.unexpected)})" if self.unexpected else "")]
+        if self.mismatched:
+            shapes = [f"{k}: file {a} vs model {b}" for k, a, b in self.mismatched]
+            parts.append(f"shape mismatch {len(self.mismatched)} ({few(shapes, 4)})")
+        return "; ".join(parts)
+
+
+def _sniff_container(path: Path) -> str:
+    with open(path, "rb") as f:
+        head = f.read(16)
+    if head[:4] == b"PK\x03\x04" or head[:1] == b"\x80":
+        return "torch"
+    if len(head) >= 9 and head[8:9] == b"{":
+        return "safetensors"
+    if path.suffix == ".safetensors":
+        return "safetensors"
+    raise CheckpointError(f"{path}: not a torch (zip/pickle) or safetensors file")
+
+
+def read_state_dict(path: str | Path) -> tuple[dict[str, torch.Tensor], str]:
+    """Read a state dict without executing code from the file. Returns (state_dict, container)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    container = _sniff_container(path)
+    if container == "safetensors":
+        from safetensors.torch import load_file
+        try:
+            return load_file(str(path), device="cpu"), container
+        except Exception as e:  # safetensors raises its own error type for truncated/corrupt files
+            raise CheckpointError(f"{path}: unreadable safetensors file ({type(e).__name__}: {e})") from e
+    try:
+        # argparse.Namespace (training args saved beside the weights) is plain data: allow it.
+        with torch.serialization.safe_globals([argparse.Namespace]):
+            obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        if "weights_only" in str(e) or "Unsupported global" in str(e) or "UnpicklingError" in type(e).__name__:
+            raise CheckpointError(f"{path}: refused, the pickle holds objects other than tensors and plain "
+                                  f"containers (loading it could execute code): {str(e).splitlines()[0]}") from e
+        raise CheckpointError(f"{path}: unreadable torch checkpoint ({type(e).__name__}: "
+                              f"{str(e).splitlines()[0] if str(e) else ''})") from e
+    if isinstance(obj, dict) and isinstance(obj.get("model"), dict):
+        obj = obj["model"]
+    if not isinstance(obj, dict) or not obj:
+        raise CheckpointError(f"{path}: expected a state dict or {{'model': state_dict}}, got {type(obj).__name__}")
+    bad = [k for k, v in obj.items() if not isinstance(k, str) or not isinstance(v, torch.Tensor)]
+    if bad:
+        raise CheckpointError(f"{path}: not a state dict, non-tensor entries: {bad[:5]}")
+    return obj, container
+
+
+def detect_head_variant(state_dict: dict) -> str:
+    """'conv' (V1.1 MoGe-style point head) or 'linear' (v1 / Pi3), from the keys."""
+    keys = {k.split(".", 1)[1] if k.startswith(STRIP_PREFIXES) else k for k in state_dict}
+    if CONV_HEAD_KEY in keys:
+        return "conv"
+    if LINEAR_HEAD_KEY in keys:
+        return "linear"
+    raise CheckpointError("no point head in the checkpoint (neither "
+                          f"{LINEAR_HEAD_KEY!r} nor {CONV_HEAD_KEY!r})")
+
+
+def checkpoint_filter_fn(state_dict: dict, model: nn.Module | None = None,
+                         report: LoadReport | None = None) -> dict[str, torch.Tensor]:
+    """Every key rename from published checkpoints to this model, in one place.
+
+    - strip wrapper prefixes (`module.` from DDP, `_orig_mod.` from torch.compile), repeatedly;
+    - drop `encoder.mask_token` (stock DINOv2; deleted in the published network).
+    The published SLAM-Former v1 / V1.1 and Pi3 layouts need nothing else. `model` is
+    accepted for timm-style symmetry (renames that depend on the target model go here)."""
+    out = {}
+    for key, value in state_dict.items():
+        new = key
+        while new.startswith(STRIP_PREFIXES):
+            new = new.split(".", 1)[1]
+        if new in DROP_KEYS:
+            if report is not None:
+                report.dropped.append(key)
+            continue
+        if new != key and report is not None:
+            report.renamed.append((key, new))
+        if new in out:
+            raise CheckpointError(f"key {new!r} appears twice after renaming (from {key!r})")
+        out[new] = value
+    return out
+
+
+def _compare(state_dict: dict, model: nn.Module, report: LoadReport) -> None:
+    expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    report.missing = [k for k in expected if k not in state_dict]
+    report.unexpected = [k for k in state_dict if k not in expected]
+    report.mismatched = [(k, tuple(state_dict[k].shape), expected[k]) for k in expected
+                         if k in state_dict and tuple(state_dict[k].shape) != expected[k]]
+
+
+def load_pretrained(path: str | Path, model: nn.Module | None = None, size: str = "large",
+                    dtype: torch.dtype = torch.float32, **config_overrides):
+    """Load a checkpoint strictly. Returns (model, LoadReport).
+
+    With `model=None` a `SLAMFormer` of `size` is built (on the meta device, then the weights
+    are assigned, so a large model is never held twice) with the detected point-head variant.
+    A given model must already have the matching variant and sizes."""
+    from slamformer.model import SLAMFormer, SLAMFormerConfig
+
+    report = LoadReport(path=str(path))
+    raw, report.container = read_state_dict(path)
+    state_dict = checkpoint_filter_fn(raw, model, report)
+    try:
+        report.head_variant = detect_head_variant(state_dict)
+    except CheckpointError as e:
+        raise CheckpointError(f"{path}: {e}") from None
+    conv = report.head_variant == "conv"
+    if model is None:
+        config = SLAMFormerConfig.named(size, conv_point_head=conv, **config_overrides)
+        with torch.device("meta"):
+            target = SLAMFormer(config)
+    else:
+        target = model
+        if getattr(getattr(model, "config", None), "conv_point_head", conv) != conv:
+            raise CheckpointError(f"{path}: checkpoint has the {report.head_variant} point head, the "
+                                  f"given model the other one (set conv_point_head={conv})")
+    _compare(state_dict, target, report)
+    if report.missing or report.unexpected or report.mismatched:
+        raise CheckpointError(f"{path}: does not match the model, nothing loaded. {report.summary()}")
+    if model is None:
+        target.load_state_dict(state_dict, strict=True, assign=True)
+        target = target.to(dtype)
+    else:
+        target.load_state_dict(state_dict, strict=True)
+    log.info("loaded %s", report.summary())
+    return target, report
