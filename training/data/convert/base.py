@@ -1,0 +1,661 @@
+"""The common driver of the real-dataset converters: source layout -> our shard format.
+
+A converter (one module per layout) only says where things are: `list_sequences` names the
+sequences of a split with a size estimate, `open_sequence` lists one sequence's frames as
+`FrameRef`s (rgb file, depth file, camera) plus any covisibility the source publishes. This
+module does the rest, identically for every layout:
+
+- loads and checks each frame; a bad frame (missing file, unreadable image or depth, missing or
+  non-finite pose, bad intrinsics, empty or all-invalid depth, rgb/depth size mismatch) is
+  skipped, counted by reason and logged with the file it concerns, never dropped silently;
+  a bad sequence (missing or unreadable metadata, no valid frame) is skipped with a reason;
+- RGB JPEG (and 8-bit RGB PNG) bytes are copied through unchanged: no re-encode, lossless;
+- depth: a uint16 PNG in millimetres is stored as `depth.png` (exact); every other source
+  (float `.npy`/`.exr`, PNG with another scale such as TUM's 5000) as `depth.npy` float32
+  metres (exact). Non-finite and negative depth become 0 (invalid);
+- groups whole sequences into shards of at most `shard_size_mb` (estimated from the source
+  file sizes, so the plan is deterministic and the same on a rerun), writes each shard
+  atomically followed by a done-record `convert/<shard>.json`; a rerun skips every shard whose
+  tar and matching done-record exist and rebuilds `manifest.json` from the records;
+- frames are renumbered 0..n-1 in stored order; each frame's json keeps `source_name` (the
+  source file stem) and `source_index` (its position in the source sequence).
+
+Manifest fields written here, on top of `datagen.shards.write_manifest`'s (format_version,
+totals, skipped, written_at):
+  `source`: {`dataset`, `root`, `split`, `converter_version`}, `metric` (bool: depth and
+  translations in metres), `generator`, `config` (the resolved options) and `config_hash`,
+  `bad_frame_counts` ({reason: n} over the whole run), `skipped` ([{`scene_id`, `sequence_id`,
+  `reason`}]), and per sequence: `id`, `scene_id`, `shard`, `num_frames`, `source_frames`,
+  `width`, `height` (first frame), `sizes_vary` (true when frames differ in size), `K` (first
+  frame), `bad_frames` ({reason: n}), `bad_frame_examples` ([[source_name, reason], ...], at
+  most 20), and where the source publishes covisibility (indices are STORED frame indices,
+  entries touching a skipped frame are dropped):
+    `overlap`: [[i, j, score], ...] directed pairs "frame j overlaps reference frame i with
+      this score" (ARKitScenes / ScanNet++ `image_collection`, BlendedMVS `new_overlap.h5`);
+    `covisible_sets`: [[i0, i1, ...], ...] sets of mutually covisible frames (MegaDepth's
+      64-image sets), sets left with fewer than 2 frames are dropped;
+    `frame_groups`: {name: [start, stop)} contiguous stored-index ranges of frames from one
+      camera (ScanNet++ "DSC" DSLR vs "frame" iPhone) that video-like sampling must not cross.
+
+Must not import torch or the model (`slamformer` beyond `slamformer.core`).
+"""
+from __future__ import annotations
+
+import concurrent.futures
+import hashlib
+import io
+import json
+import logging
+import os
+import re
+import tarfile
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+import numpy as np
+
+os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # must precede the cv2 import
+import cv2  # noqa: E402
+
+from datagen.shards import FORMAT_VERSION, SHARD_DIR, sample_key, shard_name, write_manifest  # noqa: E402
+from slamformer.core.geometry import make_pose, scale_intrinsics  # noqa: E402
+from slamformer.core.io import atomic_path, atomic_write_json  # noqa: E402
+from slamformer.core.logs import progress  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+CONVERTER_VERSION = "1"
+STATE_DIR = "convert"  # done-records, one per shard
+OPTIONS_FILE = "convert_options.json"
+MAX_EXAMPLES = 20
+
+# Reasons a frame is skipped (the keys of `bad_frames` / `bad_frame_counts`).
+MISSING_FILE = "missing_file"
+MISSING_POSE = "missing_pose"
+NONFINITE_POSE = "nonfinite_pose"
+BAD_INTRINSICS = "bad_intrinsics"
+UNREADABLE_IMAGE = "unreadable_image"
+UNREADABLE_DEPTH = "unreadable_depth"
+UNREADABLE_CAMERA = "unreadable_camera"
+EMPTY_DEPTH = "empty_depth"
+SHAPE_MISMATCH = "shape_mismatch"
+
+
+class ConvertError(RuntimeError):
+    """A problem that stops the conversion (bad root, bad options); names the file."""
+
+
+class BadFrame(Exception):
+    def __init__(self, reason: str, path: str | os.PathLike | None, detail: str = ""):
+        self.reason, self.path, self.detail = reason, str(path) if path else "", detail
+        super().__init__(f"{reason}: {self.path} {detail}".strip())
+
+
+class BadScene(Exception):
+    """A sequence that cannot be converted at all (missing / unreadable metadata)."""
+
+
+@dataclass
+class FrameRef:
+    """Where one source frame lives. Camera from `K`/`cam2world` or from `cam_npz`.
+
+    `cam2world` is 4x4 OpenCV axes; `K` a 3x3 pixel matrix valid for an image of `K_size`
+    (w, h) when given (it is rescaled if the stored rgb has another size), else for the rgb."""
+
+    name: str
+    rgb: Path
+    depth: Path
+    depth_scale: float = 1000.0  # PNG depth units per metre (ignored for npy / exr)
+    K: np.ndarray | None = None
+    cam2world: np.ndarray | None = None
+    cam_npz: Path | None = None
+    timestamp: float | None = None
+    K_size: tuple[int, int] | None = None
+    bad: tuple[str, str] | None = None  # (reason, path) known before loading (e.g. no pose line)
+    camera_file: Path | None = None  # where K / cam2world came from, for error messages
+
+
+@dataclass
+class SequenceSpec:
+    """One sequence to convert, as listed (cheaply) before any frame is read."""
+
+    sequence_id: str
+    scene_id: str
+    size_bytes: int
+    args: dict = field(default_factory=dict)  # layout-specific, picklable
+
+
+@dataclass
+class SequenceData:
+    """A sequence's frames in stored order, and covisibility in positions of `frames`."""
+
+    frames: list[FrameRef]
+    overlap: list[tuple[int, int, float]] | None = None
+    covisible_sets: list[list[int]] | None = None
+    frame_groups: dict[str, list[int]] | None = None  # name -> positions in `frames`
+    extra: dict = field(default_factory=dict)  # copied into the manifest entry
+
+
+# ---------------------------------------------------------------- helpers for converters
+_NATURAL = re.compile(r"(\d+)")
+
+
+def natural_key(name: str) -> list:
+    """Sort key: digit runs compare as integers ("frame2" < "frame10"); zero-padded names
+    sort as plain strings would."""
+    return [int(p) if p.isdigit() else p for p in _NATURAL.split(str(name))]
+
+
+def sanitize_id(text: str) -> str:
+    """A sequence id (letters, digits, '_' and '-') from a source name."""
+    out = re.sub(r"[^A-Za-z0-9_\-]+", "-", str(text)).strip("-")
+    return out or "x"
+
+
+def dir_size(path: Path, recursive: bool = True) -> int:
+    """Total bytes of the files under `path` (the shard-planning size estimate)."""
+    total = 0
+    try:
+        with os.scandir(path) as it:
+            for entry in it:
+                if entry.is_file(follow_symlinks=True):
+                    total += entry.stat().st_size
+                elif recursive and entry.is_dir(follow_symlinks=True):
+                    total += dir_size(Path(entry.path))
+    except OSError:
+        pass
+    return total
+
+
+def load_npz(path: Path, allow_pickle: bool = False) -> dict:
+    """All arrays of an `.npz` (metadata files of the published layouts hold pickled dicts,
+    hence `allow_pickle` for those trusted files only). Raises BadScene naming the file."""
+    try:
+        with np.load(path, allow_pickle=allow_pickle) as data:
+            return {k: data[k] for k in data.files}
+    except FileNotFoundError:
+        raise BadScene(f"{path}: missing") from None
+    except Exception as exc:  # zip / pickle / value errors: all mean "cannot read this file"
+        raise BadScene(f"{path}: unreadable npz: {exc}") from None
+
+
+def intrinsics_from_array(a: np.ndarray) -> tuple[np.ndarray, tuple[int, int] | None]:
+    """K (3, 3) from the forms the layouts use: 3x3; 4x4 (top-left 3x3); `[fx, fy, cx, cy]`;
+    ARKitScenes' `[w, h, fx, fy, cx, cy]` (then also returns (w, h))."""
+    a = np.asarray(a, dtype=np.float64)
+    if a.shape == (3, 3):
+        return a, None
+    if a.shape == (4, 4):
+        return a[:3, :3].copy(), None
+    flat = a.reshape(-1)
+    if flat.size == 4:
+        fx, fy, cx, cy = flat
+        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), None
+    if flat.size == 6:
+        w, h, fx, fy, cx, cy = flat
+        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), (int(round(w)), int(round(h)))
+    raise ValueError(f"intrinsics of shape {a.shape} are none of 3x3, 4x4, [fx fy cx cy], [w h fx fy cx cy]")
+
+
+def camera_from_npz(path: Path) -> tuple[np.ndarray, np.ndarray, tuple[int, int] | None]:
+    """(K, cam2world, K_size) from a per-frame camera npz: `intrinsics` plus `cam2world`, or
+    `pose`, or `R_cam2world` and `t_cam2world` (all camera-to-world, OpenCV axes)."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            keys = set(data.files)
+            if "intrinsics" not in keys:
+                raise BadFrame(UNREADABLE_CAMERA, path, f"no 'intrinsics' (has {sorted(keys)})")
+            K, K_size = intrinsics_from_array(data["intrinsics"])
+            if "cam2world" in keys:
+                T = np.asarray(data["cam2world"], dtype=np.float64)
+            elif "pose" in keys:
+                T = np.asarray(data["pose"], dtype=np.float64)
+            elif "R_cam2world" in keys and "t_cam2world" in keys:
+                T = make_pose(data["R_cam2world"], np.asarray(data["t_cam2world"]).reshape(3))
+            else:
+                raise BadFrame(UNREADABLE_CAMERA, path, f"no 'cam2world', 'pose' or 'R_cam2world'+'t_cam2world' (has {sorted(keys)})")
+    except BadFrame:
+        raise
+    except FileNotFoundError:
+        raise BadFrame(MISSING_FILE, path) from None
+    except Exception as exc:
+        raise BadFrame(UNREADABLE_CAMERA, path, str(exc)) from None
+    if T.shape == (3, 4):
+        T = np.vstack([T, [0, 0, 0, 1.0]])
+    if T.shape != (4, 4):
+        raise BadFrame(UNREADABLE_CAMERA, path, f"pose of shape {T.shape}")
+    return K, T, K_size
+
+
+# ---------------------------------------------------------------- frame loading
+_JPEG_MAGIC = b"\xff\xd8"
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_EXR_BACKEND: str | None = None
+
+
+def _exr_backend() -> str:
+    global _EXR_BACKEND
+    if _EXR_BACKEND is None:
+        info = [line for line in cv2.getBuildInformation().splitlines() if line.strip().startswith("OpenEXR:")]
+        cv2_ok = bool(info) and not info[0].split(":", 1)[1].strip().upper().startswith("NO")
+        _EXR_BACKEND = "cv2" if cv2_ok else "openexr"
+    return _EXR_BACKEND
+
+
+def read_exr(path: Path) -> np.ndarray:
+    """Single-channel float depth from an EXR (OpenCV when built with OpenEXR, else the
+    `openexr` package; the pip opencv-python-headless wheels lack EXR)."""
+    if _exr_backend() == "cv2":
+        depth = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_UNCHANGED)
+        if depth is None:
+            raise ValueError("opencv cannot read it")
+        return depth[..., 0] if depth.ndim == 3 else depth
+    import OpenEXR  # the `openexr` package
+
+    with OpenEXR.File(str(path)) as f:
+        channels = f.channels()
+        for name in ("Z", "Y", "R", "depth", "RGB", "RGBA"):
+            if name in channels:
+                px = channels[name].pixels
+                return px[..., 0] if px.ndim == 3 else px
+        if len(channels) == 1:
+            return next(iter(channels.values())).pixels
+        raise ValueError(f"no depth channel among {sorted(channels)}")
+
+
+def _rgb_member(path: Path) -> tuple[str, bytes, int, int]:
+    """(member extension, bytes, width, height). JPEG and 8-bit 3-channel PNG bytes pass
+    through; anything else is decoded and written as PNG (lossless)."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise BadFrame(MISSING_FILE, path) from None
+    except OSError as exc:
+        raise BadFrame(UNREADABLE_IMAGE, path, str(exc)) from None
+    buf = np.frombuffer(data, np.uint8)
+    bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR) if data else None
+    if bgr is None:
+        raise BadFrame(UNREADABLE_IMAGE, path, "does not decode as an image")
+    h, w = bgr.shape[:2]
+    if data.startswith(_JPEG_MAGIC):
+        return "rgb.jpg", data, w, h
+    if data.startswith(_PNG_MAGIC):
+        raw = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+        if raw is not None and raw.dtype == np.uint8 and raw.ndim == 3 and raw.shape[2] == 3:
+            return "rgb.png", data, w, h
+    ok, enc = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise BadFrame(UNREADABLE_IMAGE, path, "cannot re-encode as PNG")
+    return "rgb.png", enc.tobytes(), w, h
+
+
+def _read_depth(ref: FrameRef) -> tuple[np.ndarray, np.ndarray | None]:
+    """(depth in metres float32, raw uint16 millimetres when the source is a mm PNG else None)."""
+    path = ref.depth
+    if not path.is_file():
+        raise BadFrame(MISSING_FILE, path)
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".png":
+            raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            if raw is None:
+                raise ValueError("does not decode")
+            if raw.ndim != 2 or raw.dtype not in (np.uint16, np.uint8):
+                raise ValueError(f"expected a single-channel 16-bit PNG, got {raw.dtype} {raw.shape}")
+            raw = raw.astype(np.uint16)
+            depth = raw.astype(np.float32) / np.float32(ref.depth_scale)
+            return depth, (raw if ref.depth_scale == 1000.0 else None)
+        if suffix == ".npy":
+            depth = np.load(path, allow_pickle=False)
+        elif suffix == ".exr":
+            depth = read_exr(path)
+        else:
+            raise ValueError(f"unknown depth file type '{suffix}'")
+        depth = np.asarray(depth, dtype=np.float32)
+        if depth.ndim == 3 and depth.shape[-1] == 1:
+            depth = depth[..., 0]
+        if depth.ndim != 2:
+            raise ValueError(f"depth of shape {depth.shape}")
+        return depth, None
+    except BadFrame:
+        raise
+    except Exception as exc:
+        raise BadFrame(UNREADABLE_DEPTH, path, str(exc)) from None
+
+
+@dataclass
+class EncodedFrame:
+    members: dict[str, bytes]  # {"rgb.jpg": ..., "depth.png": ..., "json": ...}
+    K: np.ndarray
+    width: int
+    height: int
+
+
+def encode_members(rgb_ext: str, rgb_bytes: bytes, depth_m: np.ndarray, depth_mm: np.ndarray | None,
+                   K: np.ndarray, cam2world: np.ndarray, width: int, height: int, timestamp: float,
+                   meta: dict) -> dict[str, bytes]:
+    """Members of one sample with pre-encoded rgb, in `datagen.shards.encode_frame`'s schema
+    (same member names and json fields). Belongs in datagen.shards once it accepts rgb bytes."""
+    out = {rgb_ext: rgb_bytes}
+    if depth_mm is not None:
+        ok, buf = cv2.imencode(".png", depth_mm.astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if not ok:
+            raise RuntimeError("opencv failed to encode depth")
+        out["depth.png"] = buf.tobytes()
+    else:
+        bio = io.BytesIO()
+        np.save(bio, np.ascontiguousarray(depth_m, dtype=np.float32), allow_pickle=False)
+        out["depth.npy"] = bio.getvalue()
+    info = {"K": np.asarray(K, dtype=np.float64).tolist(), "cam2world": np.asarray(cam2world, dtype=np.float64).tolist(),
+            "width": int(width), "height": int(height), "timestamp": float(timestamp), "is_keyframe": True}
+    info.update(meta)
+    out["json"] = json.dumps(info).encode()
+    return out
+
+
+def write_member_shard(path: Path, sequences: Iterable[tuple[str, Iterable[dict[str, bytes]]]]) -> list[dict]:
+    """Like `datagen.shards.write_shard` for already-encoded samples: whole sequences into one
+    tar, atomically, fixed mtimes. Returns [{"id", "num_frames"}]; sequences with no frame
+    leave no member."""
+    summaries = []
+    with atomic_path(path) as tmp:
+        with tarfile.open(tmp, "w", format=tarfile.USTAR_FORMAT) as tar:
+            for sequence_id, frames in sequences:
+                n = 0
+                for i, members in enumerate(frames):
+                    key = sample_key(sequence_id, i)
+                    for ext, data in members.items():
+                        ti = tarfile.TarInfo(f"{key}.{ext}")
+                        ti.size, ti.mtime, ti.mode = len(data), 0, 0o444
+                        tar.addfile(ti, io.BytesIO(data))
+                    n += 1
+                summaries.append({"id": sequence_id, "num_frames": n})
+    return summaries
+
+
+# ---------------------------------------------------------------- the converter interface
+class Converter:
+    """Base class of a layout. Subclasses set `name`, `metric` and implement `list_sequences`
+    and `open_sequence`; they may override `filter_depth` and add CLI options."""
+
+    name = ""
+    metric = True
+
+    def __init__(self, root: str | os.PathLike, split: str = "train", options: dict | None = None):
+        self.root = Path(root)
+        self.split = split
+        self.options = dict(options or {})
+        if not self.root.is_dir():
+            raise ConvertError(f"{self.root}: dataset root is not a folder")
+
+    @classmethod
+    def add_arguments(cls, parser) -> None:
+        """Layout-specific CLI options (their values arrive in `self.options`)."""
+
+    def list_sequences(self) -> tuple[list[SequenceSpec], list[dict]]:
+        """(sequences of the split in a deterministic order, skipped [{scene_id, reason}])."""
+        raise NotImplementedError
+
+    def open_sequence(self, spec: SequenceSpec) -> SequenceData:
+        """Frames of one sequence in stored order; raises BadScene when it cannot be read."""
+        raise NotImplementedError
+
+    def filter_depth(self, depth_m: np.ndarray) -> np.ndarray:
+        """Layout-specific invalidation (MVS-Synth's far-depth cut); 0 = invalid."""
+        return depth_m
+
+    def is_metric(self) -> bool:
+        return bool(self.metric)
+
+    # -- one frame
+    def load_frame(self, ref: FrameRef, source_index: int) -> EncodedFrame:
+        if ref.bad is not None:
+            raise BadFrame(ref.bad[0], ref.bad[1])
+        for p in (ref.rgb, ref.depth, ref.cam_npz):
+            if p is not None and not Path(p).is_file():
+                raise BadFrame(MISSING_FILE, p)
+        K_size = ref.K_size
+        if ref.cam_npz is not None:
+            K, T, npz_size = camera_from_npz(ref.cam_npz)
+            K_size = K_size or npz_size
+            cam_file = ref.cam_npz
+        else:
+            if ref.cam2world is None:
+                raise BadFrame(MISSING_POSE, ref.rgb, "no pose for this frame")
+            if ref.K is None:
+                raise BadFrame(BAD_INTRINSICS, ref.rgb, "no intrinsics for this frame")
+            K, T = np.asarray(ref.K, np.float64), np.asarray(ref.cam2world, np.float64)
+            cam_file = ref.camera_file or ref.rgb
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise BadFrame(NONFINITE_POSE, cam_file, "cam2world is not a finite 4x4")
+        if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise BadFrame(BAD_INTRINSICS, cam_file, f"K = {K.tolist()}")
+        rgb_ext, rgb_bytes, w, h = _rgb_member(ref.rgb)
+        depth, depth_mm = _read_depth(ref)
+        if depth.shape != (h, w):
+            dh, dw = depth.shape
+            if abs(dw / dh - w / h) > 0.01 * (w / h):
+                raise BadFrame(SHAPE_MISMATCH, ref.depth, f"depth {dw}x{dh} vs rgb {w}x{h}")
+            # Same aspect, other resolution (e.g. low-res sensor depth): nearest neighbour keeps
+            # every value a measured one instead of blending across depth edges.
+            depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
+            if depth_mm is not None:
+                depth_mm = cv2.resize(depth_mm, (w, h), interpolation=cv2.INTER_NEAREST)
+        valid = np.isfinite(depth) & (depth > 0)
+        depth = np.where(valid, depth, np.float32(0)).astype(np.float32)
+        depth = np.asarray(self.filter_depth(depth), dtype=np.float32)
+        valid = depth > 0
+        if not valid.any():
+            raise BadFrame(EMPTY_DEPTH, ref.depth, "no valid depth pixel")
+        if depth_mm is not None:
+            depth_mm = np.where(valid, depth_mm, 0).astype(np.uint16)
+        if K_size is not None and tuple(K_size) != (w, h):
+            K = scale_intrinsics(K, w / K_size[0], h / K_size[1])
+        ts = float(ref.timestamp) if ref.timestamp is not None else float(source_index)
+        members = encode_members(rgb_ext, rgb_bytes, depth, depth_mm, K, T, w, h, ts,
+                                 {"source_name": ref.name, "source_index": int(source_index)})
+        return EncodedFrame(members, K, w, h)
+
+
+# ---------------------------------------------------------------- planning and running
+def plan_shards(specs: list[SequenceSpec], shard_size_mb: float) -> list[list[SequenceSpec]]:
+    """Consecutive sequences packed greedily into shards of at most `shard_size_mb` estimated
+    source bytes (a larger sequence gets a shard of its own). Deterministic."""
+    limit = max(1.0, float(shard_size_mb)) * 1024 * 1024
+    shards_: list[list[SequenceSpec]] = []
+    current: list[SequenceSpec] = []
+    size = 0
+    for spec in specs:
+        if current and size + spec.size_bytes > limit:
+            shards_.append(current)
+            current, size = [], 0
+        current.append(spec)
+        size += spec.size_bytes
+    if current:
+        shards_.append(current)
+    return shards_
+
+
+def _remap_covisibility(data: SequenceData, kept: dict[int, int], entry: dict) -> None:
+    if data.overlap is not None:
+        entry["overlap"] = [[kept[i], kept[j], round(float(s), 4)] for i, j, s in data.overlap if i in kept and j in kept]
+    if data.covisible_sets is not None:
+        sets = [[kept[i] for i in s if i in kept] for s in data.covisible_sets]
+        entry["covisible_sets"] = [s for s in sets if len(s) >= 2]
+    if data.frame_groups is not None:
+        groups = {}
+        for name, positions in data.frame_groups.items():
+            stored = sorted(kept[p] for p in positions if p in kept)
+            if stored:
+                groups[name] = [stored[0], stored[-1] + 1]
+        entry["frame_groups"] = groups
+
+
+class _SequenceRun:
+    """Iterates the encoded frames of one sequence and records what was kept and skipped."""
+
+    def __init__(self, converter: Converter, spec: SequenceSpec, data: SequenceData, show_progress: bool):
+        self.converter, self.spec, self.data, self.show_progress = converter, spec, data, show_progress
+        self.kept: dict[int, int] = {}
+        self.bad = Counter()
+        self.examples: list[list[str]] = []
+        self.first: EncodedFrame | None = None
+        self.sizes: set[tuple[int, int]] = set()
+
+    def __iter__(self) -> Iterator[dict[str, bytes]]:
+        frames = self.data.frames
+        it = progress(frames, desc=self.spec.sequence_id, total=len(frames)) if self.show_progress else frames
+        for pos, ref in enumerate(it):
+            try:
+                enc = self.converter.load_frame(ref, pos)
+            except BadFrame as exc:
+                self.bad[exc.reason] += 1
+                if len(self.examples) < MAX_EXAMPLES:
+                    self.examples.append([ref.name, exc.reason])
+                    log.warning("%s: skipped frame '%s': %s", self.spec.sequence_id, ref.name, exc)
+                continue
+            self.kept[pos] = len(self.kept)
+            self.first = self.first or enc
+            self.sizes.add((enc.width, enc.height))
+            yield enc.members
+        extra = sum(self.bad.values()) - len(self.examples)
+        if extra > 0:
+            log.warning("%s: %d more bad frames not listed (%s)", self.spec.sequence_id, extra, dict(self.bad))
+
+    def entry(self, shard: str) -> dict:
+        first = self.first
+        entry = {"id": self.spec.sequence_id, "scene_id": self.spec.scene_id, "shard": shard,
+                 "num_frames": len(self.kept), "source_frames": len(self.data.frames),
+                 "width": first.width, "height": first.height, "sizes_vary": len(self.sizes) > 1,
+                 "K": first.K.tolist(), "bad_frames": dict(sorted(self.bad.items())),
+                 "bad_frame_examples": self.examples}
+        _remap_covisibility(self.data, self.kept, entry)
+        entry.update(self.data.extra)
+        return entry
+
+
+def convert_shard(converter: Converter, out: Path, shard: str, specs: list[SequenceSpec], show_progress: bool = True) -> dict:
+    """Write one shard and its done-record; returns the record."""
+    runs: list[_SequenceRun] = []
+    skipped: list[dict] = []
+
+    def sequences():
+        for spec in specs:
+            try:
+                data = converter.open_sequence(spec)
+            except BadScene as exc:
+                log.warning("%s: skipped sequence: %s", spec.sequence_id, exc)
+                skipped.append({"scene_id": spec.scene_id, "sequence_id": spec.sequence_id, "reason": str(exc)})
+                continue
+            run = _SequenceRun(converter, spec, data, show_progress)
+            runs.append(run)
+            yield spec.sequence_id, run
+
+    write_member_shard(out / SHARD_DIR / shard, sequences())
+    entries, bad_total = [], Counter()
+    for run in runs:
+        bad_total.update(run.bad)
+        if not run.kept:
+            reason = f"no valid frame ({len(run.data.frames)} in the source, bad: {dict(run.bad)})"
+            log.warning("%s: skipped sequence: %s", run.spec.sequence_id, reason)
+            skipped.append({"scene_id": run.spec.scene_id, "sequence_id": run.spec.sequence_id, "reason": reason})
+            continue
+        entries.append(run.entry(shard))
+    record = {"shard": shard, "dataset": converter.name, "converter_version": CONVERTER_VERSION,
+              "planned": [s.sequence_id for s in specs], "sequences": entries, "skipped": skipped,
+              "bad_frame_counts": dict(sorted(bad_total.items()))}
+    atomic_write_json(out / STATE_DIR / (Path(shard).stem + ".json"), record)
+    return record
+
+
+def _record_if_done(out: Path, shard: str, converter: Converter, specs: list[SequenceSpec]) -> dict | None:
+    rec_path = out / STATE_DIR / (Path(shard).stem + ".json")
+    if not (out / SHARD_DIR / shard).is_file() or not rec_path.is_file():
+        return None
+    try:
+        record = json.loads(rec_path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    same = (record.get("planned") == [s.sequence_id for s in specs] and record.get("dataset") == converter.name
+            and record.get("converter_version") == CONVERTER_VERSION)
+    return record if same else None
+
+
+def _options_hash(options: dict) -> str:
+    return hashlib.sha256(json.dumps(options, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def convert(converter: Converter, out: str | os.PathLike, workers: int = 1, shard_size_mb: float = 512,
+            limit_scenes: int | None = None, resolved_options: dict | None = None) -> dict:
+    """Convert `converter`'s split into the dataset folder `out`; returns the manifest dict.
+
+    Resumable: shards with a tar and a matching done-record are kept as they are."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    specs, skipped = converter.list_sequences()
+    ids = [s.sequence_id for s in specs]
+    dupes = sorted({i for i in ids if ids.count(i) > 1})
+    if dupes:
+        raise ConvertError(f"{converter.root}: sequence ids collide after sanitising: {dupes[:5]}")
+    if limit_scenes is not None and limit_scenes >= 0:
+        scenes: list[str] = []
+        for s in specs:
+            if s.scene_id not in scenes:
+                scenes.append(s.scene_id)
+        keep = set(scenes[:limit_scenes])
+        specs = [s for s in specs if s.scene_id in keep]
+    options = dict(resolved_options or {})
+    atomic_write_json(out / OPTIONS_FILE, options)
+    split = converter.split
+    plan = [(shard_name(split, i), group) for i, group in enumerate(plan_shards(specs, shard_size_mb))]
+    records: dict[str, dict] = {}
+    todo = []
+    for shard, group in plan:
+        record = _record_if_done(out, shard, converter, group)
+        if record is not None:
+            records[shard] = record
+        else:
+            todo.append((shard, group))
+    if records:
+        log.info("resume: %d of %d shards already done", len(records), len(plan))
+    log.info("%s: %d sequences in %d shards to write", converter.name, sum(len(g) for _, g in todo), len(todo))
+    if workers <= 1 or len(todo) <= 1:
+        for shard, group in progress(todo, desc=f"{converter.name} shards", total=len(todo)):
+            records[shard] = convert_shard(converter, out, shard, group, show_progress=True)
+    else:
+        with concurrent.futures.ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = {pool.submit(convert_shard, converter, out, shard, group, False): shard for shard, group in todo}
+            for fut in progress(concurrent.futures.as_completed(futures), desc=f"{converter.name} shards", total=len(futures)):
+                records[futures[fut]] = fut.result()
+    planned = {shard for shard, _ in plan}
+    stale = sorted(p.name for p in (out / SHARD_DIR).glob(f"{split}-*.tar") if p.name not in planned) if (out / SHARD_DIR).is_dir() else []
+    if stale:
+        log.warning("%s: shards not in the current plan are left on disk and not in the manifest: %s", out, stale[:10])
+    sequences, bad_total = [], Counter()
+    all_skipped = list(skipped)
+    for shard, _ in plan:
+        rec = records[shard]
+        sequences.extend(rec["sequences"])
+        all_skipped.extend(rec["skipped"])
+        bad_total.update(rec["bad_frame_counts"])
+    manifest = {
+        "format_version": FORMAT_VERSION,
+        "generator": f"training.data.convert ({converter.name}) v{CONVERTER_VERSION}",
+        "source": {"dataset": converter.name, "root": str(converter.root.resolve()), "split": split,
+                   "converter_version": CONVERTER_VERSION},
+        "metric": converter.is_metric(),
+        "config": options,
+        "config_hash": _options_hash(options),
+        "seed": None,
+        "sequences": sequences,
+        "skipped": all_skipped,
+        "bad_frame_counts": dict(sorted(bad_total.items())),
+    }
+    write_manifest(out, manifest)
+    n_bad = sum(bad_total.values())
+    log.info("%s: %d sequences, %d frames, %d bad frames skipped %s, %d sequences skipped -> %s",
+             converter.name, len(sequences), sum(s["num_frames"] for s in sequences), n_bad,
+             dict(bad_total) if n_bad else "", len(all_skipped), out)
+    return manifest
