@@ -1,0 +1,80 @@
+"""Typed configuration of the training data: sources, resolution buckets, colour jitter.
+
+Plain dataclasses, used as OmegaConf structured schemas by `slamformer.core.config.load_config`
+(the trainer's config embeds `DataConfig` as its `data` field). Defaults follow the paper's
+recipe (reference/DATASETS.md): 12 views per sample, one resolution per batch from 518 x {392,
+336, 294, 266, 210, 154} at weights 2:2:2:1:1:1, a random zoom of up to 16 px, and one colour
+jitter (brightness, contrast, saturation 0.5-1.5, hue +-0.1) shared by the views of a sample.
+Imports nothing from the model.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import List, Optional
+
+# The paper's buckets (width x height); heights are multiples of the 14 px patch.
+RESOLUTIONS_518: List[List[int]] = [[518, 392], [518, 336], [518, 294], [518, 266], [518, 210], [518, 154]]
+WEIGHTS_518: List[float] = [2.0, 2.0, 2.0, 1.0, 1.0, 1.0]
+# The 224 family (fast experiments, CPU tests): the same aspect ratios at width 224, rounded to
+# the patch size, plus the square DUSt3R-style 224 x 224.
+RESOLUTIONS_224: List[List[int]] = [[224, 224], [224, 168], [224, 154], [224, 126], [224, 112], [224, 70]]
+WEIGHTS_224: List[float] = [2.0, 2.0, 2.0, 1.0, 1.0, 1.0]
+
+
+@dataclass
+class SourceConfig:
+    """One data source (a converted dataset or a generated one).
+
+    Either `paths` (dataset folders holding `manifest.json` + `shards/`: random access, exact
+    epochs and resume) or `urls` (any shard URL webdataset opens, e.g. `pipe:aws s3 cp s3://b/x.tar -`
+    or brace patterns: streamed, see `training.data.loader.build_stream_loader`).
+    Size in the epoch: `samples_per_epoch` > 0 fixes the count; otherwise `weight` is the
+    probability weight of this source among the weighted ones (see `DataConfig.samples_per_epoch`).
+    """
+
+    name: str = "source"
+    paths: List[str] = field(default_factory=list)
+    urls: List[str] = field(default_factory=list)
+    samples_per_epoch: int = 0
+    weight: float = 0.0
+    metric: Optional[bool] = None  # None: from the manifest (`source.metric`), else True
+    num_views: int = 12
+    max_interval: int = 8  # largest stride between consecutive ordered views, in frames
+    unordered_prob: float = 0.0  # chance a sample is an unordered subset instead of a subsequence
+    # Streaming only: sequences held in the buffer views are drawn from, and draws per sequence.
+    stream_buffer_sequences: int = 8
+    stream_draws_per_sequence: int = 1
+
+
+@dataclass
+class BucketConfig:
+    """Resolution buckets: one (W, H) per batch, drawn with `weights`."""
+
+    resolutions: List[List[int]] = field(default_factory=lambda: [list(r) for r in RESOLUTIONS_518])
+    weights: List[float] = field(default_factory=lambda: list(WEIGHTS_518))
+    zoom_px: int = 16  # random extra scale: the resized image overshoots the target by 0..zoom_px
+
+
+@dataclass
+class JitterConfig:
+    """Colour jitter, one draw per sample, shared by all its views (0 disables a term)."""
+
+    prob: float = 1.0
+    brightness: float = 0.5  # factor in [1 - b, 1 + b]
+    contrast: float = 0.5
+    saturation: float = 0.5
+    hue: float = 0.1  # shift in [-h, h] of the full hue circle
+
+
+@dataclass
+class DataConfig:
+    """Everything the training loader needs besides (rank, world size, epoch, batch, workers, seed)."""
+
+    sources: List[SourceConfig] = field(default_factory=list)
+    # Number of draws shared by the sources that give a `weight` (not `samples_per_epoch`);
+    # 0 is allowed only when every source fixes its own count.
+    samples_per_epoch: int = 0
+    buckets: BucketConfig = field(default_factory=BucketConfig)
+    jitter: JitterConfig = field(default_factory=JitterConfig)
+    pin_memory: bool = False
+    prefetch_factor: int = 2
