@@ -1,0 +1,270 @@
+"""Torch DataLoaders over the shard sources, ready for the trainer.
+
+    loader = build_train_loader(cfg.data, rank=acc.process_index, world_size=acc.num_processes,
+                                epoch=e, batch_size=B, num_workers=W, seed=S)
+    for batch in loader: ...            # dict, see `collate`
+    state = loader.state_dict()         # {"epoch", "batches_consumed", ...}: save with the checkpoint
+    loader.load_state_dict(state)       # then iterating yields batch k, k+1, ... of the same epoch
+
+`build_train_loader` is the random-access path (dataset folders): exact epochs, disjoint draws
+across ranks and workers, exact resume. Do NOT pass it through `accelerator.prepare`: it already
+shards by rank, and preparing would shard again. `build_stream_loader` streams any URL
+webdataset opens (e.g. `pipe:` commands for object storage) through webdataset stages; it has a
+defined length but no exact resume (a stream cannot seek).
+Must not import the model.
+"""
+from __future__ import annotations
+
+import logging
+from typing import Any, Iterable, Iterator
+
+import cv2
+import numpy as np
+import torch
+import webdataset as wds
+from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_info
+
+from datagen.shards import read_manifest, shard_paths
+
+from .augment import augment_views, choose_resolution
+from .config import DataConfig, SourceConfig
+from .mixing import BatchPlan, epoch_plan, num_batches, rank_batches
+from .reader import (SequenceRecord, ShardReader, decode_view_sets, group_sequences, index_source,
+                     manifest_metric, sample_view_sets)
+
+log = logging.getLogger(__name__)
+
+ARRAY_KEYS = ("images", "depth", "valid", "K", "cam2world", "local_points", "world_points")
+
+
+def collate(samples: list[dict], meta: list[dict], global_index: int) -> dict[str, Any]:
+    """Stack per-sample arrays into the batch dict the trainer reads:
+    images (B,N,3,H,W) float32 in [0,1]; depth (B,N,H,W) float32 metres (0 = invalid);
+    valid (B,N,H,W) bool; K (B,N,3,3), cam2world (B,N,4,4) float32 (OpenCV camera, world Y-up);
+    local_points / world_points (B,N,H,W,3) float32 (zeros where invalid); metric (B,) bool;
+    frame_indices (B,N) int64; plan_index (B,) int64 (-1 when streamed); batch_index () int64;
+    source, sequence_id: lists of B str."""
+    batch: dict[str, Any] = {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in ARRAY_KEYS}
+    batch["metric"] = torch.tensor([m["metric"] for m in meta], dtype=torch.bool)
+    batch["frame_indices"] = torch.tensor([list(m["frame_indices"]) for m in meta], dtype=torch.int64)
+    batch["plan_index"] = torch.tensor([m.get("plan_index", -1) for m in meta], dtype=torch.int64)
+    batch["batch_index"] = torch.tensor(global_index, dtype=torch.int64)
+    batch["source"] = [m["source"] for m in meta]
+    batch["sequence_id"] = [m["sequence_id"] for m in meta]
+    return batch
+
+
+def _worker_init(_: int) -> None:
+    # One opencv thread per worker: workers are the parallelism, and oversubscribed cores cost
+    # more than they give.
+    cv2.setNumThreads(1)
+
+
+def _check_views(cfg: DataConfig) -> int:
+    views = {s.num_views for s in cfg.sources}
+    if not cfg.sources:
+        raise ValueError("data.sources is empty")
+    if len(views) != 1:
+        raise ValueError(f"all sources of one loader must use the same num_views (a batch is one tensor), got "
+                         f"{ {s.name: s.num_views for s in cfg.sources} }")
+    return views.pop()
+
+
+# ---------------------------------------------------------------- random access
+class PlanDataset(Dataset):
+    """Map-style: item i is rank's batch i of the epoch, materialised (read, decode, augment)."""
+
+    def __init__(self, cfg: DataConfig, records: list[list[SequenceRecord]], batches: list[BatchPlan]):
+        self.cfg, self.records, self.batches = cfg, records, batches
+        self.reader = ShardReader()
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        plan = self.batches[i]
+        samples, meta = [], []
+        for d in plan.draws:
+            rec = self.records[d.source][d.sequence]
+            frames = self.reader.read_frames(rec.shard, rec.sequence_id, d.frames)
+            rng = np.random.default_rng(d.aug_seed)
+            samples.append(augment_views(frames, plan.size, self.cfg.buckets.zoom_px, self.cfg.jitter, rng))
+            meta.append({"source": rec.source, "sequence_id": rec.sequence_id, "metric": rec.metric,
+                         "frame_indices": d.frames, "plan_index": d.plan_index})
+        return collate(samples, meta, plan.global_index)
+
+
+class TrainLoader:
+    """One rank's epoch of batches, resumable at batch granularity.
+
+    `batches_consumed` counts batches handed to the caller; `load_state_dict` sets it, and the
+    next iteration starts at that batch (workers are started there: nothing before it is read)."""
+
+    def __init__(self, dataset: PlanDataset, *, epoch: int, rank: int, world_size: int, batch_size: int,
+                 seed: int, num_workers: int, pin_memory: bool = False, prefetch_factor: int = 2):
+        self.dataset = dataset
+        self.epoch, self.rank, self.world_size, self.batch_size, self.seed = epoch, rank, world_size, batch_size, seed
+        self.num_workers, self.pin_memory, self.prefetch_factor = num_workers, pin_memory, prefetch_factor
+        self.batches_consumed = 0
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        start = self.batches_consumed
+        kwargs: dict[str, Any] = {}
+        if self.num_workers > 0:
+            kwargs = {"worker_init_fn": _worker_init, "prefetch_factor": self.prefetch_factor}
+        dl = DataLoader(self.dataset, batch_size=None, sampler=range(start, len(self.dataset)),
+                        num_workers=self.num_workers, pin_memory=self.pin_memory, **kwargs)
+        for batch in dl:
+            self.batches_consumed += 1
+            yield batch
+
+    def state_dict(self) -> dict[str, int]:
+        return {"epoch": self.epoch, "batches_consumed": self.batches_consumed, "seed": self.seed,
+                "rank": self.rank, "world_size": self.world_size, "batch_size": self.batch_size,
+                "num_batches": len(self)}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        """Resume inside this loader's epoch. The plan depends on seed, epoch, world size and batch
+        size, so those must match (the rank may not: a restart may renumber processes only if
+        it keeps their count, and then each rank resumes its own slice at the same step)."""
+        for k in ("epoch", "seed", "world_size", "batch_size"):
+            if int(state[k]) != getattr(self, k):
+                raise ValueError(f"loader state has {k}={state[k]} but this loader was built with {k}={getattr(self, k)}")
+        n = int(state["batches_consumed"])
+        if not 0 <= n <= len(self):
+            raise ValueError(f"loader state: batches_consumed={n} outside this epoch's 0..{len(self)}")
+        self.batches_consumed = n
+
+
+def index_sources(cfg: DataConfig) -> list[list[SequenceRecord]]:
+    """Sequence records of every source (reads the manifests only)."""
+    return [index_source(s) for s in cfg.sources]
+
+
+def build_train_loader(cfg: DataConfig, *, rank: int = 0, world_size: int = 1, epoch: int = 0, batch_size: int = 1,
+                       num_workers: int = 0, seed: int = 0,
+                       records: list[list[SequenceRecord]] | None = None) -> TrainLoader:
+    """The random-access training loader of one rank for one epoch (see the module docstring).
+    `records` (from `index_sources`) may be passed to skip re-reading the manifests."""
+    _check_views(cfg)
+    for s in cfg.sources:
+        if s.urls and not s.paths:
+            raise ValueError(f"source '{s.name}' has only urls: use build_stream_loader for streamed sources")
+    records = records if records is not None else index_sources(cfg)
+    plan = epoch_plan(cfg, records, seed, epoch)
+    batches = rank_batches(plan, cfg.buckets, batch_size, rank, world_size, seed, epoch)
+    if not batches:
+        raise ValueError(f"epoch of {len(plan)} samples holds no full global batch of {batch_size} x {world_size}")
+    return TrainLoader(PlanDataset(cfg, records, batches), epoch=epoch, rank=rank, world_size=world_size,
+                       batch_size=batch_size, seed=seed, num_workers=num_workers, pin_memory=cfg.pin_memory,
+                       prefetch_factor=cfg.prefetch_factor)
+
+
+# ---------------------------------------------------------------- streaming
+def source_urls(src: SourceConfig) -> list[str]:
+    """Shard URLs of a source: its `urls` (brace patterns expanded) then its folders' shards."""
+    urls: list[str] = []
+    for u in src.urls:
+        urls.extend(wds.shardlists.expand_urls(u))
+    for folder in src.paths:
+        urls.extend(str(p) for p in shard_paths(folder))
+    if not urls:
+        raise ValueError(f"source '{src.name}': no urls and no paths")
+    return urls
+
+
+def _source_metric(src: SourceConfig) -> bool:
+    if src.metric is not None:
+        return bool(src.metric)
+    for folder in src.paths:
+        m = manifest_metric(read_manifest(folder))
+        if m is not None:
+            return m
+    return True
+
+
+class _StreamDataset(IterableDataset):
+    """Each worker streams its share of every source's shards, mixes the sources by weight and
+    emits whole batches at one resolution each."""
+
+    def __init__(self, cfg: DataConfig, *, rank: int, world_size: int, epoch: int, batch_size: int, seed: int,
+                 batches_per_rank: int):
+        self.cfg, self.rank, self.world_size, self.epoch = cfg, rank, world_size, epoch
+        self.batch_size, self.seed, self.batches_per_rank = batch_size, seed, batches_per_rank
+        self.urls = [source_urls(s) for s in cfg.sources]
+        self.metric = [_source_metric(s) for s in cfg.sources]
+        total = sum(s.samples_per_epoch for s in cfg.sources)
+        w = np.array([s.samples_per_epoch if total else s.weight for s in cfg.sources], dtype=np.float64)
+        if (w < 0).any() or w.sum() <= 0:
+            raise ValueError("streamed sources need positive samples_per_epoch (all) or weights")
+        self.probs = w / w.sum()
+
+    def _source_stream(self, si: int, worker: int, num_workers: int) -> Iterator[dict]:
+        src = self.cfg.sources[si]
+        cycle = 0
+        while True:  # a source repeats (reshuffled) until the epoch's batch count is reached
+            order = np.random.default_rng([self.seed, self.epoch, si, cycle]).permutation(len(self.urls[si]))
+            mine = [self.urls[si][j] for j in order][self.rank * num_workers + worker::self.world_size * num_workers]
+            if not mine:
+                return
+            rng_seed = [self.seed, self.epoch, si, cycle, self.rank, worker]
+            pipeline = wds.DataPipeline(
+                wds.SimpleShardList(mine),
+                wds.tarfile_to_samples(),
+                group_sequences(),
+                sample_view_sets(src.num_views, src.max_interval, src.unordered_prob, src.stream_buffer_sequences,
+                                 src.stream_draws_per_sequence, lambda: np.random.default_rng(rng_seed)),
+                decode_view_sets(),
+            )
+            got = False
+            for vs in pipeline:
+                got = True
+                yield vs
+            if not got:
+                return
+            cycle += 1
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        info = get_worker_info()
+        worker, num_workers = (info.id, info.num_workers) if info else (0, 1)
+        streams = {si: self._source_stream(si, worker, num_workers) for si in range(len(self.cfg.sources))}
+        rng = np.random.default_rng([self.seed, self.epoch, 0x57E, self.rank, worker])
+        # Worker w makes batches w, w + W, ...: the DataLoader's round-robin returns them in order.
+        mine = len(range(worker, self.batches_per_rank, num_workers))
+        for b in range(mine):
+            samples, meta = [], []
+            size = choose_resolution(self.cfg.buckets.resolutions, self.cfg.buckets.weights, rng)
+            while len(samples) < self.batch_size:
+                if not streams:
+                    raise RuntimeError(f"rank {self.rank} worker {worker}: every source stream is empty "
+                                       "(fewer shards than ranks x workers?)")
+                keys = sorted(streams)
+                p = self.probs[keys] / self.probs[keys].sum()
+                si = keys[int(rng.choice(len(keys), p=p))]
+                vs = next(streams[si], None)
+                if vs is None:
+                    del streams[si]
+                    continue
+                samples.append(augment_views(vs["frames"], size, self.cfg.buckets.zoom_px, self.cfg.jitter, rng))
+                meta.append({"source": self.cfg.sources[si].name, "sequence_id": vs["sequence_id"],
+                             "metric": self.metric[si], "frame_indices": vs["frame_indices"]})
+            yield collate(samples, meta, worker + b * num_workers)
+
+
+def build_stream_loader(cfg: DataConfig, *, rank: int = 0, world_size: int = 1, epoch: int = 0, batch_size: int = 1,
+                        num_workers: int = 0, seed: int = 0) -> DataLoader:
+    """A streaming loader over `urls` (and/or folders). The epoch length is
+    sum(samples_per_epoch) (or data.samples_per_epoch with weights) // (batch_size x world_size)
+    batches per rank; shards are split by (rank, worker) after a per-epoch shuffle."""
+    _check_views(cfg)
+    total = sum(s.samples_per_epoch for s in cfg.sources) or cfg.samples_per_epoch
+    n = num_batches(total, batch_size, world_size)
+    if n < 1:
+        raise ValueError(f"epoch of {total} samples holds no full global batch of {batch_size} x {world_size}")
+    ds = _StreamDataset(cfg, rank=rank, world_size=world_size, epoch=epoch, batch_size=batch_size, seed=seed,
+                        batches_per_rank=n)
+    kwargs: dict[str, Any] = {"worker_init_fn": _worker_init, "prefetch_factor": cfg.prefetch_factor} if num_workers else {}
+    return DataLoader(ds, batch_size=None, num_workers=num_workers, pin_memory=cfg.pin_memory, **kwargs)

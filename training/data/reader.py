@@ -1,0 +1,208 @@
+"""Reading shard sets back into sequences of frames.
+
+Two ways in, one decoder (`datagen.shards.decode_sample`):
+- random access (local dataset folders): `index_source` reads the manifests into
+  `SequenceRecord`s; `ShardReader` indexes each tar's member offsets once (kept in memory, per
+  process) and then reads just the frames a sample needs with a seek per member. This is what
+  gives exact epochs and exact resume.
+- streaming (any URL webdataset opens: local paths, `pipe:` commands for object storage, http):
+  webdataset-style stages that run after `wds.tarfile_to_samples()`: `group_sequences` turns
+  consecutive frames into whole sequences (a sequence never spans shards and is stored in
+  order), `sample_view_sets` keeps a bounded buffer of sequences and draws view subsets from
+  it, `decode_view_sets` decodes only the chosen frames.
+Imports no model code.
+"""
+from __future__ import annotations
+
+import logging
+import tarfile
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+import numpy as np
+import webdataset as wds
+
+from datagen.shards import SHARD_DIR, DecodedFrame, ShardFormatError, decode_sample, read_manifest, sample_key, split_key
+
+from .config import SourceConfig
+from .views import sample_views
+
+log = logging.getLogger(__name__)
+
+
+# ---------------------------------------------------------------- manifests
+@dataclass(frozen=True)
+class SequenceRecord:
+    """One sequence of a source, as the manifest lists it."""
+
+    source: str
+    sequence_id: str
+    shard: str  # local path of the tar holding the whole sequence
+    num_frames: int
+    metric: bool
+
+
+def manifest_metric(manifest: dict) -> bool | None:
+    """The metric flag a manifest carries (`source.metric`, else top-level `metric`), or None."""
+    src = manifest.get("source")
+    if isinstance(src, dict) and "metric" in src:
+        return bool(src["metric"])
+    if "metric" in manifest:
+        return bool(manifest["metric"])
+    return None
+
+
+def index_source(cfg: SourceConfig) -> list[SequenceRecord]:
+    """All usable sequences of a source's dataset folders, in manifest order.
+
+    Sequences shorter than `num_views` cannot give a sample and are left out (logged). A missing
+    shard or a source left without sequences is an error naming the folder."""
+    if not cfg.paths:
+        raise ValueError(f"source '{cfg.name}': random access needs `paths` (dataset folders); use the streaming loader for `urls`")
+    records: list[SequenceRecord] = []
+    short = 0
+    for folder in cfg.paths:
+        folder = Path(folder)
+        manifest = read_manifest(folder)
+        metric = cfg.metric if cfg.metric is not None else manifest_metric(manifest)
+        metric = True if metric is None else metric  # our generated data is metric unless marked
+        for seq in manifest["sequences"]:
+            shard = folder / SHARD_DIR / seq["shard"]
+            if not shard.is_file():
+                raise ShardFormatError(f"{folder / 'manifest.json'}: sequence '{seq['id']}' lists shard {shard}, which does not exist")
+            n = int(seq["num_frames"])
+            if n < cfg.num_views:
+                short += 1
+                continue
+            records.append(SequenceRecord(cfg.name, str(seq["id"]), str(shard), n, bool(metric)))
+    if short:
+        log.warning("source '%s': %d sequence(s) shorter than num_views=%d left out", cfg.name, short, cfg.num_views)
+    if not records:
+        raise ValueError(f"source '{cfg.name}': no sequence with at least {cfg.num_views} frames in {list(cfg.paths)}")
+    return records
+
+
+# ---------------------------------------------------------------- random access
+def index_tar(path: str | Path) -> dict[str, dict[str, tuple[int, int]]]:
+    """{sample key: {member extension: (data offset, size)}} of a local tar shard (headers only)."""
+    out: dict[str, dict[str, tuple[int, int]]] = {}
+    try:
+        with tarfile.open(path, "r:") as tar:
+            for m in tar:
+                if not m.isfile():
+                    continue
+                head, _, base = m.name.rpartition("/")
+                stem, _, ext = base.partition(".")
+                key = f"{head}/{stem}" if head else stem
+                out.setdefault(key, {})[ext] = (m.offset_data, m.size)
+    except (tarfile.TarError, OSError) as exc:
+        raise ShardFormatError(f"{path}: not a readable tar shard: {exc}") from None
+    return out
+
+
+class ShardReader:
+    """Reads chosen frames of a sequence from local shards by seeking to their members.
+
+    Each process (DataLoader worker) keeps the member index of the last `max_shards` shards it
+    touched; an index costs one pass over the tar headers."""
+
+    def __init__(self, max_shards: int = 512):
+        self.max_shards = max_shards
+        self._index: OrderedDict[str, dict] = OrderedDict()
+
+    def _shard_index(self, shard: str) -> dict:
+        idx = self._index.get(shard)
+        if idx is None:
+            idx = index_tar(shard)
+            self._index[shard] = idx
+            if len(self._index) > self.max_shards:
+                self._index.popitem(last=False)
+        else:
+            self._index.move_to_end(shard)
+        return idx
+
+    def read_raw(self, shard: str, sequence_id: str, frame_indices: Iterable[int]) -> list[dict[str, Any]]:
+        """Raw webdataset-style samples ({"__key__", "__url__", ext: bytes}) of the given frames."""
+        idx = self._shard_index(shard)
+        out = []
+        with open(shard, "rb") as fh:
+            for i in frame_indices:
+                key = sample_key(sequence_id, int(i))
+                members = idx.get(key)
+                if members is None:
+                    raise ShardFormatError(f"{shard}: no sample '{key}' (manifest and shard disagree)")
+                sample: dict[str, Any] = {"__key__": key, "__url__": shard}
+                for ext, (offset, size) in members.items():
+                    fh.seek(offset)
+                    sample[ext] = fh.read(size)
+                out.append(sample)
+        return out
+
+    def read_frames(self, shard: str, sequence_id: str, frame_indices: Iterable[int]) -> list[DecodedFrame]:
+        return [decode_sample(s) for s in self.read_raw(shard, sequence_id, frame_indices)]
+
+
+# ---------------------------------------------------------------- streaming stages
+def _group_sequences(samples: Iterable[dict[str, Any]]) -> Iterator[dict[str, Any]]:
+    current: dict[str, Any] | None = None
+    for s in samples:
+        seq, idx = split_key(s["__key__"])
+        url = s.get("__url__")
+        if current is None or seq != current["sequence_id"] or url != current["__url__"]:
+            if current is not None:
+                yield current
+            current = {"sequence_id": seq, "__url__": url, "frames": []}
+        if idx != len(current["frames"]):
+            raise ShardFormatError(f"{url}: sequence '{seq}' frame {idx} arrives at position {len(current['frames'])}; "
+                                   "frames must be stored in order, starting at 0")
+        current["frames"].append(s)
+    if current is not None:
+        yield current
+
+
+group_sequences = wds.pipelinefilter(_group_sequences)
+group_sequences.__doc__ = """Stage: raw frame samples -> {"sequence_id", "__url__", "frames": [raw samples in order]}."""
+
+
+def _sample_view_sets(sequences: Iterable[dict[str, Any]], num_views: int, max_interval: int, unordered_prob: float,
+                      buffer_sequences: int, draws_per_sequence: int,
+                      rng_factory: Callable[[], np.random.Generator]) -> Iterator[dict[str, Any]]:
+    rng = rng_factory()  # made when iteration starts, i.e. inside the DataLoader worker
+    buffer: list[list] = []
+
+    def draw() -> dict[str, Any]:
+        j = int(rng.integers(len(buffer)))
+        seq, left = buffer[j]
+        frames = sample_views(len(seq["frames"]), num_views, max_interval, unordered_prob, rng)
+        if left <= 1:
+            buffer[j] = buffer[-1]
+            buffer.pop()
+        else:
+            buffer[j][1] = left - 1
+        return {"sequence_id": seq["sequence_id"], "__url__": seq["__url__"], "frame_indices": frames,
+                "frames": [seq["frames"][i] for i in frames]}
+
+    for seq in sequences:
+        if len(seq["frames"]) < num_views:
+            continue
+        buffer.append([seq, draws_per_sequence])
+        while len(buffer) >= buffer_sequences:
+            yield draw()
+    while buffer:
+        yield draw()
+
+
+sample_view_sets = wds.pipelinefilter(_sample_view_sets)
+sample_view_sets.__doc__ = """Stage: whole sequences -> view sets, drawn from a buffer of `buffer_sequences` sequences
+(each used `draws_per_sequence` times); frames chosen by `views.sample_views`."""
+
+
+def _decode_view_sets(view_sets: Iterable[dict[str, Any]]) -> Iterator[dict[str, Any]]:
+    for vs in view_sets:
+        yield {**vs, "frames": [decode_sample(s) for s in vs["frames"]]}
+
+
+decode_view_sets = wds.pipelinefilter(_decode_view_sets)
+decode_view_sets.__doc__ = """Stage: decode (opencv) only the frames a view set kept."""
