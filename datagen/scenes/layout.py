@@ -28,12 +28,13 @@ DOOR_H = 2.1
 PRESETS = ("apartment", "loft", "multi-floor", "house")
 
 # preset -> defaults; every key can be overridden through generate(**params)
+# `rooms` counts rooms over all floors, hallways and stair rooms excluded
 PRESET_DEFAULTS = {
     "apartment": dict(floors=1, style="corridor", rooms=(4, 6), length=(14.0, 17.0), depth=(8.5, 10.0),
                       ceiling_height=(2.5, 2.8), furniture=True),
     "loft": dict(floors=1, style="open", rooms=(2, 3), length=(17.0, 22.0), depth=(7.0, 9.0),
                  ceiling_height=(3.0, 3.6), furniture=True),
-    "multi-floor": dict(floors=(2, 3), style="mixed", rooms=(2, 3), length=(11.0, 14.0), depth=(8.0, 9.5),
+    "multi-floor": dict(floors=(2, 3), style="mixed", rooms=(5, 8), length=(11.0, 14.0), depth=(8.0, 9.5),
                         ceiling_height=(2.5, 2.7), furniture=True),
     "house": dict(floors=2, style="corridor", rooms=(6, 10), length=(13.0, 16.0), depth=(8.5, 10.0),
                   ceiling_height=(2.5, 2.7), furniture=True),
@@ -200,8 +201,9 @@ def _split(rng, total, k, min_w):
 def _room_types(rng, floor, count):
     pool = ROOM_TYPES_GROUND if floor == 0 else ROOM_TYPES_UPPER
     head = pool[:2]
-    rest = list(pool[2:])
+    rest = list(pool[2:-1])
     rng.shuffle(rest)
+    rest.append(pool[-1])  # storage rooms only when the others are used up
     types = (head + rest)[:count]
     while len(types) < count:
         types.append(str(rng.choice(pool)))
@@ -227,7 +229,9 @@ def _plan_main_area(b: _Builder, style, floor, y, ceil_h, x_start, x_end, depth,
             b.add_door(r0, r1, width=float(rng.uniform(2.0, min(4.0, depth - 1.0))), height=ceil_h - 0.3)
         return rooms
     # corridor style: a hallway along x with rooms on both sides
-    corridor_w = float(rng.uniform(1.3, 1.8))
+    if depth < 7.9:
+        raise ValueError(f"corridor layouts need depth >= 7.9 m (two 3.3 m room rows and a hallway), got {depth:.2f}")
+    corridor_w = min(float(rng.uniform(1.3, 1.8)), depth - 6.6)
     south_d = float(rng.uniform(3.3, depth - corridor_w - 3.3))
     zc0, zc1 = south_d, south_d + corridor_w
     n_side = max(2, n_rooms)  # rooms besides the hallway
@@ -291,8 +295,6 @@ def plan_layout(preset: str, seed: int, rng: np.random.Generator, params: dict) 
         style = params["style"]
         if style == "mixed":
             style = "open" if rng.random() < 0.5 else "corridor"
-            if style == "corridor":
-                per_floor[f] = max(per_floor[f], 3)
         main_rooms[f] = _plan_main_area(b, style, f, f * floor_h, ceil_h, x_start, x_end, depth, per_floor[f])
     stairs = []
     for f, west in stairs_spec:
@@ -323,8 +325,7 @@ def plan_layout(preset: str, seed: int, rng: np.random.Generator, params: dict) 
 def _distribute(rng, total, n_floors, style):
     if n_floors == 1:
         return [int(total)]
-    if style in ("open", "mixed") and total < 2 * n_floors:
-        total = 2 * n_floors
+    total = max(int(total), 2 * n_floors)  # every floor gets at least two rooms
     base = [int(total) // n_floors] * n_floors
     for i in range(int(total) - sum(base)):
         base[i] += 1

@@ -263,7 +263,10 @@ def generate(seed: int, out_dir, preset: str = "apartment", **params) -> SceneDe
     scene_id = str(params.get("scene_id", f"proc-{preset}-{seed}"))
     layout, route, pair = None, 0.0, (0, 0)
     for _attempt in range(6):
-        layout = plan_layout(preset, int(seed), rng, p)
+        try:
+            layout = plan_layout(preset, int(seed), rng, p)
+        except (ValueError, RuntimeError) as e:
+            raise SceneGenerationError(f"{preset} seed {seed}: {e}") from e
         route, pair = room_graph_longest_route(layout)
         if route >= p["min_route_m"]:
             break

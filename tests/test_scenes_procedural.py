@@ -1,0 +1,205 @@
+"""Procedural scenes: files, semantics, determinism, textures and walkability checked against an
+independent ray-cast walkability grid (not the generator's own room graph)."""
+import json
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+
+from datagen.scenes import procedural
+from datagen.scenes.hm3d import parse_semantic_txt
+from datagen.scenes.procedural import SceneGenerationError, generate
+from datagen.scenes.semantic import RegionLookup
+from datagen.scenes.textures import KINDS, make_texture
+
+PRESET_FLOORS = {"apartment": {1}, "loft": {1}, "multi-floor": {2, 3}, "house": {2}}
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    out = tmp_path_factory.mktemp("proc")
+    return {p: generate(11, out, preset=p, texture_size=128) for p in PRESET_FLOORS}
+
+
+def _rooms(scene):
+    return json.loads(open(scene.metadata["rooms_json"]).read())
+
+
+def _walk_grid(mesh, cell=0.1, agent_height=1.5, max_climb=0.2):
+    """Walkable nodes from the mesh alone: every upward-facing surface hit by vertical rays on a
+    cell grid with `agent_height` free above it, 4-connected where the height step <= max_climb,
+    eroded by one cell (agent radius). Returns node xyz and a sparse graph of metric edges."""
+    lo, hi = mesh.bounds
+    xs = np.arange(lo[0] + 0.0137, hi[0], cell)
+    zs = np.arange(lo[2] + 0.0137, hi[2], cell)
+    gx, gz = np.meshgrid(xs, zs, indexing="ij")
+    origins = np.stack([gx.ravel(), np.full(gx.size, hi[1] + 1.0), gz.ravel()], 1)
+    dirs = np.tile([0.0, -1.0, 0.0], (len(origins), 1))
+    tri, ray, loc = mesh.ray.intersects_id(origins, dirs, multiple_hits=True, return_locations=True)
+    up = mesh.face_normals[tri][:, 1] > 0.7
+    nodes = {}  # (i, j) -> list of (y, node index)
+    pts = []
+    order = np.lexsort((loc[:, 1], ray))
+    tri, ray, loc, up = tri[order], ray[order], loc[order], up[order]
+    for r in np.unique(ray):
+        sel = np.nonzero(ray == r)[0]
+        ys = loc[sel, 1]
+        for k, s in enumerate(sel):
+            if not up[s]:
+                continue
+            above = ys[ys > ys[k] + 1e-4]
+            if len(above) and above.min() - ys[k] < agent_height:
+                continue
+            i, j = divmod(int(r), len(zs))
+            nodes.setdefault((i, j), []).append((ys[k], len(pts)))
+            pts.append(loc[s])
+    pts = np.asarray(pts)
+
+    def neighbours(i, j, y):
+        for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            for yy, n in nodes.get((i + di, j + dj), []):
+                if abs(yy - y) <= max_climb:
+                    yield n
+    # erode: keep nodes whose four neighbours are all present
+    keep = np.zeros(len(pts), bool)
+    for (i, j), lst in nodes.items():
+        for y, n in lst:
+            keep[n] = sum(1 for _ in neighbours(i, j, y)) == 4
+    rows, cols, w = [], [], []
+    for (i, j), lst in nodes.items():
+        for y, n in lst:
+            if not keep[n]:
+                continue
+            for m in neighbours(i, j, y):
+                if keep[m]:
+                    rows.append(n)
+                    cols.append(m)
+                    w.append(float(np.linalg.norm(pts[m] - pts[n])))
+    graph = coo_matrix((w, (rows, cols)), shape=(len(pts), len(pts))).tocsr()
+    return pts, keep, graph
+
+
+def _region_by_rect(doc, p):
+    for r in doc["rooms"]:
+        for x0, z0, x1, z1 in r["floor_rects"]:
+            if x0 <= p[0] <= x1 and z0 <= p[2] <= z1 and abs(p[1] - r["y_floor"]) < 0.05:
+                return r["region_id"]
+    return -1
+
+
+@pytest.mark.parametrize("preset", list(PRESET_FLOORS))
+def test_preset_files_semantics_and_layout(scenes, preset):
+    s = scenes[preset]
+    folder = s.mesh_path.parent
+    assert s.scene_id == f"proc-{preset}-11" and s.category == preset and s.navmesh_path is None
+    for p in (s.mesh_path, s.semantic_mesh_path, s.semantic_txt_path, folder / "preview.png",
+              folder / f"{s.scene_id}.rooms.json"):
+        assert p.is_file() and p.stat().st_size > 0, p
+    doc = _rooms(s)
+    assert len(doc["floors"]) in PRESET_FLOORS[preset] and s.metadata["floors"] == len(doc["floors"])
+    living = [r for r in doc["rooms"] if r["type"] not in ("hallway", "staircase", "landing")]
+    lo, hi = procedural.PRESET_DEFAULTS[preset]["rooms"]
+    # open-plan floors cap rooms at one per 5 m of length, so the low end can fall short
+    assert min(lo, 2 * len(doc["floors"])) <= len(living) <= hi
+    assert len(doc["stairs"]) == len(doc["floors"]) - 1
+    for st in doc["stairs"]:
+        assert st["rise"] <= 0.18 and st["n_steps"] * st["rise"] == pytest.approx(doc["floor_height"], abs=1e-3)
+    for d in doc["doors"]:
+        assert d["span"][1] - d["span"][0] >= 0.9 and d["height"] >= 2.0
+    assert all(r["ceiling_height"] >= 2.5 for r in doc["rooms"])
+
+    objects = parse_semantic_txt(s.semantic_txt_path)
+    assert len({o.color for o in objects}) == len(objects)  # unique colours
+    assert {o.region_id for o in objects} == {r["region_id"] for r in doc["rooms"]}
+    cats = {o.category for o in objects}
+    assert {"floor", "wall", "door frame"} <= cats and ("stairs" in cats) == (len(doc["floors"]) > 1)
+
+    # the semantic GLB has the textured GLB's geometry, node by node, coloured by object
+    tex = trimesh.load(s.mesh_path, force="scene")
+    sem = trimesh.load(s.semantic_mesh_path, force="scene")
+    assert list(tex.geometry) == list(sem.geometry)
+    colour_of = {o.id: o.color for o in objects}
+    for name, g in tex.geometry.items():
+        h = sem.geometry[name]
+        np.testing.assert_array_equal(g.vertices, h.vertices)
+        np.testing.assert_array_equal(g.faces, h.faces)
+        obj_id = int(name[3:7])
+        assert np.all(h.visual.vertex_colors[:, :3] == colour_of[obj_id])
+    n_tris = sum(len(g.faces) for g in tex.geometry.values())
+    assert n_tris == s.metadata["num_triangles"] < 50_000
+
+
+@pytest.mark.parametrize("preset", list(PRESET_FLOORS))
+def test_walkable_and_long_routes(scenes, preset):
+    """Independent check: all rooms walkable and connected, a route of >= 10 m between rooms."""
+    s = scenes[preset]
+    doc = _rooms(s)
+    mesh = trimesh.load(s.mesh_path, force="mesh")
+    pts, keep, graph = _walk_grid(mesh)
+    n_comp, labels = connected_components(graph, directed=False)
+    kept = np.nonzero(keep)[0]
+    regions = np.array([_region_by_rect(doc, p) for p in pts])
+    # the biggest component holding room floors
+    floor_nodes = kept[regions[kept] >= 0]
+    main = np.bincount(labels[floor_nodes]).argmax()
+    in_main = floor_nodes[labels[floor_nodes] == main]
+    assert set(regions[in_main]) == {r["region_id"] for r in doc["rooms"]}, "some room is not reachable"
+    # geodesic from a node of one far room to nodes of other rooms
+    a_region = doc["longest_route_regions"][0]
+    src = in_main[regions[in_main] == a_region][0]
+    dist = dijkstra(graph, directed=False, indices=src)
+    other = in_main[regions[in_main] != a_region]
+    assert np.max(dist[other]) >= 10.0
+    # RegionLookup agrees with the room rectangles on walkable points (lifted to camera height)
+    rl = RegionLookup.from_scene(s)
+    sample = in_main[:: max(1, len(in_main) // 300)]
+    got = rl.regions_of(pts[sample] + np.array([0, 1.2, 0]))
+    assert np.mean(got == regions[sample]) > 0.97
+
+
+def test_deterministic_bytes(tmp_path):
+    a = generate(5, tmp_path / "a", preset="multi-floor", texture_size=64)
+    b = generate(5, tmp_path / "b", preset="multi-floor", texture_size=64)
+    c = generate(6, tmp_path / "c", preset="multi-floor", texture_size=64)
+    for name in (f"{a.scene_id}.glb", f"{a.scene_id}.semantic.glb", f"{a.scene_id}.semantic.txt",
+                 f"{a.scene_id}.rooms.json", "preview.png"):
+        assert (tmp_path / "a" / a.scene_id / name).read_bytes() == (tmp_path / "b" / b.scene_id / name).read_bytes(), name
+    assert a.mesh_path.read_bytes() != c.mesh_path.read_bytes()
+    assert a.metadata["num_triangles"] == b.metadata["num_triangles"] and a.category == b.category
+    assert not any(p.name.endswith(".tmp") for p in (tmp_path / "a" / a.scene_id).iterdir())
+
+
+def test_textures_survive_reload(scenes):
+    s = scenes["apartment"]
+    tex = trimesh.load(s.mesh_path, force="scene")
+    means = set()
+    for g in tex.geometry.values():
+        assert isinstance(g.visual, trimesh.visual.TextureVisuals)
+        img = np.asarray(g.visual.material.baseColorTexture.convert("RGB"))
+        assert img.shape == (128, 128, 3) and img.std() > 3
+        assert g.visual.uv.shape == (len(g.vertices), 2)
+        means.add(tuple(np.round(img.reshape(-1, 3).mean(0)).astype(int)))
+    assert len(means) >= 5  # rooms get different textures/palettes
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_texture_kinds_tile_seamlessly(kind):
+    img = make_texture(kind, np.random.default_rng(0), 128).astype(float)
+    assert img.shape == (128, 128, 3) and img.std() > 2
+    row_d = np.abs(np.diff(img, axis=0)).mean(axis=(1, 2))
+    col_d = np.abs(np.diff(img, axis=1)).mean(axis=(0, 2))
+    # the wrap edge is no stronger than the strongest edge inside (grout, plank seams)
+    assert np.abs(img[0] - img[-1]).mean() <= 1.5 * row_d.max() + 1.0
+    assert np.abs(img[:, 0] - img[:, -1]).mean() <= 1.5 * col_d.max() + 1.0
+    assert not np.array_equal(img, make_texture(kind, np.random.default_rng(1), 128))
+
+
+def test_bad_parameters_are_named(tmp_path):
+    with pytest.raises(SceneGenerationError, match="castle"):
+        generate(0, tmp_path, preset="castle")
+    with pytest.raises(SceneGenerationError, match="wings"):
+        generate(0, tmp_path, preset="loft", wings=3)
+    with pytest.raises(SceneGenerationError, match="ceiling_height"):
+        generate(0, tmp_path, preset="apartment", ceiling_height=2.0)
