@@ -10,7 +10,7 @@ infers the room of a world point from the objects around it:
   3. otherwise -1.
 Face colours are read from vertex colours (per-face / per-vertex, what the procedural generator
 writes) or, for textured semantic meshes (as in some HM3D releases), by sampling the texture
-at each face's centroid UV (nearest texel, UVs wrapped). Faces whose colour is not in the txt
+at each face's centroid UV (nearest texel, UVs wrapped; only the base colour texture). Faces whose colour is not in the txt
 are unannotated and ignored. Imports numpy, scipy, trimesh (embreex when installed); never torch.
 """
 from __future__ import annotations
@@ -56,9 +56,9 @@ def _face_colours(mesh: trimesh.Trimesh, path) -> np.ndarray:
         tex = np.asarray(img.convert("RGB"))
         uv = np.asarray(vis.uv)[mesh.faces].mean(axis=1)
         h, w = tex.shape[:2]
-        # glTF UV origin is the top-left of the image; wrap like the REPEAT sampler
+        # trimesh flips glTF's V on load (origin bottom-left, row 0 = v 1); wrap like REPEAT
         col = np.floor((uv[:, 0] % 1.0) * w).astype(int).clip(0, w - 1)
-        row = np.floor((uv[:, 1] % 1.0) * h).astype(int).clip(0, h - 1)
+        row = np.floor(((1.0 - uv[:, 1]) % 1.0) * h).astype(int).clip(0, h - 1)
         return tex[row, col]
     raise SemanticError(f"{path}: semantic mesh has no vertex colours or texture")
 
