@@ -1,0 +1,42 @@
+# The paper's setting (supplementary, "Data Collection"): HM3D semantic train split, start/goal
+# geodesic >= 10 m, about 300 long trajectories of hundreds of keyframes, rendered at 518 wide.
+#   python -m datagen generate --config configs/datagen/hm3d.yaml scenes.root=/data/hm3d out=/data/hm3d_seq --workers 16
+# Cluster array job k of n:  ... --shard-index k --num-shards n   (then: python -m datagen merge OUT)
+seed: 0
+split: train
+num_trajectories: 300          # spread evenly over the scenes found
+scenes:
+  source: hm3d
+  root: ???                    # required: the HM3D release folder
+  split: train
+  semantic_only: true
+sim:
+  backend: builtin             # or habitat where habitat-sim is installed
+  agent_height: 1.5
+  agent_radius: 0.1            # habitat-sim's default agent
+  cell_size: 0.05
+start_goal:
+  min_geodesic_m: 10.0
+  max_geodesic_m: 0.0          # no upper bound
+  require_different_regions: true
+  candidates: 1000
+  max_tries: 400
+trajectory:
+  step_m: 0.02
+  camera_height_m: 1.4
+  height_jitter_m: 0.05
+  look_around_every_m: 8.0
+  keyframe_translation_m: 0.1
+  keyframe_rotation_deg: 10.0
+perturb:
+  enabled: true
+  rotation_deg: [3.0, 2.0, 1.0]
+  translation_m: [0.03, 0.02, 0.03]
+  min_clearance_m: 0.1
+  min_valid_depth_fraction: 0.9   # HM3D meshes have holes (windows, unscanned areas)
+render:
+  width: 518
+  height: 392
+  hfov_deg: 90.0
+  rgb_format: jpg
+  depth_format: png

@@ -1,0 +1,538 @@
+"""Sequence generation: the per-sequence pipeline, the per-scene job and the parallel,
+resumable driver. Torch-free.
+
+Per sequence: start/goal from the semantic annotations (datagen.startgoal) -> shortest path ->
+dense camera trajectory and keyframes (datagen.trajectory) -> perturbed, checked, rendered
+keyframes (datagen.perturb) -> one shard (datagen.shards.write_shard) -> the planned
+trajectory (`trajectories/<sequence_id>.npz`) -> a done-record (`shards/<shard>.json`).
+
+Output layout of a dataset folder:
+    manifest.json                 rebuilt from the records at the end of every run
+    config.yaml, run.json         the resolved config and its hash (a rerun must match)
+    shards/<split>-NNNNNN.tar     one sequence per shard, NNNNNN = global sequence index
+    shards/<split>-NNNNNN.json    its record: written last; a sequence is finished only when
+                                  its tar and a "done" record exist ("skipped" records too
+                                  are final, "error" records are retried)
+    trajectories/<id>.npz         dense planned poses, keyframe indices and perturbed poses
+    scenes/<key>/                 cached procedural scenes
+
+Determinism: every random stream comes from numpy SeedSequence([seed, crc32(scene key),
+trajectory index, purpose]), so poses and images do not depend on worker count, order, array
+sharding or resumption. Workers are spawned processes (Embree/numba and fork do not mix), each
+opening its own simulator per scene, and die with their parent.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing as mp
+import os
+import queue as queue_mod
+import time
+import zlib
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator, Optional
+
+import numpy as np
+
+from slamformer.core.config import ConfigError, config_hash, config_to_dict, save_config
+from slamformer.core.geometry import make_intrinsics
+from slamformer.core.io import atomic_path, atomic_write_json
+from slamformer.core.logs import progress
+
+from . import __version__
+from .clearance import ClearanceChecker
+from .config import DatagenConfig, check_config
+from .perturb import perturb_and_render
+from .shards import SHARD_DIR, Frame, read_manifest, shard_name, write_manifest, write_shard
+from .sources import SceneEntry, list_scenes, materialize
+from .startgoal import NoValidPair, floor_index, region_candidates, sample_start_goal, scene_floor_levels
+from .trajectory import plan_camera_trajectory, select_keyframes
+
+log = logging.getLogger(__name__)
+
+TRAJ_DIR = "trajectories"
+# SeedSequence purposes (the last entropy word)
+_SCENE_STREAM = 2 ** 31 - 1  # per-scene draws (floors, candidates), "trajectory index" slot
+_START_GOAL, _TRAJECTORY, _PERTURB = 0, 1, 2
+
+
+# ---------------------------------------------------------------- planning the run
+@dataclass(frozen=True)
+class SequenceJob:
+    index: int  # global sequence index (over the whole scene list)
+    scene: SceneEntry
+    trajectory: int  # index within the scene
+    split: str
+
+    @property
+    def sequence_id(self) -> str:
+        return f"{self.scene.key}_{self.trajectory:03d}"
+
+    @property
+    def shard(self) -> str:
+        return shard_name(self.split, self.index)
+
+    @property
+    def record_name(self) -> str:
+        return self.shard[:-len(".tar")] + ".json"
+
+
+def trajectories_per_scene(cfg: DatagenConfig, n_scenes: int) -> list[int]:
+    if cfg.num_trajectories > 0:
+        base, extra = divmod(cfg.num_trajectories, max(n_scenes, 1))
+        return [base + (1 if i < extra else 0) for i in range(n_scenes)]
+    return [cfg.trajectories_per_scene] * n_scenes
+
+
+def plan_jobs(cfg: DatagenConfig, scenes: list[SceneEntry]) -> list[SequenceJob]:
+    jobs, idx = [], 0
+    for entry, n in zip(scenes, trajectories_per_scene(cfg, len(scenes))):
+        for t in range(n):
+            jobs.append(SequenceJob(idx, entry, t, cfg.split))
+            idx += 1
+    return jobs
+
+
+def rng_for(seed: int, scene_key: str, trajectory: int, purpose: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(scene_key.encode()), trajectory, purpose]))
+
+
+def intrinsics(cfg: DatagenConfig) -> np.ndarray:
+    r = cfg.render
+    f = (r.width / 2.0) / np.tan(np.radians(r.hfov_deg) / 2.0)
+    return make_intrinsics(f, f, (r.width - 1) / 2.0, (r.height - 1) / 2.0)
+
+
+def hashed_config(cfg: DatagenConfig) -> dict:
+    """The config without where it is written (two folders with the same content agree)."""
+    d = config_to_dict(cfg)
+    d.pop("out", None)
+    d["scenes"].pop("cache_dir", None)
+    return d
+
+
+def read_record(out: Path, job: SequenceJob) -> Optional[dict]:
+    path = out / SHARD_DIR / job.record_name
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def is_finished(out: Path, job: SequenceJob, chash: str) -> bool:
+    rec = read_record(out, job)
+    if rec is None or rec.get("config_hash") != chash:
+        return False
+    if rec.get("status") == "done":
+        return (out / SHARD_DIR / job.shard).is_file()
+    return rec.get("status") == "skipped"
+
+
+# ---------------------------------------------------------------- one sequence
+@dataclass
+class SceneContext:
+    """Everything per scene that all its sequences share."""
+
+    entry: SceneEntry
+    description: object
+    sim: object
+    clearance: ClearanceChecker
+    levels: np.ndarray
+    candidates: tuple
+
+
+def open_scene_context(entry: SceneEntry, cfg: DatagenConfig) -> SceneContext:
+    from .sim import open_scene
+
+    desc = materialize(entry, cfg)
+    s = cfg.sim
+    sim = open_scene(desc, backend=s.backend,
+                     backend_options={"render_threads": s.render_threads} if s.backend == "builtin" else None,
+                     agent_height=s.agent_height, agent_radius=s.agent_radius, agent_max_climb=s.agent_max_climb,
+                     agent_max_slope=s.agent_max_slope, cell_size=s.cell_size, cell_height=s.cell_height)
+    try:
+        rng = rng_for(cfg.seed, entry.key, _SCENE_STREAM, 0)
+        levels = scene_floor_levels(sim, rng)
+        candidates = region_candidates(sim, rng, cfg.start_goal.candidates)
+        checker = ClearanceChecker.for_simulator(sim)
+    except BaseException:
+        sim.close()
+        raise
+    return SceneContext(entry, desc, sim, checker, levels, candidates)
+
+
+def _frames(ctx: SceneContext, cfg: DatagenConfig, traj, keys: np.ndarray, rng: np.random.Generator,
+            stats: dict, report: Callable) -> Iterator[Frame]:
+    """Perturbed, rendered keyframes, produced lazily so a long sequence is encoded as it is
+    rendered instead of held in memory."""
+    K = intrinsics(cfg)
+    r = cfg.render
+    sim = ctx.sim
+
+    max_depth = cfg.perturb.max_depth_m
+
+    def render(T):
+        rgb, depth = sim.render(K, r.width, r.height, T)
+        # beyond max_depth_m (through a window, down a long hall) is stored as invalid
+        return rgb, np.where(depth <= max_depth, depth, 0.0).astype(np.float32)
+
+    for n, k in enumerate(keys):
+        planned = traj.cam2world[k]
+        pk = perturb_and_render(planned, rng, cfg.perturb, ctx.clearance, render)
+        report(("advance", ctx.entry.key, 1))
+        if pk is None:
+            stats["dropped_keyframes"] += 1
+            continue
+        for reason, c in pk.rejections.items():
+            stats["rejections"][reason] = stats["rejections"].get(reason, 0) + c
+        stats["fallbacks"] += int(pk.fallback)
+        floor_pt = traj.floor_points[k]
+        region = int(sim.region_of(floor_pt))
+        floor = int(floor_index(floor_pt[1], ctx.levels))
+        stats["regions"].add(region)
+        stats["floors"].add(floor)
+        stats["kept"].append(int(k))
+        stats["keyframe_cam2world"].append(pk.cam2world)
+        yaw, pitch, roll = (float(a) for a in pk.angles_deg)
+        yield Frame(
+            rgb=pk.rgb, depth_m=pk.depth_m, K=K, cam2world=pk.cam2world,
+            timestamp=float(k) * cfg.trajectory.step_m,  # seconds at 1 m/s (sweeps: one step each)
+            is_keyframe=True,
+            meta={
+                "planned_cam2world": planned,
+                "perturbation": {"rotation_deg": {"yaw": yaw, "pitch": pitch, "roll": roll},
+                                 "translation_m": [float(t) for t in pk.translation_m]},
+                "floor_index": floor,
+                "region_id": region,
+                "dense_index": int(k),
+                "arclength_m": float(traj.arclength[k]),
+                "look_around": bool(traj.look_around[k]),
+            },
+        )
+
+
+def generate_sequence(ctx: SceneContext, job: SequenceJob, cfg: DatagenConfig, out: Path, chash: str,
+                      report: Callable = lambda m: None) -> dict:
+    """Plan, render and write one sequence; returns its record (also written to disk)."""
+    t0 = time.perf_counter()
+    key = job.scene.key
+    sg = sample_start_goal(ctx.sim, rng_for(cfg.seed, key, job.trajectory, _START_GOAL), cfg.start_goal,
+                           ctx.levels, ctx.candidates)
+    path = np.asarray(ctx.sim.shortest_path(sg.start, sg.goal), dtype=np.float64)
+    if len(path) < 2:
+        raise NoValidPair(f"the planner found no path between the sampled start and goal ({sg.geodesic_m:.1f} m)")
+    traj = plan_camera_trajectory(path, cfg.trajectory, rng_for(cfg.seed, key, job.trajectory, _TRAJECTORY))
+    keys = select_keyframes(traj.cam2world, cfg.trajectory.keyframe_translation_m, cfg.trajectory.keyframe_rotation_deg)
+    report(("total", key, len(keys), job.sequence_id))
+    stats = {"dropped_keyframes": 0, "fallbacks": 0, "rejections": {}, "regions": set(), "floors": set(),
+             "kept": [], "keyframe_cam2world": []}
+    shards_dir = out / SHARD_DIR
+    for stale in shards_dir.glob(f".{job.shard}.*.tmp"):  # left by a killed run
+        stale.unlink(missing_ok=True)
+    frames = _frames(ctx, cfg, traj, keys, rng_for(cfg.seed, key, job.trajectory, _PERTURB), stats, report)
+    summary = write_shard(shards_dir / job.shard, [(job.sequence_id, frames)], rgb_format=cfg.render.rgb_format,
+                          depth_format=cfg.render.depth_format, jpeg_quality=cfg.render.jpeg_quality)
+    num_frames = summary[0]["num_frames"]
+    traj_path = out / TRAJ_DIR / f"{job.sequence_id}.npz"
+    with atomic_path(traj_path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, planned_cam2world=traj.cam2world, floor_points=traj.floor_points,
+                                arclength=traj.arclength, look_around=traj.look_around,
+                                keyframe_indices=np.asarray(stats["kept"], int),
+                                keyframe_cam2world=np.asarray(stats["keyframe_cam2world"]).reshape(-1, 4, 4),
+                                path=path, start=sg.start, goal=sg.goal)
+    if num_frames < 2:
+        (shards_dir / job.shard).unlink(missing_ok=True)
+        traj_path.unlink(missing_ok=True)
+        raise NoValidPair(f"only {num_frames} keyframe(s) passed the pose checks")
+    r = cfg.render
+    sequence = {
+        "id": job.sequence_id,
+        "index": job.index,
+        "scene_id": ctx.description.scene_id,
+        "shard": job.shard,
+        "num_frames": num_frames,
+        "path_length_m": float(traj.arclength[-1]),
+        "start_goal_geodesic_m": float(sg.geodesic_m),
+        "floors": sorted(stats["floors"]),
+        "regions": sorted(x for x in stats["regions"] if x >= 0),
+        "category": ctx.description.category or (job.scene.preset or None),
+        "width": r.width,
+        "height": r.height,
+        "K": intrinsics(cfg).tolist(),
+        "trajectory": f"{TRAJ_DIR}/{job.sequence_id}.npz",
+        "start": sg.start.tolist(),
+        "goal": sg.goal.tolist(),
+        "start_region": sg.start_region,
+        "goal_region": sg.goal_region,
+    }
+    record = {
+        "status": "done",
+        "index": job.index,
+        "config_hash": chash,
+        "sequence": sequence,
+        "stats": {
+            "dense_poses": len(traj),
+            "keyframes_planned": int(len(keys)),
+            "dropped_keyframes": stats["dropped_keyframes"],
+            "fallback_to_planned": stats["fallbacks"],
+            "rejections": stats["rejections"],
+            "start_goal_tries": sg.tries,
+            "seconds": round(time.perf_counter() - t0, 3),
+        },
+    }
+    atomic_write_json(shards_dir / job.record_name, record)
+    return record
+
+
+def _skip_record(out: Path, job: SequenceJob, chash: str, reason: str, status: str) -> dict:
+    rec = {"status": status, "index": job.index, "config_hash": chash,
+           "sequence": {"id": job.sequence_id, "scene_id": job.scene.key}, "reason": reason}
+    atomic_write_json(out / SHARD_DIR / job.record_name, rec)
+    return rec
+
+
+def run_scene(entry: SceneEntry, jobs: list[SequenceJob], cfg: DatagenConfig, chash: str,
+              report: Callable = lambda m: None) -> list[dict]:
+    """All pending sequences of one scene. Scene-level failures (unreadable files, no
+    navigable space, ...) skip every sequence of the scene with the reason; a sequence without
+    a valid start/goal pair is skipped alone; unexpected errors are recorded as "error" (retried
+    by the next run)."""
+    out = Path(cfg.out)
+    (out / SHARD_DIR).mkdir(parents=True, exist_ok=True)
+    try:
+        ctx = open_scene_context(entry, cfg)
+    except Exception as exc:  # any failure to load a scene skips it, with the reason
+        reason = f"scene could not be opened: {type(exc).__name__}: {exc}"
+        log.warning("scene %s skipped: %s", entry.key, reason)
+        return [_skip_record(out, j, chash, reason, "skipped") for j in jobs]
+    records = []
+    try:
+        for job in jobs:
+            try:
+                rec = generate_sequence(ctx, job, cfg, out, chash, report)
+            except NoValidPair as exc:
+                log.warning("sequence %s skipped: %s", job.sequence_id, exc)
+                rec = _skip_record(out, job, chash, str(exc), "skipped")
+            except Exception as exc:
+                log.exception("sequence %s failed", job.sequence_id)
+                rec = _skip_record(out, job, chash, f"{type(exc).__name__}: {exc}", "error")
+            records.append(rec)
+            report(("sequence", entry.key, rec["status"]))
+    finally:
+        ctx.sim.close()
+    return records
+
+
+# ---------------------------------------------------------------- workers
+_QUEUE = None
+
+
+def _init_worker(q) -> None:
+    global _QUEUE
+    _QUEUE = q
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    try:  # die with the parent (a killed driver must not leave writers behind)
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except Exception:
+        pass
+    from slamformer.core.logs import setup_logging
+
+    setup_logging(quiet=True)
+
+
+def _worker_run_scene(entry, jobs, cfg, chash):
+    return run_scene(entry, jobs, cfg, chash, report=_QUEUE.put)
+
+
+class _Progress:
+    """An overall bar (sequences) and one bar per active scene (keyframes of its sequence)."""
+
+    def __init__(self, total: int):
+        self.overall = progress(total=total, desc="sequences", position=0, leave=True)
+        self.bars: dict[str, object] = {}
+
+    def __call__(self, msg) -> None:
+        kind, key = msg[0], msg[1]
+        if kind == "total":
+            bar = self.bars.get(key)
+            if bar is None:
+                bar = self.bars[key] = progress(total=msg[2], desc=msg[3], position=len(self.bars) + 1)
+            bar.reset(total=msg[2])
+            bar.set_description(msg[3])
+        elif kind == "advance" and key in self.bars:
+            self.bars[key].update(msg[2])
+        elif kind == "sequence":
+            self.overall.update(1)
+
+    def scene_done(self, key: str) -> None:
+        bar = self.bars.pop(key, None)
+        if bar is not None:
+            bar.close()
+
+    def close(self) -> None:
+        for bar in self.bars.values():
+            bar.close()
+        self.overall.close()
+
+
+# ---------------------------------------------------------------- the driver
+def prepare_output(cfg: DatagenConfig) -> str:
+    """Create the dataset folder, record the config; refuse a folder made with another one."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    chash = config_hash(hashed_config(cfg))
+    run_json = out / "run.json"
+    if run_json.is_file():
+        try:
+            prev = json.loads(run_json.read_text()).get("config_hash")
+        except json.JSONDecodeError:
+            prev = None
+        if prev is not None and prev != chash:
+            raise ConfigError(f"{out}: holds a dataset generated with another config (hash {prev}, this one {chash}); "
+                              "use a new out=... folder or remove the old one")
+    else:
+        atomic_write_json(run_json, {"config_hash": chash, "generator_version": __version__})
+    save_config(cfg, out / "config.yaml")
+    return chash
+
+
+def generate(cfg: DatagenConfig, workers: int = 1, shard_index: int = 0, num_shards: int = 1,
+             retry_skipped: bool = False) -> dict:
+    """Generate (or finish) the dataset in cfg.out; returns the manifest written at the end.
+
+    shard_index / num_shards: this process handles scenes i with i % num_shards == shard_index
+    (cluster array jobs writing to one folder); the manifest lists whatever is finished."""
+    check_config(cfg)
+    if not 0 <= shard_index < num_shards:
+        raise ValueError(f"--shard-index {shard_index} must be in [0, --num-shards {num_shards})")
+    out = Path(cfg.out)
+    chash = prepare_output(cfg)
+    scenes = list_scenes(cfg)
+    jobs = plan_jobs(cfg, scenes)
+    pending: dict[int, list[SequenceJob]] = {}
+    for job in jobs:
+        if job.scene.index % num_shards != shard_index:
+            continue
+        rec = read_record(out, job)
+        if retry_skipped and rec is not None and rec.get("status") == "skipped":
+            rec = None
+        if rec is not None and is_finished(out, job, chash):
+            continue
+        pending.setdefault(job.scene.index, []).append(job)
+    n_pending = sum(len(v) for v in pending.values())
+    log.info("%d scenes, %d sequences planned; %d sequences to generate here (%d workers)",
+             len(scenes), len(jobs), n_pending, workers)
+    bars = _Progress(n_pending)
+    failures = []
+    try:
+        if workers <= 1 or len(pending) <= 1:
+            for idx, sjobs in pending.items():
+                run_scene(sjobs[0].scene, sjobs, cfg, chash, report=bars)
+                bars.scene_done(sjobs[0].scene.key)
+        else:
+            failures = _run_parallel(pending, cfg, chash, workers, bars)
+    finally:
+        bars.close()
+    manifest = build_manifest(out, cfg, chash, jobs)
+    if failures:
+        raise RuntimeError(f"{len(failures)} scene job(s) crashed ({'; '.join(failures)}); rerun the same command to finish")
+    return manifest
+
+
+def _run_parallel(pending, cfg, chash, workers, bars) -> list[str]:
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    failures = []
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by spawned workers
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(q,)) as ex:
+        futures = {ex.submit(_worker_run_scene, sjobs[0].scene, sjobs, cfg, chash): sjobs[0].scene.key
+                   for sjobs in pending.values()}
+        remaining = set(futures)
+        while remaining:
+            done, remaining = wait(remaining, timeout=0.2, return_when=FIRST_COMPLETED)
+            _drain(q, bars)
+            for fut in done:
+                key = futures[fut]
+                bars.scene_done(key)
+                exc = fut.exception()
+                if exc is not None:
+                    log.error("scene %s: worker failed: %s", key, exc)
+                    failures.append(f"{key}: {exc}")
+        _drain(q, bars)
+    return failures
+
+
+def _drain(q, bars) -> None:
+    while True:
+        try:
+            bars(q.get_nowait())
+        except queue_mod.Empty:
+            return
+
+
+# ---------------------------------------------------------------- manifest
+def build_manifest(out: Path, cfg: DatagenConfig, chash: str, jobs: list[SequenceJob] | None = None) -> dict:
+    """Rebuild `manifest.json` from the records in `out/shards` that match this config."""
+    out = Path(out)
+    sequences, skipped, errors = [], {}, []
+    for path in sorted((out / SHARD_DIR).glob("*.json")):
+        try:
+            rec = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            log.warning("%s: unreadable record, ignored", path)
+            continue
+        if rec.get("config_hash") != chash:
+            continue
+        status = rec.get("status")
+        if status == "done":
+            if (out / SHARD_DIR / rec["sequence"]["shard"]).is_file():
+                sequences.append(rec["sequence"])
+        elif status == "skipped":
+            s = rec["sequence"]
+            skipped.setdefault((s["scene_id"], rec["reason"]), []).append(s["id"])
+        elif status == "error":
+            errors.append({"sequence": rec["sequence"]["id"], "reason": rec.get("reason", "")})
+    sequences.sort(key=lambda s: s["index"])
+    planned = len(jobs) if jobs is not None else None
+    manifest = {
+        "generator": {"name": "datagen", "version": __version__},
+        "config": config_to_dict(cfg),
+        "config_hash": chash,
+        "seed": cfg.seed,
+        "split": cfg.split,
+        "source": {"backend": cfg.sim.backend, "scenes": cfg.scenes.source,
+                   "root": cfg.scenes.root if cfg.scenes.source == "hm3d" else None,
+                   "scene_split": cfg.scenes.split if cfg.scenes.source == "hm3d" else None,
+                   "presets": list(cfg.scenes.presets) if cfg.scenes.source == "procedural" else None},
+        "sequences": sequences,
+        "skipped": [{"scene_id": k[0], "sequences": v, "reason": k[1]} for k, v in sorted(skipped.items())],
+        "errors": errors,
+        "planned_sequences": planned,
+        "complete": planned is not None and len(sequences) + sum(len(v) for v in skipped.values()) == planned,
+    }
+    write_manifest(out, manifest)
+    return read_manifest(out)
+
+
+def merge_records(dataset_dir) -> dict:
+    """Rebuild the manifest of a folder from its records (after array jobs wrote into it)."""
+    from slamformer.core.config import load_config
+
+    from .config import DatagenConfig
+
+    out = Path(dataset_dir)
+    cfg = load_config(DatagenConfig, out / "config.yaml", [f"out={out}"])
+    chash = config_hash(hashed_config(cfg))
+    try:
+        jobs = plan_jobs(cfg, list_scenes(cfg))
+    except Exception as exc:  # e.g. the HM3D root is not mounted here: totals only
+        log.warning("cannot list the scenes (%s); the manifest will not say whether the run is complete", exc)
+        jobs = None
+    return build_manifest(out, cfg, chash, jobs)

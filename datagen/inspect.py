@@ -1,0 +1,189 @@
+"""`python -m datagen inspect DATASET`: a summary of the manifest and pictures to look at.
+
+Writes into DATASET/inspect/ (or --out):
+  summary.txt               sequences, frames, lengths, floors, regions, categories, skips
+  map_<scene_id>.png        top-down map per scene (one panel per floor): the scene as seen by
+                            the keyframes (their depth unprojected to world points, grey by
+                            height), each trajectory's planned dense path, its perturbed
+                            keyframes with headings, start and goal
+  contact_<sequence>.png    RGB and depth of evenly spaced keyframes
+Needs only the dataset folder (not the scene files). Must not import torch.
+"""
+from __future__ import annotations
+
+import logging
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from slamformer.core.geometry import depth_to_world_points
+
+from .shards import SHARD_DIR, decode_sample, iter_shard, read_manifest
+
+log = logging.getLogger(__name__)
+
+CONTACT_FRAMES = 8
+MAP_POINTS_PER_FRAME = 1000
+
+
+def summarize(manifest: dict) -> str:
+    seqs = manifest["sequences"]
+    lines = [f"format_version {manifest.get('format_version')}, generator {manifest.get('generator')}, "
+             f"config hash {manifest.get('config_hash')}, seed {manifest.get('seed')}",
+             f"source: {manifest.get('source')}",
+             f"sequences: {len(seqs)}, frames: {manifest['totals']['frames']}, shards: {manifest['totals']['shards']}"
+             + ("" if manifest.get("complete", True) else "  (INCOMPLETE: rerun generate)")]
+    if seqs:
+        nf = np.array([s["num_frames"] for s in seqs])
+        pl = np.array([s.get("path_length_m", np.nan) for s in seqs], float)
+        gd = np.array([s.get("start_goal_geodesic_m", np.nan) for s in seqs], float)
+        nr = np.array([len(s.get("regions", [])) for s in seqs])
+        lines += [
+            f"frames per sequence: min {nf.min()}, median {np.median(nf):.0f}, max {nf.max()}",
+            f"path length (m): min {np.nanmin(pl):.1f}, median {np.nanmedian(pl):.1f}, max {np.nanmax(pl):.1f}",
+            f"start-goal geodesic (m): min {np.nanmin(gd):.1f}, median {np.nanmedian(gd):.1f}, max {np.nanmax(gd):.1f}",
+            f"regions visited per sequence: min {nr.min()}, median {np.median(nr):.0f}, max {nr.max()}",
+            "floors visited: " + ", ".join(f"{k} floor(s): {v}" for k, v in
+                                           sorted(Counter(len(s.get("floors", [])) for s in seqs).items())),
+            "categories: " + ", ".join(f"{k}: {v}" for k, v in sorted(Counter(str(s.get("category")) for s in seqs).items())),
+            f"scenes: {len({s['scene_id'] for s in seqs})}",
+            "",
+            f"{'sequence':<28} {'scene':<22} {'frames':>6} {'path m':>7} {'geo m':>6} floors  regions",
+        ]
+        for s in seqs:
+            lines.append(f"{s['id']:<28} {s['scene_id']:<22} {s['num_frames']:>6} {s.get('path_length_m', 0):>7.1f} "
+                         f"{s.get('start_goal_geodesic_m', 0):>6.1f} {str(s.get('floors')):<7} {s.get('regions')}")
+    skipped = manifest.get("skipped", [])
+    lines.append("")
+    lines.append(f"skipped: {sum(len(s['sequences']) for s in skipped)} sequence(s)")
+    for s in skipped:
+        lines.append(f"  {s['scene_id']} ({len(s['sequences'])}): {s['reason']}")
+    for e in manifest.get("errors", []):
+        lines.append(f"  error {e['sequence']}: {e['reason']}")
+    return "\n".join(lines)
+
+
+def _read_sequence(dataset: Path, seq: dict):
+    frames = [decode_sample(s) for s in iter_shard(dataset / SHARD_DIR / seq["shard"])]
+    return [f for f in frames if f.sequence_id == seq["id"]]
+
+
+def _load_trajectory(dataset: Path, seq: dict):
+    path = dataset / seq.get("trajectory", f"trajectories/{seq['id']}.npz")
+    if not path.is_file():
+        return None
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def draw_scene_map(dataset: Path, scene_id: str, seqs: list[dict], frames_by_seq: dict, out_path: Path,
+                   camera_height_m: float = 1.4) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(0)
+    floors = sorted({f for s in seqs for f in s.get("floors", [0])}) or [0]
+    fig, axes = plt.subplots(1, len(floors), figsize=(7 * len(floors), 6.5), squeeze=False)
+    colours = plt.cm.tab10(np.arange(len(seqs)) % 10)
+    # world points seen by the keyframes, per floor (by the keyframe's floor index)
+    pts_by_floor = defaultdict(list)
+    for s in seqs:
+        for fr in frames_by_seq[s["id"]]:
+            valid = np.flatnonzero(fr.depth_m.reshape(-1) > 0)
+            if len(valid) == 0:
+                continue
+            pick = rng.choice(valid, size=min(MAP_POINTS_PER_FRAME, len(valid)), replace=False)
+            world = depth_to_world_points(fr.depth_m, fr.K, fr.cam2world).reshape(-1, 3)[pick]
+            floor_y = fr.cam2world[1, 3] - camera_height_m
+            # keep what is between knee and head height: walls and furniture, not floor/ceiling
+            band = (world[:, 1] > floor_y + 0.3) & (world[:, 1] < floor_y + 1.9)
+            pts_by_floor[fr.info.get("floor_index", 0)].append(world[band])
+    for ax, f in zip(axes[0], floors):
+        pts = np.concatenate(pts_by_floor[f]) if pts_by_floor[f] else np.zeros((0, 3))
+        if len(pts):
+            ax.scatter(pts[:, 0], pts[:, 2], s=0.3, c="0.35", alpha=0.5, linewidths=0, rasterized=True)
+        for s, col in zip(seqs, colours):
+            traj = _load_trajectory(dataset, s)
+            frs = [fr for fr in frames_by_seq[s["id"]] if fr.info.get("floor_index", 0) == f]
+            if traj is not None:
+                eye = traj["planned_cam2world"][:, :3, 3]
+                fl = np.array([fr.info.get("floor_index", 0) for fr in frames_by_seq[s["id"]]])
+                # dense poses on this floor: those nearest (in path order) to keyframes of it
+                if len(fl) and "keyframe_indices" in traj and len(traj["keyframe_indices"]) == len(fl):
+                    dense_floor = fl[np.clip(np.searchsorted(traj["keyframe_indices"], np.arange(len(eye))), 0, len(fl) - 1)]
+                    eye = np.where((dense_floor == f)[:, None], eye, np.nan)
+                ax.plot(eye[:, 0], eye[:, 2], "-", color=col, lw=1.2, label=f"{s['id']} planned")
+            if frs:
+                kp = np.array([fr.cam2world[:3, 3] for fr in frs])
+                fwd = np.array([fr.cam2world[:3, 2] for fr in frs])
+                ax.scatter(kp[:, 0], kp[:, 2], s=6, color=col, edgecolors="k", linewidths=0.2, zorder=3,
+                           label=f"keyframes ({len(frs)})")
+                step = max(1, len(frs) // 25)
+                ax.quiver(kp[::step, 0], kp[::step, 2], fwd[::step, 0], fwd[::step, 2], color=col, angles="xy",
+                          scale_units="xy", scale=2.5, width=0.003, zorder=4)
+            if s.get("start") is not None and traj is not None:
+                st, gl = np.asarray(s["start"]), np.asarray(s["goal"])
+                fl = [fr.info.get("floor_index", 0) for fr in frames_by_seq[s["id"]]]
+                if fl and fl[0] == f:
+                    ax.plot(st[0], st[2], "*", ms=14, color="limegreen", mec="k", zorder=5, label="start")
+                if fl and fl[-1] == f:
+                    ax.plot(gl[0], gl[2], "X", ms=11, color="red", mec="k", zorder=5, label="goal")
+        ax.set_aspect("equal")
+        ax.set_xlabel("world x (m)")
+        ax.set_ylabel("world z (m)")
+        ax.set_title(f"{scene_id}: floor {f}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(out_path, dpi=110)
+    plt.close(fig)
+
+
+def draw_contact_sheet(seq: dict, frames: list, out_path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = min(CONTACT_FRAMES, len(frames))
+    idx = np.linspace(0, len(frames) - 1, n).round().astype(int)
+    valid = np.concatenate([f.depth_m[f.depth_m > 0] for f in frames]) if frames else np.zeros(1)
+    vmax = float(np.percentile(valid, 99)) if valid.size else 1.0
+    fig, axes = plt.subplots(2, n, figsize=(2.4 * n, 4.4), squeeze=False)
+    for c, i in enumerate(idx):
+        fr = frames[i]
+        axes[0, c].imshow(fr.rgb)
+        axes[0, c].set_title(f"#{fr.frame_index} r{fr.info.get('region_id')} f{fr.info.get('floor_index')}", fontsize=8)
+        im = axes[1, c].imshow(np.where(fr.depth_m > 0, fr.depth_m, np.nan), cmap="turbo", vmin=0, vmax=vmax)
+        for r in range(2):
+            axes[r, c].axis("off")
+    fig.colorbar(im, ax=axes[1, :].tolist(), fraction=0.02, label="z-depth (m)")
+    fig.suptitle(f"{seq['id']}: {len(frames)} keyframes, {seq.get('path_length_m', 0):.1f} m path, "
+                 f"regions {seq.get('regions')}", fontsize=10)
+    fig.savefig(out_path, dpi=100)
+    plt.close(fig)
+
+
+def inspect_dataset(dataset_dir, out_dir=None, max_sequences: int = 0) -> Path:
+    dataset = Path(dataset_dir)
+    manifest = read_manifest(dataset)
+    out = Path(out_dir) if out_dir else dataset / "inspect"
+    out.mkdir(parents=True, exist_ok=True)
+    text = summarize(manifest)
+    print(text)
+    (out / "summary.txt").write_text(text + "\n")
+    seqs = manifest["sequences"][:max_sequences] if max_sequences > 0 else manifest["sequences"]
+    by_scene = defaultdict(list)
+    for s in seqs:
+        by_scene[s["scene_id"]].append(s)
+    for scene_id, scene_seqs in by_scene.items():
+        frames = {s["id"]: _read_sequence(dataset, s) for s in scene_seqs}
+        cam_h = float(((manifest.get("config") or {}).get("trajectory") or {}).get("camera_height_m", 1.4))
+        draw_scene_map(dataset, scene_id, scene_seqs, frames, out / f"map_{scene_id}.png", cam_h)
+        for s in scene_seqs:
+            draw_contact_sheet(s, frames[s["id"]], out / f"contact_{s['id']}.png")
+    log.info("pictures in %s", out)
+    return out

@@ -1,0 +1,110 @@
+"""The scene list of a run, and turning one entry into a SceneDescription. Torch-free.
+
+procedural: entry i is preset presets[i % len(presets)] with generator seed scenes.seed + i,
+generated on first use into `<cache_dir>/<key>/` (default cache_dir: `<out>/scenes`). A
+`description.json` written last marks a complete scene folder; reruns reuse it and a folder
+without it (an interrupted generation) is regenerated.
+hm3d: the scenes found by `datagen.scenes.hm3d.discover(root, split)`, sorted by id, optionally
+only those with semantic annotations.
+The list (and so every sequence's global index) depends only on the config, never on which
+array-job shard or worker handles a scene.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Optional
+
+from slamformer.core.io import atomic_write_json
+
+from .config import DatagenConfig
+from .scenes.base import SceneDescription
+
+DESCRIPTION = "description.json"
+_PATH_FIELDS = ("mesh_path", "semantic_txt_path", "semantic_mesh_path", "navmesh_path", "scene_dataset_config")
+
+
+@dataclass(frozen=True)
+class SceneEntry:
+    """One scene of the run's list. key: the stable name used in sequence ids."""
+
+    index: int
+    key: str
+    preset: Optional[str] = None  # procedural
+    seed: Optional[int] = None  # procedural
+    description: Optional[SceneDescription] = None  # hm3d (already on disk)
+
+
+def list_scenes(cfg: DatagenConfig) -> list[SceneEntry]:
+    sc = cfg.scenes
+    if sc.source == "procedural":
+        entries = [SceneEntry(i, f"proc-{sc.presets[i % len(sc.presets)]}-{sc.seed + i}",
+                              preset=sc.presets[i % len(sc.presets)], seed=sc.seed + i) for i in range(sc.count)]
+    elif sc.source == "hm3d":
+        from .scenes.hm3d import discover
+
+        found = sorted(discover(sc.root, sc.split), key=lambda d: d.scene_id)
+        if sc.semantic_only:
+            found = [d for d in found if d.semantic_txt_path is not None]
+        entries = [SceneEntry(i, d.scene_id, description=d) for i, d in enumerate(found)]
+    else:
+        raise ValueError(f"config key 'scenes.source': unknown source '{sc.source}'")
+    if sc.limit > 0:
+        entries = entries[:sc.limit]
+    return entries
+
+
+def cache_dir(cfg: DatagenConfig) -> Path:
+    return Path(cfg.scenes.cache_dir) if cfg.scenes.cache_dir else Path(cfg.out) / "scenes"
+
+
+def _save_description(desc: SceneDescription, folder: Path) -> None:
+    d = {}
+    for f in fields(SceneDescription):
+        v = getattr(desc, f.name)
+        if f.name in _PATH_FIELDS and v is not None:
+            p = Path(v).resolve()
+            try:
+                v = str(p.relative_to(folder.resolve()))
+            except ValueError:
+                v = str(p)
+        d[f.name] = v
+    try:
+        json.dumps(d["metadata"])
+    except TypeError:
+        d["metadata"] = {}
+    atomic_write_json(folder / DESCRIPTION, d)
+
+
+def load_description(folder: Path) -> SceneDescription:
+    path = folder / DESCRIPTION
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: unreadable scene description: {exc}") from None
+    for k in _PATH_FIELDS:
+        if d.get(k) is not None:
+            d[k] = folder / d[k]
+    known = {f.name for f in fields(SceneDescription)}
+    return SceneDescription(**{k: v for k, v in d.items() if k in known})
+
+
+def materialize(entry: SceneEntry, cfg: DatagenConfig) -> SceneDescription:
+    """The scene's description, generating a procedural scene first if it is not cached."""
+    if entry.description is not None:
+        return entry.description
+    folder = cache_dir(cfg) / entry.key
+    if (folder / DESCRIPTION).is_file():
+        return load_description(folder)
+    if folder.exists():  # an interrupted generation: start again
+        shutil.rmtree(folder)
+    from .scenes.procedural import generate
+
+    # the generator writes <dir>/<scene_id>/ with scene_id "proc-<preset>-<seed>" == entry.key
+    params = dict(cfg.scenes.params)
+    params.setdefault("scene_id", entry.key)
+    desc = generate(entry.seed, folder.parent, preset=entry.preset, **params)
+    _save_description(desc, folder)
+    return desc

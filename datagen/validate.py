@@ -1,0 +1,193 @@
+"""`python -m datagen validate DATASET`: read every shard and check it against the manifest.
+
+Per frame: the sample decodes (datagen.shards.decode_sample), its key belongs to the sequence
+the manifest puts in that shard and frames come in order; width, height and K match the
+manifest; cam2world (and the stored planned pose) is rigid with an orthonormal rotation; depth
+is finite and its valid values lie in the configured range. Between consecutive keyframes the
+depth must agree by reprojection: pixels of frame i, unprojected with its depth and pose and
+projected into frame i+1, must land on frame i+1's depth (bilinear, relative tolerance) for most
+pixels that stay in view. A wrong pose or a depth that is not z-depth fails this check.
+Returns the problems, each naming the shard and sample; the CLI exits non-zero if any.
+Must not import torch.
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from slamformer.core.geometry import depth_to_world_points, project_points
+from slamformer.core.logs import progress
+
+from .shards import SHARD_DIR, ShardFormatError, decode_sample, iter_shard, read_manifest
+
+log = logging.getLogger(__name__)
+
+REPROJ_REL_TOL = 0.02  # |z_projected - depth_next| / depth_next
+REPROJ_ABS_TOL = 0.005  # metres, for the millimetre quantisation of depth.png
+REPROJ_MIN_AGREE = 0.5  # share of the co-visible pixels that must agree, per pair (occlusions at
+# door frames make single pairs drop to ~0.65 with correct poses; a wrong pose gives ~0.35)
+REPROJ_MIN_MEDIAN_AGREE = 0.9  # median over a sequence's pairs (correct poses: ~0.99)
+REPROJ_MIN_OVERLAP = 0.2  # consecutive keyframes must share this much of the view
+MAX_PROBLEMS_PER_SEQUENCE = 5
+
+
+def _rigid_problem(T: np.ndarray, what: str) -> str | None:
+    T = np.asarray(T, float)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        return f"{what} is not a finite 4x4 matrix"
+    R = T[:3, :3]
+    err = np.abs(R.T @ R - np.eye(3)).max()
+    if err > 1e-6:
+        return f"{what} rotation is not orthonormal (max |R^T R - I| = {err:.2e})"
+    if abs(np.linalg.det(R) - 1) > 1e-6:
+        return f"{what} rotation has determinant {np.linalg.det(R):.6f}, not +1"
+    if not np.allclose(T[3], [0, 0, 0, 1]):
+        return f"{what} last row is {T[3].tolist()}, not [0, 0, 0, 1]"
+    return None
+
+
+def _bilinear_valid(depth: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear depth at uv (N, 2) where all four neighbours are valid; (values, ok mask)."""
+    h, w = depth.shape
+    u, v = uv[:, 0], uv[:, 1]
+    ok = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1)
+    u0 = np.clip(np.floor(np.where(ok, u, 0)).astype(int), 0, w - 2)
+    v0 = np.clip(np.floor(np.where(ok, v, 0)).astype(int), 0, h - 2)
+    fu, fv = np.where(ok, u, 0) - u0, np.where(ok, v, 0) - v0
+    d00, d01, d10, d11 = depth[v0, u0], depth[v0, u0 + 1], depth[v0 + 1, u0], depth[v0 + 1, u0 + 1]
+    ok &= (d00 > 0) & (d01 > 0) & (d10 > 0) & (d11 > 0)
+    val = (1 - fv) * ((1 - fu) * d00 + fu * d01) + fv * ((1 - fu) * d10 + fu * d11)
+    return val, ok
+
+
+def reprojection_agreement(depth_a, K_a, T_a, depth_b, K_b, T_b, stride: int = 2) -> tuple[float, float]:
+    """(share of frame a's sampled valid pixels that project inside frame b's valid depth,
+    share of those whose projected z agrees with frame b's depth)."""
+    pts = depth_to_world_points(depth_a, K_a, T_a)[::stride, ::stride].reshape(-1, 3)
+    valid = depth_a[::stride, ::stride].reshape(-1) > 0
+    pts = pts[valid]
+    if len(pts) == 0:
+        return 0.0, 0.0
+    uv, z = project_points(pts, K_b, T_b)
+    d, ok = _bilinear_valid(np.asarray(depth_b, np.float64), uv)
+    ok &= z > 0
+    overlap = float(ok.mean())
+    if not ok.any():
+        return overlap, 0.0
+    err = np.abs(z[ok] - d[ok])
+    agree = err <= REPROJ_REL_TOL * d[ok] + REPROJ_ABS_TOL
+    return overlap, float(agree.mean())
+
+
+def validate_sequence(dataset_dir: Path, seq: dict, limits: dict) -> list[str]:
+    problems: list[str] = []
+    shard = Path(dataset_dir) / SHARD_DIR / seq["shard"]
+    if not shard.is_file():
+        return [f"{shard}: shard of sequence '{seq['id']}' is missing"]
+    K_manifest = np.asarray(seq.get("K")) if seq.get("K") is not None else None
+    expected = 0
+    prev = None
+    seen_other_after = False
+    agreements: list[float] = []
+    try:
+        for raw in iter_shard(shard):
+            where = f"{shard.name}: sample '{raw['__key__']}'"
+            try:
+                fr = decode_sample(raw)
+            except ShardFormatError as exc:
+                problems.append(str(exc))
+                continue
+            if fr.sequence_id != seq["id"]:
+                if expected:
+                    seen_other_after = True
+                continue
+            if seen_other_after:
+                problems.append(f"{where}: sequence '{seq['id']}' is interrupted by another sequence in its shard")
+            if fr.frame_index != expected:
+                problems.append(f"{where}: frame {fr.frame_index} out of order (expected {expected})")
+            expected = fr.frame_index + 1
+            problems += [f"{where}: {p}" for p in _frame_problems(fr, seq, K_manifest, limits)]
+            if prev is not None and not problems:
+                overlap, agree = reprojection_agreement(prev.depth_m, prev.K, prev.cam2world, fr.depth_m, fr.K, fr.cam2world)
+                agreements.append(agree)
+                if overlap < REPROJ_MIN_OVERLAP:
+                    problems.append(f"{where}: only {overlap:.0%} of the previous keyframe's pixels are in view "
+                                    f"(consecutive keyframes should overlap)")
+                elif agree < REPROJ_MIN_AGREE:
+                    problems.append(f"{where}: depth disagrees with the previous keyframe by reprojection "
+                                    f"({agree:.0%} of co-visible pixels agree, need {REPROJ_MIN_AGREE:.0%})")
+            prev = fr
+            if len(problems) >= MAX_PROBLEMS_PER_SEQUENCE:
+                problems.append(f"{shard.name}: sequence '{seq['id']}': further checks stopped")
+                return problems
+    except ShardFormatError as exc:
+        problems.append(str(exc))
+    if agreements and np.median(agreements) < REPROJ_MIN_MEDIAN_AGREE:
+        problems.append(f"{shard.name}: sequence '{seq['id']}': consecutive keyframes agree by reprojection on a median "
+                        f"{np.median(agreements):.0%} of co-visible pixels (need {REPROJ_MIN_MEDIAN_AGREE:.0%}): wrong poses or depth?")
+    if expected != seq["num_frames"]:
+        problems.append(f"{shard.name}: sequence '{seq['id']}' has {expected} frames, the manifest says {seq['num_frames']}")
+    return problems
+
+
+def _frame_problems(fr, seq: dict, K_manifest, limits: dict) -> list[str]:
+    out = []
+    info = fr.info
+    h, w = fr.depth_m.shape
+    if (info.get("width"), info.get("height")) != (w, h) or (seq.get("width", w), seq.get("height", h)) != (w, h):
+        out.append(f"size {w}x{h} does not match the json ({info.get('width')}x{info.get('height')}) "
+                   f"or the manifest ({seq.get('width')}x{seq.get('height')})")
+    if K_manifest is not None and not np.allclose(fr.K, K_manifest, atol=1e-9):
+        out.append(f"K {fr.K.tolist()} differs from the manifest's {K_manifest.tolist()}")
+    for T, what in ((fr.cam2world, "cam2world"), (info.get("planned_cam2world"), "planned_cam2world")):
+        if T is None:
+            if what == "planned_cam2world" and limits["synthetic"]:
+                out.append("no planned_cam2world (synthetic frames store the unperturbed pose)")
+            continue
+        p = _rigid_problem(np.asarray(T, float), what)
+        if p:
+            out.append(p)
+    if limits["synthetic"] and "perturbation" not in info:
+        out.append("no perturbation record")
+    if not isinstance(info.get("is_keyframe"), bool):
+        out.append("is_keyframe missing or not a boolean")
+    d = fr.depth_m
+    if not np.isfinite(d).all() or (d < 0).any():
+        out.append("depth holds negative or non-finite values")
+    valid = d > 0
+    if valid.any():
+        lo, hi = float(d[valid].min()), float(d[valid].max())
+        if lo < limits["min_depth_m"] - 1e-3 or hi > limits["max_depth_m"] + 1e-3:
+            out.append(f"valid depth range [{lo:.3f}, {hi:.3f}] m outside [{limits['min_depth_m']}, {limits['max_depth_m']}] m")
+    frac = float(valid.mean())
+    if frac < limits["min_valid_fraction"]:
+        out.append(f"only {frac:.0%} of the depth is valid (need {limits['min_valid_fraction']:.0%})")
+    return out
+
+
+def validate_dataset(dataset_dir, max_sequences: int = 0) -> list[str]:
+    """All problems found (empty = valid)."""
+    dataset_dir = Path(dataset_dir)
+    try:
+        manifest = read_manifest(dataset_dir)
+    except ShardFormatError as exc:
+        return [str(exc)]
+    cfg = manifest.get("config") or {}
+    perturb = cfg.get("perturb") or {}
+    limits = {
+        "synthetic": manifest.get("generator", {}).get("name") == "datagen",
+        # the generator stores depth beyond max_depth_m as invalid; below min_depth_m is allowed
+        # (only the valid fraction counts it) but nothing can be nearer than ~1 cm to a camera
+        # kept min_clearance_m from geometry
+        "min_depth_m": 0.01,
+        "max_depth_m": float(perturb.get("max_depth_m", 65.535)),
+        "min_valid_fraction": max(0.0, float(perturb.get("min_valid_depth_fraction", 0.0)) - 0.01),
+    }
+    sequences = manifest["sequences"][:max_sequences] if max_sequences > 0 else manifest["sequences"]
+    ids = [s["id"] for s in manifest["sequences"]]
+    problems = [f"manifest: sequence id '{i}' listed more than once" for i in sorted({i for i in ids if ids.count(i) > 1})]
+    for seq in progress(sequences, desc="validate"):
+        problems += validate_sequence(dataset_dir, seq, limits)
+    return problems
