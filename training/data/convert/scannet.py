@@ -1,0 +1,53 @@
+"""ScanNet, as pre-processed by the authors (DUSt3R/CUT3R layout). Metric.
+
+    ROOT/scans_train/scene0000_00/new_scene_metadata.npz   `images`: the frame names
+    ROOT/scans_train/scene0000_00/color/<b>.jpg            RGB
+    ROOT/scans_train/scene0000_00/depth/<b>.png            uint16 millimetres
+    ROOT/scans_train/scene0000_00/cam/<b>.npz              `pose` (cam2world 4x4), `intrinsics` (3x3)
+
+`--split train` reads `scans_train/`, `test` (or `val`) `scans_test/`. One scene = one
+sequence, frames in natural name order. A scene without `new_scene_metadata.npz` is skipped.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from .base import (BadScene, Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, dir_size, load_npz,
+                   natural_key, sanitize_id)
+
+SPLIT_DIRS = {"train": "scans_train", "test": "scans_test", "val": "scans_test"}
+
+
+def strip_ext(name) -> str:
+    name = name.decode() if isinstance(name, bytes) else str(name)
+    for ext in (".jpg", ".jpeg", ".png", ".npz"):
+        if name.lower().endswith(ext):
+            return name[: -len(ext)]
+    return name
+
+
+class ScanNetConverter(Converter):
+    name = "scannet"
+    metric = True
+
+    def list_sequences(self):
+        base = self.root / SPLIT_DIRS.get(self.split, self.split)
+        if not base.is_dir():
+            raise ConvertError(f"{base}: missing (ScanNet split folder for --split {self.split})")
+        specs, skipped = [], []
+        for d in sorted((d for d in base.iterdir() if d.is_dir()), key=lambda d: natural_key(d.name)):
+            sid = sanitize_id(f"scannet-{d.name}")
+            if not (d / "new_scene_metadata.npz").is_file():
+                skipped.append({"scene_id": d.name, "sequence_id": sid, "reason": f"{d / 'new_scene_metadata.npz'}: missing"})
+                continue
+            specs.append(SequenceSpec(sid, d.name, dir_size(d), {"dir": str(d)}))
+        return specs, skipped
+
+    def open_sequence(self, spec: SequenceSpec) -> SequenceData:
+        d = Path(spec.args["dir"])
+        meta = load_npz(d / "new_scene_metadata.npz", allow_pickle=True)
+        if "images" not in meta:
+            raise BadScene(f"{d / 'new_scene_metadata.npz'}: no 'images' (has {sorted(meta)})")
+        names = sorted({strip_ext(n) for n in meta["images"]}, key=natural_key)
+        return SequenceData([FrameRef(b, d / "color" / f"{b}.jpg", d / "depth" / f"{b}.png", cam_npz=d / "cam" / f"{b}.npz")
+                             for b in names])

@@ -1,0 +1,73 @@
+"""ScanNet++, as pre-processed by the authors (DUSt3R/CUT3R layout). Metric.
+
+    ROOT/all_metadata.npz                        `scenes`: the scene folder names
+    ROOT/<scene>/new_scene_metadata.npz          `images` ("DSC*" DSLR and "frame*" iPhone names),
+                                                 `intrinsics` (N, 3, 3) (or rows), `trajectories`
+                                                 (N, 4, 4) cam2world, `image_collection`
+                                                 {ref index: [(index, score), ...]}
+    ROOT/<scene>/images/<b>.jpg                  RGB
+    ROOT/<scene>/depth/<b>.png                   uint16 millimetres
+
+One scene = one sequence, frames in natural name order: all "DSC*" (DSLR) frames, then all
+"frame*" (iPhone video) frames. The manifest entry's `frame_groups` gives the stored index
+range of each camera ({"dslr": [start, stop), "iphone": [start, stop)}) so that video-like
+sampling stays within one; `image_collection` becomes `overlap` (see base.py). `--split` is
+not a folder here (all scenes of `all_metadata.npz` are converted).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .arkitscenes import collection_to_overlap, load_scene_metadata
+from .base import (BadScene, Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, dir_size, intrinsics_from_array,
+                   load_npz, natural_key, sanitize_id)
+from .scannet import strip_ext
+
+
+def camera_group(stem: str) -> str:
+    return "dslr" if stem.startswith("DSC") else ("iphone" if stem.startswith("frame") else "other")
+
+
+class ScanNetPPConverter(Converter):
+    name = "scannetpp"
+    metric = True
+
+    def list_sequences(self):
+        meta_path = self.root / "all_metadata.npz"
+        if not meta_path.is_file():
+            raise ConvertError(f"{meta_path}: missing (the ScanNet++ scene list)")
+        try:
+            scenes = load_npz(meta_path, allow_pickle=True)["scenes"]
+        except (BadScene, KeyError) as exc:
+            raise ConvertError(f"{meta_path}: no readable 'scenes': {exc}") from None
+        specs, skipped = [], []
+        for scene in sorted({strip_ext(s) for s in scenes}, key=natural_key):
+            d = self.root / scene
+            sid = sanitize_id(f"scannetpp-{scene}")
+            if not (d / "new_scene_metadata.npz").is_file():
+                skipped.append({"scene_id": scene, "sequence_id": sid, "reason": f"{d / 'new_scene_metadata.npz'}: missing"})
+                continue
+            specs.append(SequenceSpec(sid, scene, dir_size(d), {"dir": str(d)}))
+        return specs, skipped
+
+    def open_sequence(self, spec: SequenceSpec) -> SequenceData:
+        d = Path(spec.args["dir"])
+        meta = load_scene_metadata(d / "new_scene_metadata.npz")
+        stems = [strip_ext(n) for n in meta["images"]]
+        order_src = sorted(range(len(stems)), key=lambda i: natural_key(stems[i]))
+        frames, groups = [], {}
+        for p, i in enumerate(order_src):
+            try:
+                K, K_size = intrinsics_from_array(meta["intrinsics"][i])
+            except ValueError as exc:
+                raise BadScene(f"{d / 'new_scene_metadata.npz'}: {exc}") from None
+            frames.append(FrameRef(stems[i], d / "images" / f"{stems[i]}.jpg", d / "depth" / f"{stems[i]}.png", K=K,
+                                   K_size=K_size, cam2world=np.asarray(meta["trajectories"][i], np.float64),
+                                   camera_file=d / "new_scene_metadata.npz"))
+            groups.setdefault(camera_group(stems[i]), []).append(p)
+        pos = {src: p for p, src in enumerate(order_src)}
+        coll = meta.get("image_collection")
+        overlap = collection_to_overlap(coll, pos) if coll is not None else None
+        return SequenceData(frames, overlap=overlap, frame_groups=groups)
