@@ -14,6 +14,10 @@ __version__ = "0.1.0"
 _LAZY = {
     "SLAMFormer": "slamformer.model",
     "load_pretrained": "slamformer.checkpoint",
+    "SLAMFormerConfig": "slamformer.model",
+    "Frontend": "slamformer.streaming",
+    "Backend": "slamformer.streaming",
+    "KVCache": "slamformer.streaming",
 }
 
 

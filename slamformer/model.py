@@ -266,6 +266,13 @@ class SLAMFormer(nn.Module):
         return frozen
 
 
+def full_mode_input(causal_map_tokens: torch.Tensor, mixed_map_tokens: torch.Tensor) -> torch.Tensor:
+    """Mode 3's input in the published three-mode step: mode 1's map tokens for frames
+    [0, N//2) and mode 2's for [N//2, N)."""
+    split = causal_map_tokens.shape[1] // 2
+    return torch.cat([causal_map_tokens[:, :split], mixed_map_tokens[:, split:]], dim=1)
+
+
 def slamformer_tiny(**overrides) -> SLAMFormer:
     return SLAMFormer(SLAMFormerConfig.named("tiny", **overrides))
 
