@@ -470,3 +470,23 @@ def test_geodesic_properties_random_pairs(backend, nav_sim):
         assert np.isfinite(geo)
         assert geo >= np.linalg.norm(b - a) - 1e-6
         assert geo == pytest.approx(_polyline_length(path), rel=1e-3, abs=1e-3)
+
+
+def test_builtin_mipmaps_filter_distant_texture(tmp_path):
+    """A one-texel black/white checker seen from far (32 texels per pixel) renders as its mean
+    grey with mipmaps; without them single texels alias into black and white pixels."""
+    from datagen.sim.raycast import RayCaster
+    from datagen.sim.render_mesh import load_render_mesh
+
+    checker = ((np.indices((256, 256)).sum(axis=0) % 2) * 255).astype(np.uint8)
+    image = Image.fromarray(np.repeat(checker[..., None], 3, axis=2))
+    wall = _planar_uv_box([8.0, 8.0, 0.01], [0, 0, 5.0], image)  # UV 1 unit = 1 m = 256 texels
+    path = tmp_path / "checker.glb"
+    trimesh.Scene(wall).export(str(path))
+    mesh = load_render_mesh(path)
+    K = make_intrinsics(40.0, 40.0, 15.5, 15.5)  # 5 m / 40 px = 0.125 m = 32 texels per pixel
+    filtered, depth = RayCaster(mesh).render(K, 32, 32, np.eye(4))
+    aliased, _ = RayCaster(mesh, mipmaps=False).render(K, 32, 32, np.eye(4))
+    assert (depth > 0).all()
+    assert np.abs(filtered.astype(float) - 127.5).max() < 3
+    assert aliased.astype(float).std() > 60

@@ -43,12 +43,17 @@ def _camera_rays(fx, fy, cx, cy, skew, width, row0, row1, rot, dirs_out):
 
 
 @numba.njit(nogil=True, cache=True)
-def _shade(prim, bu, bv, tfar, faces, uv, vertex_colors, face_colors, face_material,
-           material_kind, material_texture, material_factor, tex_data, tex_offset, tex_width,
-           tex_height, rgb_out, depth_out):
+def _shade(prim, bu, bv, tfar, dirs, normals, pixel_angle, faces, vertex_colors, face_colors,
+           face_attr, material_kind, material_texture, material_factor,
+           tex_data, tex_offset, tex_width, tex_height, tex_levels, rgb_out, depth_out):
     """Colour and z-depth of each ray's hit; misses get depth 0 and black.
 
     Embree's barycentrics: hit = (1 - u - v) * p0 + u * p1 + v * p2.
+    Mip level: the pixel covers about z * pixel_angle metres of a fronto-parallel plane at depth z
+    (exact for any pixel of a pinhole), divided by sqrt(cos) of the incidence angle as an
+    isotropic compromise for tilted surfaces; the level is the nearest one to
+    log2(footprint * texels per metre), as GL's NEAREST_MIPMAP selection (pixel_angle <= 0
+    disables mipmapping).
     Textures are sampled bilinearly with wrap-around (glTF's default REPEAT), texel centres at
     half-integers, row = (1 - v) * height (trimesh's V points up, images start at the top).
     """
@@ -65,18 +70,32 @@ def _shade(prim, bu, bv, tfar, faces, uv, vertex_colors, face_colors, face_mater
         b1 = bu[i]
         b2 = bv[i]
         b0 = 1.0 - b1 - b2
-        i0 = faces[f, 0]
-        i1 = faces[f, 1]
-        i2 = faces[f, 2]
-        m = face_material[f]
+        m = int(face_attr[f, 7])
         kind = material_kind[m]
         if kind == 1:  # KIND_TEXTURE
             t = material_texture[m]
-            w = tex_width[t]
-            h = tex_height[t]
-            off = tex_offset[t]
-            tu = b0 * uv[i0, 0] + b1 * uv[i1, 0] + b2 * uv[i2, 0]
-            tv = b0 * uv[i0, 1] + b1 * uv[i1, 1] + b2 * uv[i2, 1]
+            lvl = 0
+            if pixel_angle > 0.0:
+                dx = dirs[i, 0]
+                dy = dirs[i, 1]
+                dz = dirs[i, 2]
+                nx = normals[i, 0]
+                ny = normals[i, 1]
+                nz = normals[i, 2]
+                den = math.sqrt((dx * dx + dy * dy + dz * dz) * (nx * nx + ny * ny + nz * nz))
+                cos_inc = abs(dx * nx + dy * ny + dz * nz) / den if den > 0.0 else 1.0
+                if cos_inc < 0.05:
+                    cos_inc = 0.05
+                texels = tfar[i] * pixel_angle * face_attr[f, 6] / math.sqrt(cos_inc)
+                if texels > 1.4142135:
+                    lvl = int(math.floor(math.log2(texels) + 0.5))
+                    if lvl > tex_levels[t] - 1:
+                        lvl = tex_levels[t] - 1
+            w = tex_width[t, lvl]
+            h = tex_height[t, lvl]
+            off = tex_offset[t, lvl]
+            tu = b0 * face_attr[f, 0] + b1 * face_attr[f, 2] + b2 * face_attr[f, 4]
+            tv = b0 * face_attr[f, 1] + b1 * face_attr[f, 3] + b2 * face_attr[f, 5]
             x = tu * w - 0.5
             y = (1.0 - tv) * h - 0.5
             xf = math.floor(x)
@@ -107,6 +126,9 @@ def _shade(prim, bu, bv, tfar, faces, uv, vertex_colors, face_colors, face_mater
                     val = 255.0
                 rgb_out[i, c] = np.uint8(val)
         elif kind == 2:  # KIND_VERTEX_COLOR
+            i0 = faces[f, 0]
+            i1 = faces[f, 1]
+            i2 = faces[f, 2]
             for c in range(3):
                 val = (b0 * vertex_colors[i0, c] + b1 * vertex_colors[i1, c] + b2 * vertex_colors[i2, c]) + 0.5
                 if val > 255.0:
@@ -150,13 +172,15 @@ class RayCaster:
     """Renders a RenderMesh: `rgb, depth = caster.render(K, width, height, cam2world)`.
 
     threads: row bands rendered in parallel (1 = the calling thread only).
+    mipmaps: pick the texture level from the pixel footprint (False: always full resolution).
     """
 
-    def __init__(self, mesh: RenderMesh, threads: int = 1):
+    def __init__(self, mesh: RenderMesh, threads: int = 1, mipmaps: bool = True):
         from embreex import mesh_construction, rtcore_scene
 
         self.mesh = mesh
         self.threads = max(1, int(threads))
+        self.mipmaps = bool(mipmaps)
         # robust=False: about 5-10 % faster, and primary rays from inside a room do not graze
         # edges often enough to matter (the conformance tests check surface accuracy).
         self._scene = rtcore_scene.EmbreeScene()
@@ -182,9 +206,10 @@ class RayCaster:
                      np.ascontiguousarray(cam2world[:3, :3]), dirs)
         hit = self._scene.run(origins, dirs, output=1)
         m = self.mesh
-        _shade(hit["primID"], hit["u"], hit["v"], hit["tfar"], m.faces, m.uv, m.vertex_colors,
-               m.face_colors, m.face_material, m.material_kind, m.material_texture,
-               m.material_factor, m.tex_data, m.tex_offset, m.tex_width, m.tex_height,
+        pixel_angle = 1.0 / np.sqrt(K[0, 0] * K[1, 1]) if self.mipmaps else 0.0
+        _shade(hit["primID"], hit["u"], hit["v"], hit["tfar"], dirs, hit["Ng"], pixel_angle, m.faces,
+               m.vertex_colors, m.face_colors, m.face_attr, m.material_kind, m.material_texture,
+               m.material_factor, m.tex_data, m.tex_offset, m.tex_width, m.tex_height, m.tex_levels,
                rgb[row0 * width:row1 * width], depth[row0 * width:row1 * width])
 
     def render(self, K: np.ndarray, width: int, height: int, cam2world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -8,6 +8,12 @@ buffer. Node transforms are applied, so vertices are in the world frame (glTF Y-
 
 UV convention: trimesh flips glTF's V on load (v points up, OBJ style) while images are stored
 top row first, so texel row = (1 - v) * height.
+
+Each texture is stored with its mipmap pyramid (2x2 box-filtered levels down to 1 pixel), and
+each textured triangle with its texel density (level-0 texels per metre of surface): ray casting
+has no screen-space derivatives, so the shading kernel picks the level from the pixel's
+footprint on the surface. Without it distant surfaces alias, and fetching full-resolution
+texels scattered over tens of megabytes per frame costs more than the ray casting.
 """
 from __future__ import annotations
 
@@ -31,27 +37,31 @@ DEFAULT_COLOR = (180, 180, 180)  # geometry with no material at all
 class RenderMesh:
     """One triangle soup with everything needed to shade a hit.
 
-    vertices (V, 3) float32 world frame; faces (F, 3) int32; uv (V, 2) float32 (zeros where a
-    geometry has none); vertex_colors (V, 3) uint8; face_colors (F, 3) uint8;
+    vertices (V, 3) float32 world frame; faces (F, 3) int32; vertex_colors (V, 3) uint8;
+    face_colors (F, 3) uint8;
     face_material (F,) int32 into the material arrays: material_kind (M,) int32,
     material_texture (M,) int32 texture index (-1 for none), material_factor (M, 3) float32 in
-    [0, 1]; textures: tex_data flat uint8 RGB, tex_offset (T,) int64 into it, tex_width /
-    tex_height (T,) int32.
+    [0, 1]; face_attr (F, 8) float32: the three corners' UVs (u0 v0 u1 v1 u2 v2, zeros where
+    untextured), the level-0 texel density in texels per metre, the material id; packed into one
+    32-byte record because the shading kernel's cost is its random reads per hit triangle;
+    textures with mip levels: tex_data flat uint8 RGB, tex_offset (T, L) int64 into it,
+    tex_width / tex_height (T, L) int32 per level, tex_levels (T,) int32 level counts.
     """
 
     vertices: np.ndarray
     faces: np.ndarray
-    uv: np.ndarray
     vertex_colors: np.ndarray
     face_colors: np.ndarray
     face_material: np.ndarray
     material_kind: np.ndarray
     material_texture: np.ndarray
     material_factor: np.ndarray
+    face_attr: np.ndarray
     tex_data: np.ndarray
     tex_offset: np.ndarray
     tex_width: np.ndarray
     tex_height: np.ndarray
+    tex_levels: np.ndarray
 
     @property
     def num_faces(self) -> int:
@@ -81,6 +91,34 @@ def _image_to_rgb(image) -> np.ndarray:
     if arr.dtype != np.uint8:
         arr = np.clip(arr * (255.0 if arr.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
     return np.ascontiguousarray(arr[..., :3])
+
+
+MAX_MIP_LEVELS = 16  # 32768-pixel textures at most
+
+
+def mip_pyramid(image: np.ndarray) -> list[np.ndarray]:
+    """Level 0 = image (H, W, 3) uint8, then 2x2 box-filtered halvings down to 1 pixel."""
+    from PIL import Image
+
+    levels = [image]
+    pil = Image.fromarray(image)
+    while max(levels[-1].shape[:2]) > 1 and len(levels) < MAX_MIP_LEVELS:
+        h, w = levels[-1].shape[:2]
+        pil = pil.resize((max(1, w // 2), max(1, h // 2)), Image.BOX)
+        levels.append(np.ascontiguousarray(np.asarray(pil)))
+    return levels
+
+
+def texel_density(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(F,) level-0 texels per metre of each triangle: sqrt(texel area / surface area)."""
+    p = vertices[faces]
+    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    t = uv[faces].astype(np.float64) * [width, height]
+    e1, e2 = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+    tex_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        density = np.sqrt(tex_area / area)
+    return np.where(np.isfinite(density), density, 0.0).astype(np.float32)
 
 
 def _material_of(geom):
@@ -126,7 +164,7 @@ def from_trimesh_scene(scene) -> RenderMesh:
 
     if isinstance(scene, trimesh.Trimesh):
         scene = trimesh.Scene(scene)
-    verts, faces, uvs, vcols, fcols, fmats = [], [], [], [], [], []
+    verts, faces, attrs, vcols, fcols, fmats = [], [], [], [], [], []
     kinds, tex_ids, factors = [], [], []
     textures: list[np.ndarray] = []
     tex_index_of: dict[int, int] = {}  # id(PIL image) -> texture index; parts often share one
@@ -149,38 +187,54 @@ def from_trimesh_scene(scene) -> RenderMesh:
                 tex_index_of[key] = len(textures)
                 textures.append(_image_to_rgb(image))
             tex_id = tex_index_of[key]
+        attr = np.zeros((len(f), 8), np.float32)
+        attr[:, 7] = mat_id
+        if kind == KIND_TEXTURE:
             uv = np.asarray(geom.visual.uv, dtype=np.float32)
-        else:
-            uv = np.zeros((len(v), 2), np.float32)
+            th, tw = textures[tex_id].shape[:2]
+            attr[:, :6] = uv[f].reshape(-1, 6)
+            attr[:, 6] = texel_density(v, f, uv, tw, th)
         kinds.append(kind)
         tex_ids.append(tex_id)
         factors.append(factor.astype(np.float32) / 255.0)
         verts.append(v.astype(np.float32))
         faces.append((f + n_vert).astype(np.int32))
-        uvs.append(uv)
+        attrs.append(attr)
         vcols.append(vc if vc is not None else np.zeros((len(v), 3), np.uint8))
         fcols.append(fc if fc is not None else np.broadcast_to(factor, (len(f), 3)).astype(np.uint8))
         fmats.append(np.full(len(f), mat_id, np.int32))
         n_vert += len(v)
     if not faces:
         raise ValueError("scene has no triangles")
-    sizes = [t.size for t in textures]
-    tex_offset = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64) if textures else np.zeros(0, np.int64)
-    tex_data = np.concatenate([t.reshape(-1) for t in textures]) if textures else np.zeros(3, np.uint8)
+    n_tex = len(textures)
+    tex_offset = np.zeros((n_tex, MAX_MIP_LEVELS), np.int64)
+    tex_width = np.ones((n_tex, MAX_MIP_LEVELS), np.int32)
+    tex_height = np.ones((n_tex, MAX_MIP_LEVELS), np.int32)
+    tex_levels = np.zeros(n_tex, np.int32)
+    chunks, pos = [], 0
+    for t, image in enumerate(textures):
+        for lvl, level in enumerate(mip_pyramid(image)):
+            tex_offset[t, lvl] = pos
+            tex_height[t, lvl], tex_width[t, lvl] = level.shape[:2]
+            chunks.append(level.reshape(-1))
+            pos += level.size
+            tex_levels[t] = lvl + 1
+    tex_data = np.concatenate(chunks) if chunks else np.zeros(3, np.uint8)
     return RenderMesh(
         vertices=np.ascontiguousarray(np.concatenate(verts)),
         faces=np.ascontiguousarray(np.concatenate(faces)),
-        uv=np.ascontiguousarray(np.concatenate(uvs)),
         vertex_colors=np.ascontiguousarray(np.concatenate(vcols)),
         face_colors=np.ascontiguousarray(np.concatenate(fcols)),
         face_material=np.ascontiguousarray(np.concatenate(fmats)),
         material_kind=np.asarray(kinds, np.int32),
         material_texture=np.asarray(tex_ids, np.int32),
         material_factor=np.ascontiguousarray(np.stack(factors).astype(np.float32)),
+        face_attr=np.ascontiguousarray(np.concatenate(attrs)),
         tex_data=tex_data,
         tex_offset=tex_offset,
-        tex_width=np.asarray([t.shape[1] for t in textures], np.int32),
-        tex_height=np.asarray([t.shape[0] for t in textures], np.int32),
+        tex_width=tex_width,
+        tex_height=tex_height,
+        tex_levels=tex_levels,
     )
 
 
@@ -207,5 +261,5 @@ def load_render_mesh(path: str | Path) -> RenderMesh:
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from exc
     log.info("%s: %d triangles, %d materials, %d textures", path.name, mesh.num_faces,
-             len(mesh.material_kind), len(mesh.tex_width))
+             len(mesh.material_kind), len(mesh.tex_levels))
     return mesh

@@ -1,0 +1,292 @@
+"""Builtin-backend RGB + z-depth rendering speed (frames per second) on CPU.
+
+Scenes: a procedural multi-room scene (datagen.scenes.procedural when present, else a textured
+multi-room scene built here) and dense textured meshes of ~1 M and ~2 M triangles (tessellated
+rooms with many textured parts, like HM3D's glb release). Resolutions 224x224 and 518x392,
+random camera poses inside the rooms, an off-centre principal point with fx != fy.
+
+Throughput is measured with both cores used as RENDERING.md recommends: P processes, each with
+its own single-threaded simulator, rendering their share of the frames at the same time
+(fps = all frames / wall time). One process alone is reported too.
+
+Reference points (habitat-sim 0.2.2 on llvmpipe, same 2-core machine, RGB + depth):
+72 fps (224x224) and 36 fps (518x392) on a 128k-triangle scene; 7.0 and 6.6 fps on 2 M.
+Ratios are printed against the 128k reference for the procedural scene and against the 2 M
+reference for the dense meshes (no 1 M reference was measured: the 2 M one is the closest).
+
+    OPENBLAS_NUM_THREADS=1 python benchmarks/render.py [--frames 60] [--processes 2]
+
+Writes benchmarks/results/render.json and render.md.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # spinning BLAS threads steal the other core
+
+import argparse
+import json
+import logging
+import multiprocessing as mp
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from slamformer.core.io import atomic_write_json, atomic_write_text  # noqa: E402
+from slamformer.core.logs import add_logging_args, setup_logging  # noqa: E402
+
+log = logging.getLogger("benchmarks.render")
+
+RESOLUTIONS = [(224, 224), (518, 392)]
+REFERENCE_FPS = {  # habitat-sim 0.2.2, llvmpipe, this machine
+    "128k": {"224x224": 72.0, "518x392": 36.0},
+    "2M": {"224x224": 7.0, "518x392": 6.6},
+}
+
+
+# ------------------------------------------------------------------ scenes
+def _grid_quad(origin, du, dv, n_u, n_v):
+    """A planar grid of n_u x n_v quads (2 triangles each) with UV = metres along du, dv."""
+    iu, iv = np.meshgrid(np.arange(n_u + 1), np.arange(n_v + 1), indexing="ij")
+    su, sv = iu / n_u, iv / n_v
+    verts = origin + su.reshape(-1, 1) * du + sv.reshape(-1, 1) * dv
+    uv = np.c_[su.reshape(-1) * np.linalg.norm(du), sv.reshape(-1) * np.linalg.norm(dv)]
+    idx = (iu * (n_v + 1) + iv)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    faces = np.concatenate([np.c_[a, b, c], np.c_[a, c, d]])
+    return verts, faces, uv
+
+
+def _texture(rng, size=1024):
+    from PIL import Image
+
+    small = rng.integers(0, 255, (size // 16, size // 16, 3)).astype(np.uint8)
+    img = np.asarray(Image.fromarray(small).resize((size, size), Image.BILINEAR)).copy()
+    img[::64] = 255  # a grid of lines: high-frequency detail as in real scans
+    img[:, ::64] = 255
+    return Image.fromarray(img)
+
+
+def build_dense_scene(path: Path, target_faces: int, seed: int = 0) -> int:
+    """Two rooms side by side (8 x 3 x 6 m each) with tessellated walls, floor and ceiling and
+    rows of textured spheres, ~target_faces triangles in parts of 8 materials. Returns the count."""
+    import trimesh
+
+    rng = np.random.default_rng(seed)
+    textures = [_texture(rng) for _ in range(8)]
+    parts = []
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.35)  # 5120 faces
+    n_spheres = 40
+    budget = max(target_faces - n_spheres * len(sphere.faces), 10000)
+    # 2 rooms x (floor, ceiling, 4 walls) surfaces, split into 2x2 parts each: 48 parts.
+    surfaces = []
+    for x0 in (0.0, 8.0):
+        surfaces += [
+            (np.array([x0, 0, 0]), np.array([8.0, 0, 0]), np.array([0, 0, 6.0])),  # floor
+            (np.array([x0, 3, 0]), np.array([0, 0, 6.0]), np.array([8.0, 0, 0])),  # ceiling
+            (np.array([x0, 0, 0]), np.array([0, 3.0, 0]), np.array([8.0, 0, 0])),  # z = 0 wall
+            (np.array([x0, 0, 6]), np.array([8.0, 0, 0]), np.array([0, 3.0, 0])),  # z = 6 wall
+            (np.array([x0, 0, 0]), np.array([0, 0, 6.0]), np.array([0, 3.0, 0])),  # x = x0 wall
+            (np.array([x0 + 8, 0, 0]), np.array([0, 3.0, 0]), np.array([0, 0, 6.0])),
+        ]
+    area = sum(np.linalg.norm(du) * np.linalg.norm(dv) for _, du, dv in surfaces)
+    quads_per_m2 = budget / 2 / area
+    for k, (o, du, dv) in enumerate(surfaces):
+        for i in range(2):
+            for j in range(2):
+                po, pdu, pdv = o + i * du / 2 + j * dv / 2, du / 2, dv / 2
+                lu, lv = np.linalg.norm(pdu), np.linalg.norm(pdv)
+                s = np.sqrt(quads_per_m2)
+                v, f, uv = _grid_quad(po, pdu, pdv, max(1, round(lu * s)), max(1, round(lv * s)))
+                uv = uv + [i * lu, j * lv]  # continuous 1 m UV patches across parts
+                mat = trimesh.visual.material.PBRMaterial(baseColorTexture=textures[(4 * k + 2 * i + j) % 8],
+                                                          baseColorFactor=[255, 255, 255, 255])
+                parts.append(trimesh.Trimesh(v, f, visual=trimesh.visual.TextureVisuals(uv=uv, material=mat), process=False))
+    for s_i in range(n_spheres):
+        m = sphere.copy()
+        m.apply_translation([1.0 + (s_i % 10) * 1.5, 0.35 + (s_i // 20) * 1.5, 1.0 + ((s_i // 10) % 2) * 4.0])
+        uv = np.c_[m.vertices[:, 0] + m.vertices[:, 2], m.vertices[:, 1]]
+        mat = trimesh.visual.material.PBRMaterial(baseColorTexture=textures[s_i % 8], baseColorFactor=[255, 255, 255, 255])
+        m.visual = trimesh.visual.TextureVisuals(uv=uv, material=mat)
+        parts.append(m)
+    scene = trimesh.Scene()
+    for i, p in enumerate(parts):
+        scene.add_geometry(p, geom_name=f"part{i:03d}")
+    scene.export(str(path))
+    return int(sum(len(p.faces) for p in parts))
+
+
+def dense_poses(n: int, seed: int) -> list[np.ndarray]:
+    """Cameras at 1-2 m height inside either room, looking roughly horizontally."""
+    rng = np.random.default_rng(seed)
+    poses = []
+    for _ in range(n):
+        x0 = rng.choice([0.0, 8.0])
+        eye = np.array([x0 + rng.uniform(0.5, 7.5), rng.uniform(1.0, 2.0), rng.uniform(0.5, 5.5)])
+        yaw, pitch = rng.uniform(0, 2 * np.pi), rng.uniform(-0.4, 0.3)
+        fwd = np.array([np.cos(yaw) * np.cos(pitch), np.sin(pitch), np.sin(yaw) * np.cos(pitch)])
+        poses.append(_look(eye, fwd))
+    return poses
+
+
+def _look(eye, fwd):
+    z = fwd / np.linalg.norm(fwd)
+    x = np.cross(z, [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(z, x), z, eye
+    return T
+
+
+def procedural_scene(out_dir: Path):
+    """(SceneDescription, name) from datagen.scenes.procedural, or None where it is absent."""
+    try:
+        from datagen.scenes.procedural import generate
+    except ImportError:
+        return None
+    return generate(0, out_dir), "procedural"
+
+
+def scene_poses(sim, n: int, seed: int) -> list[np.ndarray]:
+    """Poses for a scene we did not build: navigable points + 1.5 m, else points in the bounds."""
+    rng = np.random.default_rng(seed)
+    try:
+        floor = sim.sample_navigable(n, rng)
+        eyes = floor + [0.0, 1.5, 0.0]
+    except Exception as exc:  # navigation missing or failing: fall back to the bounding box
+        log.warning("no navigable points (%s); sampling poses in the mesh bounds", exc)
+        lo, hi = sim.mesh.vertices.min(0), sim.mesh.vertices.max(0)
+        eyes = rng.uniform(lo + 0.3 * (hi - lo), hi - 0.3 * (hi - lo), (n, 3))
+    poses = []
+    for eye in eyes:
+        yaw, pitch = rng.uniform(0, 2 * np.pi), rng.uniform(-0.4, 0.2)
+        poses.append(_look(eye, np.array([np.cos(yaw) * np.cos(pitch), np.sin(pitch), np.sin(yaw) * np.cos(pitch)])))
+    return poses
+
+
+def intrinsics(width: int, height: int) -> np.ndarray:
+    # ~70 degree horizontal FoV, off-centre principal point, fx != fy: the general case.
+    fx = width / (2 * np.tan(np.radians(35)))
+    return np.array([[fx, 0, width * 0.47], [0, fx * 1.02, height * 0.53], [0, 0, 1.0]])
+
+
+# ------------------------------------------------------------------ timing
+def _worker(mesh_path, poses_bytes, width, height, frames, barrier, queue):
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    from datagen.scenes.base import SceneDescription
+    from datagen.sim import open_scene
+
+    poses = np.frombuffer(poses_bytes).reshape(-1, 4, 4)
+    K = intrinsics(width, height)
+    with open_scene(SceneDescription("bench", Path(mesh_path))) as sim:
+        for T in poses[:3]:  # warm-up: BVH build, kernel load, buffers
+            sim.render(K, width, height, T)
+        barrier.wait()
+        t0 = time.perf_counter()
+        hits = 0.0
+        for i in range(frames):
+            _, depth = sim.render(K, width, height, poses[i % len(poses)])
+            hits += float((depth > 0).mean())
+        t1 = time.perf_counter()
+    queue.put((t0, t1, frames, hits / frames))
+
+
+def measure(mesh_path: Path, poses, width, height, frames_per_proc, processes) -> dict:
+    ctx = mp.get_context("spawn")  # fresh interpreters: no inherited Embree/numba threads
+    barrier = ctx.Barrier(processes)
+    queue = ctx.Queue()
+    poses_bytes = np.ascontiguousarray(np.stack(poses), dtype=np.float64).tobytes()
+    procs = [ctx.Process(target=_worker, args=(str(mesh_path), poses_bytes, width, height, frames_per_proc,
+                                               barrier, queue)) for _ in range(processes)]
+    for p in procs:
+        p.start()
+    results = [queue.get() for _ in procs]
+    for p in procs:
+        p.join()
+    start = min(r[0] for r in results)
+    end = max(r[1] for r in results)
+    frames = sum(r[2] for r in results)
+    return {"fps": frames / (end - start), "frames": frames, "processes": processes,
+            "hit_fraction": float(np.mean([r[3] for r in results]))}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--frames", type=int, default=60, help="frames per process per measurement")
+    parser.add_argument("--processes", type=int, default=2)
+    parser.add_argument("--sizes", default="1000000,2000000", help="dense mesh triangle counts")
+    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
+    add_logging_args(parser)
+    args = parser.parse_args(argv)
+    setup_logging(args.quiet, args.verbose)
+
+    from datagen.scenes.base import SceneDescription
+    from datagen.sim import open_scene
+
+    results = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
+               "backend": "builtin", "processes": args.processes, "frames_per_process": args.frames,
+               "reference_fps_habitat_0.2.2_llvmpipe": REFERENCE_FPS, "scenes": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        scenes = []
+        proc = procedural_scene(tmp / "procedural")
+        if proc is not None:
+            desc, name = proc
+            with open_scene(desc) as sim:
+                n_faces = sim.mesh.num_faces
+                poses = scene_poses(sim, 20, seed=1)
+            scenes.append((name, desc.mesh_path, n_faces, poses, "128k"))
+        else:
+            path = tmp / "multiroom.glb"
+            n_faces = build_dense_scene(path, 130_000, seed=1)
+            scenes.append(("multiroom-128k", path, n_faces, dense_poses(20, seed=1), "128k"))
+        for target in (int(s) for s in args.sizes.split(",")):
+            path = tmp / f"dense-{target}.glb"
+            t0 = time.perf_counter()
+            n_faces = build_dense_scene(path, target, seed=2)
+            log.info("built %s (%d triangles) in %.1f s", path.name, n_faces, time.perf_counter() - t0)
+            scenes.append((f"dense-{n_faces / 1e6:.1f}M", path, n_faces, dense_poses(20, seed=2), "2M"))
+
+        for name, path, n_faces, poses, ref_key in scenes:
+            t0 = time.perf_counter()
+            with open_scene(SceneDescription(name, path)) as sim:
+                load_s = time.perf_counter() - t0
+            entry = {"scene": name, "triangles": n_faces, "load_s": round(load_s, 2), "reference": ref_key, "results": {}}
+            for width, height in RESOLUTIONS:
+                key = f"{width}x{height}"
+                multi = measure(path, poses, width, height, args.frames, args.processes)
+                single = measure(path, poses, width, height, args.frames, 1)
+                ref = REFERENCE_FPS[ref_key][key]
+                entry["results"][key] = {"fps": round(multi["fps"], 1), "fps_1_process": round(single["fps"], 1),
+                                         "reference_fps": ref, "ratio": round(multi["fps"] / ref, 2),
+                                         "hit_fraction": round(multi["hit_fraction"], 3)}
+                print(f"{name:>16s} ({n_faces:>9,d} tris) {key:>8s}: {multi['fps']:7.1f} fps "
+                      f"({args.processes} proc), {single['fps']:6.1f} fps (1 proc); "
+                      f"habitat ref {ref:5.1f} -> x{multi['fps'] / ref:.2f}", flush=True)
+            results["scenes"].append(entry)
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(args.out / "render.json", results)
+    lines = ["# Builtin backend render speed (RGB + z-depth)", "",
+             f"{args.processes} processes x 1 thread, {args.frames} frames each, on {os.cpu_count()} CPUs; "
+             "reference: habitat-sim 0.2.2 on llvmpipe, same machine (128k reference for the procedural "
+             "scene, 2M reference for the dense meshes).", "",
+             "| scene | triangles | resolution | fps | fps (1 process) | habitat ref | ratio |", "|---|---|---|---|---|---|---|"]
+    for e in results["scenes"]:
+        for key, r in e["results"].items():
+            lines.append(f"| {e['scene']} | {e['triangles']:,} | {key} | {r['fps']} | {r['fps_1_process']} | "
+                         f"{r['reference_fps']} | {r['ratio']}x |")
+    atomic_write_text(args.out / "render.md", "\n".join(lines) + "\n")
+    print(f"wrote {args.out / 'render.json'} and render.md")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
