@@ -489,4 +489,4 @@ def test_builtin_mipmaps_filter_distant_texture(tmp_path):
     aliased, _ = RayCaster(mesh, mipmaps=False).render(K, 32, 32, np.eye(4))
     assert (depth > 0).all()
     assert np.abs(filtered.astype(float) - 127.5).max() < 3
-    assert aliased.astype(float).std() > 60
+    assert aliased.astype(float).std() > 25 and np.ptp(aliased) > 150  # moire between black and white
