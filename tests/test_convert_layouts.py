@@ -191,13 +191,19 @@ def build_hypersim(root: Path, rng) -> Expect:
             info = write_png_rgb(d / f"{b}rgb.png", random_rgb(rng))
             depth_m = random_depth(rng)
             depth_m[5, 5] = np.nan  # non-finite source depth -> invalid
+            if sub == "cam_00" and i == 3:
+                T = np.zeros((4, 4))  # a placeholder pose: finite but not rigid
             save_cam(d / f"{b}cam.npz", K, T)
+            if sub == "cam_00" and i == 3:
+                np.save(d / f"{b}depth.npy", depth_m)
+                continue
             if sub == "cam_01" and i == 2:
                 continue  # no depth file
             np.save(d / f"{b}depth.npy", depth_m)
             frames.append(frame(f"{i:06d}", info, np.nan_to_num(depth_m, nan=0.0), K, T, depth_member="depth.npy"))
         exp.sequences[f"hypersim-{scene}-{sub}"] = frames
     exp.bad["hypersim-ai_001_001-cam_01"] = {"missing_file": 1}
+    exp.bad["hypersim-ai_001_001-cam_00"] = {"invalid_pose": 1}
     return exp
 
 

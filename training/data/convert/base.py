@@ -6,7 +6,7 @@ sequences of a split with a size estimate, `open_sequence` lists one sequence's 
 module does the rest, identically for every layout:
 
 - loads and checks each frame; a bad frame (missing file, unreadable image or depth, missing or
-  non-finite pose, bad intrinsics, empty or all-invalid depth, rgb/depth size mismatch) is
+  non-finite or non-rigid pose, bad intrinsics, empty or all-invalid depth, rgb/depth size mismatch) is
   skipped, counted by reason and logged with the file it concerns, never dropped silently;
   a bad sequence (missing or unreadable metadata, no valid frame) is skipped with a reason;
 - RGB JPEG (and 8-bit RGB PNG) bytes are copied through unchanged: no re-encode, lossless;
@@ -75,6 +75,7 @@ MAX_EXAMPLES = 20
 MISSING_FILE = "missing_file"
 MISSING_POSE = "missing_pose"
 NONFINITE_POSE = "nonfinite_pose"
+INVALID_POSE = "invalid_pose"  # finite but not a rigid transform (e.g. an all-zero placeholder)
 BAD_INTRINSICS = "bad_intrinsics"
 UNREADABLE_IMAGE = "unreadable_image"
 UNREADABLE_DEPTH = "unreadable_depth"
@@ -430,6 +431,10 @@ class Converter:
             cam_file = ref.camera_file or ref.rgb
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise BadFrame(NONFINITE_POSE, cam_file, "cam2world is not a finite 4x4")
+        R = T[:3, :3]
+        if (np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0
+                or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-6):
+            raise BadFrame(INVALID_POSE, cam_file, "cam2world is not a rigid transform (rotation not orthonormal or bottom row not 0 0 0 1)")
         if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise BadFrame(BAD_INTRINSICS, cam_file, f"K = {K.tolist()}")
         rgb_ext, rgb_bytes, w, h = _rgb_member(ref.rgb)
@@ -463,7 +468,9 @@ class Converter:
 def plan_shards(specs: list[SequenceSpec], shard_size_mb: float) -> list[list[SequenceSpec]]:
     """Consecutive sequences packed greedily into shards of at most `shard_size_mb` estimated
     source bytes (a larger sequence gets a shard of its own). Deterministic."""
-    limit = max(1.0, float(shard_size_mb)) * 1024 * 1024
+    if not shard_size_mb > 0:
+        raise ConvertError(f"--shard-size-mb must be > 0, got {shard_size_mb}")
+    limit = float(shard_size_mb) * 1024 * 1024
     shards_: list[list[SequenceSpec]] = []
     current: list[SequenceSpec] = []
     size = 0
@@ -536,7 +543,8 @@ class _SequenceRun:
         return entry
 
 
-def convert_shard(converter: Converter, out: Path, shard: str, specs: list[SequenceSpec], show_progress: bool = True) -> dict:
+def convert_shard(converter: Converter, out: Path, shard: str, specs: list[SequenceSpec], show_progress: bool = True,
+                  options_hash: str = "") -> dict:
     """Write one shard and its done-record; returns the record."""
     runs: list[_SequenceRun] = []
     skipped: list[dict] = []
@@ -564,13 +572,13 @@ def convert_shard(converter: Converter, out: Path, shard: str, specs: list[Seque
             continue
         entries.append(run.entry(shard))
     record = {"shard": shard, "dataset": converter.name, "converter_version": CONVERTER_VERSION,
-              "planned": [s.sequence_id for s in specs], "sequences": entries, "skipped": skipped,
+              "options_hash": options_hash, "planned": [s.sequence_id for s in specs], "sequences": entries, "skipped": skipped,
               "bad_frame_counts": dict(sorted(bad_total.items()))}
     atomic_write_json(out / STATE_DIR / (Path(shard).stem + ".json"), record)
     return record
 
 
-def _record_if_done(out: Path, shard: str, converter: Converter, specs: list[SequenceSpec]) -> dict | None:
+def _record_if_done(out: Path, shard: str, converter: Converter, specs: list[SequenceSpec], options_hash: str) -> dict | None:
     rec_path = out / STATE_DIR / (Path(shard).stem + ".json")
     if not (out / SHARD_DIR / shard).is_file() or not rec_path.is_file():
         return None
@@ -579,8 +587,11 @@ def _record_if_done(out: Path, shard: str, converter: Converter, specs: list[Seq
     except (OSError, json.JSONDecodeError):
         return None
     same = (record.get("planned") == [s.sequence_id for s in specs] and record.get("dataset") == converter.name
-            and record.get("converter_version") == CONVERTER_VERSION)
+            and record.get("converter_version") == CONVERTER_VERSION and record.get("options_hash") == options_hash)
     return record if same else None
+
+
+_NOT_CONTENT = {"workers", "out", "limit_scenes", "shard_size_mb", "quiet", "verbose", "root"}
 
 
 def _options_hash(options: dict) -> str:
@@ -608,12 +619,16 @@ def convert(converter: Converter, out: str | os.PathLike, workers: int = 1, shar
         specs = [s for s in specs if s.scene_id in keep]
     options = dict(resolved_options or {})
     atomic_write_json(out / OPTIONS_FILE, options)
+    # Options that change what a shard holds; the others (workers, plan size, output) do not.
+    content = {k: v for k, v in options.items() if k not in _NOT_CONTENT}
+    content["root"] = str(converter.root.resolve())
+    content_hash = _options_hash(content)
     split = converter.split
     plan = [(shard_name(split, i), group) for i, group in enumerate(plan_shards(specs, shard_size_mb))]
     records: dict[str, dict] = {}
     todo = []
     for shard, group in plan:
-        record = _record_if_done(out, shard, converter, group)
+        record = _record_if_done(out, shard, converter, group, content_hash)
         if record is not None:
             records[shard] = record
         else:
@@ -623,10 +638,10 @@ def convert(converter: Converter, out: str | os.PathLike, workers: int = 1, shar
     log.info("%s: %d sequences in %d shards to write", converter.name, sum(len(g) for _, g in todo), len(todo))
     if workers <= 1 or len(todo) <= 1:
         for shard, group in progress(todo, desc=f"{converter.name} shards", total=len(todo)):
-            records[shard] = convert_shard(converter, out, shard, group, show_progress=True)
+            records[shard] = convert_shard(converter, out, shard, group, True, content_hash)
     else:
         with concurrent.futures.ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = {pool.submit(convert_shard, converter, out, shard, group, False): shard for shard, group in todo}
+            futures = {pool.submit(convert_shard, converter, out, shard, group, False, content_hash): shard for shard, group in todo}
             for fut in progress(concurrent.futures.as_completed(futures), desc=f"{converter.name} shards", total=len(futures)):
                 records[futures[fut]] = fut.result()
     planned = {shard for shard, _ in plan}
@@ -653,7 +668,7 @@ def convert(converter: Converter, out: str | os.PathLike, workers: int = 1, shar
         "skipped": all_skipped,
         "bad_frame_counts": dict(sorted(bad_total.items())),
     }
-    write_manifest(out, manifest)
+    manifest = json.loads(write_manifest(out, manifest).read_text())  # with the totals write_manifest adds
     n_bad = sum(bad_total.values())
     log.info("%s: %d sequences, %d frames, %d bad frames skipped %s, %d sequences skipped -> %s",
              converter.name, len(sequences), sum(s["num_frames"] for s in sequences), n_bad,
