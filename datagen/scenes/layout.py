@@ -474,6 +474,9 @@ def place_furniture(layout: Layout, rng: np.random.Generator) -> None:
         cats = _ROOM_FURNITURE.get(room.type)
         if not cats:
             continue
+        # big (loft) rooms get several furniture groups so they are not empty halls
+        groups = max(1, int(round(room.area / 30.0)))
+        cats = cats + [c for _ in range(groups - 1) for c in cats if c != "bed"]
         x0, z0, x1, z1 = room.rect
         nx, nz = int(round((x1 - x0) / _CELL)), int(round((z1 - z0) / _CELL))
         blocked = np.zeros((nx, nz), bool)  # furniture footprints

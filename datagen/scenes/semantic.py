@@ -111,8 +111,10 @@ class RegionLookup:
         for geom in scene.dump():
             if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
                 continue
-            packed = _pack(_face_colours(geom, path))
-            face_obj.append(np.array([by_colour.get(int(c), -1) for c in packed], np.int64))
+            # map each distinct colour once: real HM3D semantic meshes have ~1e6 faces
+            uniq, inverse = np.unique(_pack(_face_colours(geom, path)), return_inverse=True)
+            ids = np.array([by_colour.get(int(c), -1) for c in uniq], np.int64)
+            face_obj.append(ids[inverse.reshape(-1)])
             meshes.append(trimesh.Trimesh(geom.vertices, geom.faces, process=False))
         if not meshes:
             raise SemanticError(f"{path}: semantic mesh has no triangles")

@@ -134,7 +134,7 @@ def _damask(rng, size):
 
 
 def _brick(rng, size):
-    rows = int(rng.choice([8, 12, 16]))
+    rows = int(rng.choice([16, 24]))  # 12.5 or 8.3 cm courses at 2 m per repeat
     cols = rows // 2
     pal = np.array([[0.55, 0.25, 0.18], [0.7, 0.4, 0.3], [0.8, 0.78, 0.72]]) * rng.uniform(0.7, 1.2)
     pal = np.clip(0.7 * pal + 0.3 * random_palette(rng, 3), 0, 1)
