@@ -1,0 +1,257 @@
+"""Rasterise a triangle mesh into a multi-layer height field of walkable surfaces. Torch-free.
+
+This is the voxelisation half of navigation (`datagen.sim.navigation` builds the walkable graph
+on top of it). It follows Recast's design (the library behind habitat-sim's navmesh): every
+triangle is rasterised conservatively into the vertical columns of an XZ grid (cell_size wide)
+as a solid span [ymin, ymax] per column it touches; overlapping spans of a column merge; the top
+of a merged span is a floor candidate when a walkable triangle (slope <= max_slope, by its
+winding's normal) reaches within max_climb of that top; it is a walkable surface when the free
+gap up to the next span is at least agent_height.
+
+Why rasterise rather than cast vertical rays: a vertical ray never hits a vertical wall sheet
+(real scans have walls without tops), so rays alone see floors that run under walls. Column
+rasterisation sees every triangle that enters a column, walls included.
+
+The y-range of a triangle inside a column is exact: the clipped polygon's vertices are the
+triangle's vertices inside the cell square, the square's corners inside the triangle (on its
+plane), and the crossings of triangle edges with the square's sides; the range is the min/max of
+those (vectorised over all triangle-cell pairs, chunked to bound memory). Cells are closed
+squares widened by a hair, so a wall lying exactly on a cell border blocks both cells: never an
+opening.
+
+Must not import torch.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from slamformer.core.logs import progress
+
+log = logging.getLogger(__name__)
+
+# Triangle-cell pairs handled per vectorised chunk: ~19 candidate points x a few float64
+# temporaries per pair keeps a chunk near 200 MB.
+_PAIRS_PER_CHUNK = 1_000_000
+# Spans whose gap is below this merge: only numerically touching triangles (shared edges).
+_MERGE_GAP = 1e-4
+
+
+@dataclass
+class GridSpec:
+    """An XZ grid of square columns. Column (ix, iz) covers x in [origin_x + ix*cell_size, + cell_size)
+    and z likewise; its flat id is ix * nz + iz."""
+
+    origin_x: float
+    origin_z: float
+    cell_size: float
+    nx: int
+    nz: int
+
+    @classmethod
+    def covering(cls, lo_xz: np.ndarray, hi_xz: np.ndarray, cell_size: float) -> "GridSpec":
+        # Cell centres on world multiples of cell_size (the same scene always gets the same grid):
+        # walls at round coordinates then run through cell centres and block one column, not the
+        # two they would touch on a cell border. One free column of margin on each side so
+        # border cells have outside neighbours.
+        ox = (np.floor(lo_xz[0] / cell_size) - 1.5) * cell_size
+        oz = (np.floor(lo_xz[1] / cell_size) - 1.5) * cell_size
+        nx = int(np.floor((hi_xz[0] - ox) / cell_size)) + 2
+        nz = int(np.floor((hi_xz[1] - oz) / cell_size)) + 2
+        return cls(float(ox), float(oz), float(cell_size), nx, nz)
+
+    @property
+    def num_columns(self) -> int:
+        return self.nx * self.nz
+
+    def cell_of(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ix = np.floor((np.asarray(x) - self.origin_x) / self.cell_size).astype(np.int64)
+        iz = np.floor((np.asarray(z) - self.origin_z) / self.cell_size).astype(np.int64)
+        return ix, iz
+
+    def column_of(self, x: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Flat column ids of world (x, z); -1 outside the grid."""
+        ix, iz = self.cell_of(x, z)
+        inside = (ix >= 0) & (ix < self.nx) & (iz >= 0) & (iz < self.nz)
+        return np.where(inside, ix * self.nz + iz, -1)
+
+    def centre_xz(self, col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ix, iz = np.divmod(np.asarray(col, dtype=np.int64), self.nz)
+        return self.origin_x + (ix + 0.5) * self.cell_size, self.origin_z + (iz + 0.5) * self.cell_size
+
+
+@dataclass
+class Surfaces:
+    """Walkable surfaces: one per (column, layer), sorted by (col, y).
+
+    col: flat column id; y: floor height (top of the merged solid span); ceiling: bottom of the
+    next span above (inf where nothing is above)."""
+
+    grid: GridSpec
+    col: np.ndarray  # int64 (S,)
+    y: np.ndarray  # float64 (S,)
+    ceiling: np.ndarray  # float64 (S,)
+
+
+@dataclass
+class SolidSpans:
+    """Merged solid spans [bottom, top] per column, sorted by (col, bottom); disjoint in a column."""
+
+    col: np.ndarray  # int64
+    bottom: np.ndarray  # float64
+    top: np.ndarray  # float64
+
+    def overlaps(self, col: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Whether column `col` holds solid geometry within heights [lo, hi] (vectorised)."""
+        n = len(self.col)
+        if n == 0:
+            return np.zeros(np.shape(col), dtype=bool)
+        base = float(self.bottom.min()) - 1.0
+        stride = float(self.top.max()) - base + 2.0
+        key = self.col * stride + (self.top - base)
+        # first span of the column whose top reaches lo; spans are disjoint so tops are sorted too
+        j = np.searchsorted(key, col * stride + np.clip(lo - base, 0.0, stride - 1.0))
+        jj = np.clip(j, 0, n - 1)
+        return (j < n) & (self.col[jj] == col) & (self.bottom[jj] <= hi) & (col >= 0)
+
+
+def rasterise_spans(vertices: np.ndarray, faces: np.ndarray, grid: GridSpec, walkable_tri: np.ndarray):
+    """All (column, ymin, ymax, walkable) spans of the triangles, one per triangle-column overlap.
+
+    Returns col int64, ymin float64, ymax float64, walkable bool (unsorted)."""
+    tri = vertices[faces]  # (T, 3, 3)
+    cs = grid.cell_size
+    eps = 1e-6 * max(1.0, cs)
+    tmin, tmax = tri.min(axis=1), tri.max(axis=1)
+    ix0 = np.floor((tmin[:, 0] - eps - grid.origin_x) / cs).astype(np.int64)
+    ix1 = np.floor((tmax[:, 0] + eps - grid.origin_x) / cs).astype(np.int64)
+    iz0 = np.floor((tmin[:, 2] - eps - grid.origin_z) / cs).astype(np.int64)
+    iz1 = np.floor((tmax[:, 2] + eps - grid.origin_z) / cs).astype(np.int64)
+    wx = ix1 - ix0 + 1
+    counts = wx * (iz1 - iz0 + 1)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    total = int(starts[-1])
+    out_col, out_lo, out_hi, out_walk = [], [], [], []
+    chunks = range(0, total, _PAIRS_PER_CHUNK)
+    for p0 in progress(chunks, desc="rasterise", total=len(chunks), disable=len(chunks) < 4):
+        pair = np.arange(p0, min(p0 + _PAIRS_PER_CHUNK, total), dtype=np.int64)
+        t = np.searchsorted(starts, pair, side="right") - 1
+        local = pair - starts[t]
+        dz_, dx_ = np.divmod(local, wx[t])
+        ix, iz = ix0[t] + dx_, iz0[t] + dz_
+        lo, hi = _column_y_range(tri[t], grid.origin_x + ix * cs - eps, grid.origin_z + iz * cs - eps, cs + 2 * eps)
+        hit = lo <= hi
+        out_col.append((ix * grid.nz + iz)[hit])
+        out_lo.append(lo[hit])
+        out_hi.append(hi[hit])
+        out_walk.append(walkable_tri[t[hit]])
+    if not out_col:
+        empty = np.zeros(0)
+        return empty.astype(np.int64), empty, empty, empty.astype(bool)
+    return np.concatenate(out_col), np.concatenate(out_lo), np.concatenate(out_hi), np.concatenate(out_walk)
+
+
+def _column_y_range(tri: np.ndarray, x0: np.ndarray, z0: np.ndarray, w: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact y-range of each triangle (P,3,3) inside its column square [x0, x0+w] x [z0, z0+w].
+
+    Returns (lo, hi); lo > hi where the triangle misses the square."""
+    x1, z1 = x0 + w, z0 + w
+    lo = np.full(len(tri), np.inf)
+    hi = np.full(len(tri), -np.inf)
+
+    def take(ok, y):
+        np.minimum(lo, np.where(ok, y, np.inf), out=lo)
+        np.maximum(hi, np.where(ok, y, -np.inf), out=hi)
+
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    for v in (a, b, c):  # triangle vertices inside the square
+        take((v[:, 0] >= x0) & (v[:, 0] <= x1) & (v[:, 2] >= z0) & (v[:, 2] <= z1), v[:, 1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for p, q in ((a, b), (b, c), (c, a)):  # edge crossings of the square's four sides
+            d = q - p
+            for axis, other, planes, (o0, o1) in ((0, 2, (x0, x1), (z0, z1)), (2, 0, (z0, z1), (x0, x1))):
+                for plane in planes:
+                    s = (plane - p[:, axis]) / d[:, axis]
+                    u = p[:, other] + s * d[:, other]
+                    ok = (d[:, axis] != 0) & (s >= 0) & (s <= 1) & (u >= o0) & (u <= o1)
+                    take(ok, p[:, 1] + s * d[:, 1])
+        # square corners inside the triangle's XZ projection, lifted onto its plane
+        e1x, e1z = b[:, 0] - a[:, 0], b[:, 2] - a[:, 2]
+        e2x, e2z = c[:, 0] - a[:, 0], c[:, 2] - a[:, 2]
+        den = e1x * e2z - e2x * e1z
+        scale = np.maximum(np.abs(e1x * e2z) + np.abs(e2x * e1z), 1e-300)
+        proper = np.abs(den) > 1e-9 * scale  # not seen edge-on from above (walls are edge-on)
+        ylo, yhi = tri[:, :, 1].min(axis=1), tri[:, :, 1].max(axis=1)
+        for cx, cz in ((x0, z0), (x1, z0), (x0, z1), (x1, z1)):
+            rx, rz = cx - a[:, 0], cz - a[:, 2]
+            w1 = (rx * e2z - e2x * rz) / den
+            w2 = (e1x * rz - rx * e1z) / den
+            w0 = 1.0 - w1 - w2
+            ok = proper & (w0 >= 0) & (w1 >= 0) & (w2 >= 0)
+            y = np.clip(w0 * a[:, 1] + w1 * b[:, 1] + w2 * c[:, 1], ylo, yhi)
+            take(ok, y)
+    return lo, hi
+
+
+def merge_spans(col, ymin, ymax, walk, max_climb: float):
+    """Merge overlapping spans per column (Recast's rcAddSpan rule, vectorised).
+
+    A merged span's top is walkable when a walkable triangle reaches within max_climb of it (so a
+    floor with a low kerb or a stair riser stays walkable, a floor crossed by a wall does not).
+    Returns merged col, bottom, top, walkable sorted by (col, bottom)."""
+    if len(col) == 0:
+        return col, ymin, ymax, walk
+    order = np.lexsort((ymin, col))
+    col, ymin, ymax, walk = col[order], ymin[order], ymax[order], walk[order]
+    ybase = float(ymin.min())
+    height = float(ymax.max()) - ybase + 1.0
+    # Segmented running max of span tops: offsetting each column by col*height makes one global
+    # cumulative max restart at every column (columns are sorted and never overlap in key).
+    key_top = col * height + (ymax - ybase)
+    run_top = np.maximum.accumulate(key_top) - col * height + ybase
+    new = np.ones(len(col), dtype=bool)
+    new[1:] = (col[1:] != col[:-1]) | (ymin[1:] > run_top[:-1] + _MERGE_GAP)
+    starts = np.flatnonzero(new)
+    m_col, m_bottom = col[starts], ymin[starts]
+    m_top = np.maximum.reduceat(ymax, starts)
+    group = np.cumsum(new) - 1
+    near_top = walk & (ymax >= m_top[group] - max_climb)
+    m_walk = np.logical_or.reduceat(near_top, starts)
+    # Low-hanging obstacles (Recast's rcFilterLowHangingWalkableObstacles): a non-walkable span
+    # whose top is within a climb of the walkable span below can be stepped onto.
+    same = m_col[1:] == m_col[:-1]
+    step_on = same & m_walk[:-1] & ~m_walk[1:] & (m_top[1:] - m_top[:-1] <= max_climb)
+    m_walk[1:] |= step_on
+    return m_col, m_bottom, m_top, m_walk
+
+
+def walkable_surfaces(
+    vertices: np.ndarray, faces: np.ndarray, cell_size: float, agent_height: float, max_climb: float, max_slope_deg: float
+) -> tuple[Surfaces, SolidSpans]:
+    """Rasterise a mesh (world frame, Y-up, metres): walkable span tops with headroom, and all
+    merged solid spans (to tell walls from drops beside a surface)."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    tri = vertices[faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(normal, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        up = np.where(norm > 0, normal[:, 1] / norm, -1.0)
+    walkable_tri = up >= np.cos(np.radians(max_slope_deg)) - 1e-9
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    grid = GridSpec.covering(lo[[0, 2]], hi[[0, 2]], cell_size)
+    if grid.num_columns > 2**31 - 1:
+        raise ValueError(
+            f"navigation grid of {grid.nx} x {grid.nz} columns at cell_size {cell_size} is too large "
+            f"(scene extent {hi - lo} m); raise cell_size or crop the mesh"
+        )
+    col, ymin, ymax, walk = rasterise_spans(vertices, faces, grid, walkable_tri)
+    m_col, m_bottom, m_top, m_walk = merge_spans(col, ymin, ymax, walk, max_climb)
+    ceiling = np.full(len(m_col), np.inf)
+    same = m_col[1:] == m_col[:-1]
+    ceiling[:-1][same] = m_bottom[1:][same]
+    keep = m_walk & (ceiling - m_top >= agent_height)
+    log.debug("height field: %d spans -> %d merged -> %d walkable surfaces", len(col), len(m_col), int(keep.sum()))
+    return Surfaces(grid, m_col[keep], m_top[keep], ceiling[keep]), SolidSpans(m_col, m_bottom, m_top)
