@@ -81,7 +81,8 @@ def build_arkit(root: Path, rng) -> Expect:
              image_collection=np.array(coll, dtype=object))
     exp.sequences["arkitscenes-41069025"] = [frames[names[1]], frames[names[0]], frames[names[2]]]
     # positions by time: src1 -> 0, src0 -> 1, src2 -> 2
-    exp.extra["arkitscenes-41069025"] = {"overlap": [[1, 0, 0.5], [1, 2, 0.25], [2, 1, 0.75]]}
+    exp.extra["arkitscenes-41069025"] = {"overlap": [[1, 0, 0.5], [1, 2, 0.25], [2, 1, 0.75]],
+                                         "depth_resized_from": [[W // 2, H // 2]]}
     # scene B: four frames in order, frame 1's jpg missing; its overlap entries go.
     d = base / "41069042"
     names = [f"41069042_100.{i}00.png" for i in range(4)]

@@ -28,7 +28,8 @@ totals, skipped, written_at):
   `reason`}]), and per sequence: `id`, `scene_id`, `shard`, `num_frames`, `source_frames`,
   `width`, `height` (first frame), `sizes_vary` (true when frames differ in size), `K` (first
   frame), `bad_frames` ({reason: n}), `bad_frame_examples` ([[source_name, reason], ...], at
-  most 20), and where the source publishes covisibility (indices are STORED frame indices,
+  most 20), `depth_resized_from` ([[w, h], ...] source depth sizes that were nearest-resized
+  to the rgb; only when that happened), and where the source publishes covisibility (indices are STORED frame indices,
   entries touching a skipped frame are dropped):
     `overlap`: [[i, j, score], ...] directed pairs "frame j overlaps reference frame i with
       this score" (ARKitScenes / ScanNet++ `image_collection`, BlendedMVS `new_overlap.h5`);
@@ -332,6 +333,7 @@ class EncodedFrame:
     K: np.ndarray
     width: int
     height: int
+    depth_source_size: tuple[int, int] | None = None  # (w, h) of a source depth resized to the rgb
 
 
 def encode_members(rgb_ext: str, rgb_bytes: bytes, depth_m: np.ndarray, depth_mm: np.ndarray | None,
@@ -439,7 +441,9 @@ class Converter:
             raise BadFrame(BAD_INTRINSICS, cam_file, f"K = {K.tolist()}")
         rgb_ext, rgb_bytes, w, h = _rgb_member(ref.rgb)
         depth, depth_mm = _read_depth(ref)
+        depth_source_size = None
         if depth.shape != (h, w):
+            depth_source_size = (int(depth.shape[1]), int(depth.shape[0]))
             dh, dw = depth.shape
             if abs(dw / dh - w / h) > 0.01 * (w / h):
                 raise BadFrame(SHAPE_MISMATCH, ref.depth, f"depth {dw}x{dh} vs rgb {w}x{h}")
@@ -461,7 +465,7 @@ class Converter:
         ts = float(ref.timestamp) if ref.timestamp is not None else float(source_index)
         members = encode_members(rgb_ext, rgb_bytes, depth, depth_mm, K, T, w, h, ts,
                                  {"source_name": ref.name, "source_index": int(source_index)})
-        return EncodedFrame(members, K, w, h)
+        return EncodedFrame(members, K, w, h, depth_source_size)
 
 
 # ---------------------------------------------------------------- planning and running
@@ -510,6 +514,7 @@ class _SequenceRun:
         self.examples: list[list[str]] = []
         self.first: EncodedFrame | None = None
         self.sizes: set[tuple[int, int]] = set()
+        self.depth_sizes: set[tuple[int, int]] = set()
 
     def __iter__(self) -> Iterator[dict[str, bytes]]:
         frames = self.data.frames
@@ -526,6 +531,8 @@ class _SequenceRun:
             self.kept[pos] = len(self.kept)
             self.first = self.first or enc
             self.sizes.add((enc.width, enc.height))
+            if enc.depth_source_size is not None:
+                self.depth_sizes.add(enc.depth_source_size)
             yield enc.members
         extra = sum(self.bad.values()) - len(self.examples)
         if extra > 0:
@@ -538,6 +545,8 @@ class _SequenceRun:
                  "width": first.width, "height": first.height, "sizes_vary": len(self.sizes) > 1,
                  "K": first.K.tolist(), "bad_frames": dict(sorted(self.bad.items())),
                  "bad_frame_examples": self.examples}
+        if self.depth_sizes:
+            entry["depth_resized_from"] = sorted(list(s) for s in self.depth_sizes)
         _remap_covisibility(self.data, self.kept, entry)
         entry.update(self.data.extra)
         return entry
