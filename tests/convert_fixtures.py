@@ -111,7 +111,7 @@ def read_back(out: Path) -> tuple[dict, dict]:
 
 def check_round_trip(out: Path, expect: Expect) -> dict:
     manifest, seqs = read_back(out)
-    assert manifest["metric"] is expect.metric
+    assert manifest["metric"] is expect.metric and manifest["source"]["metric"] is expect.metric
     entries = {s["id"]: s for s in manifest["sequences"]}
     assert sorted(entries) == sorted(expect.sequences), (sorted(entries), sorted(expect.sequences))
     assert sorted(seqs) == sorted(expect.sequences)

@@ -22,8 +22,8 @@ module does the rest, identically for every layout:
 
 Manifest fields written here, on top of `datagen.shards.write_manifest`'s (format_version,
 totals, skipped, written_at):
-  `source`: {`dataset`, `root`, `split`, `converter_version`}, `metric` (bool: depth and
-  translations in metres), `generator`, `config` (the resolved options) and `config_hash`,
+  `source`: {`dataset`, `root`, `split`, `converter_version`, `metric`}, `metric` (the same
+  bool at top level: depth and translations in metres), `generator`, `config` (the resolved options) and `config_hash`,
   `bad_frame_counts` ({reason: n} over the whole run), `skipped` ([{`scene_id`, `sequence_id`,
   `reason`}]), and per sequence: `id`, `scene_id`, `shard`, `num_frames`, `source_frames`,
   `width`, `height` (first frame), `sizes_vary` (true when frames differ in size), `K` (first
@@ -668,7 +668,7 @@ def convert(converter: Converter, out: str | os.PathLike, workers: int = 1, shar
         "format_version": FORMAT_VERSION,
         "generator": f"training.data.convert ({converter.name}) v{CONVERTER_VERSION}",
         "source": {"dataset": converter.name, "root": str(converter.root.resolve()), "split": split,
-                   "converter_version": CONVERTER_VERSION},
+                   "converter_version": CONVERTER_VERSION, "metric": converter.is_metric()},
         "metric": converter.is_metric(),
         "config": options,
         "config_hash": _options_hash(options),
