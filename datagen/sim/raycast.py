@@ -23,6 +23,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numba
 import numpy as np
 
+from .camera import check_intrinsics, check_pose
 from .render_mesh import KIND_TEXTURE, KIND_VERTEX_COLOR, RenderMesh
 
 log = logging.getLogger(__name__)
@@ -143,29 +144,6 @@ def _shade(prim, bu, bv, tfar, dirs, normals, pixel_angle, faces, vertex_colors,
 
 
 assert KIND_TEXTURE == 1 and KIND_VERTEX_COLOR == 2  # the kernel's literal branches
-
-
-def check_intrinsics(K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Validate a 3x3 pinhole matrix and image size; returns K as float64."""
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise ValueError(f"K must be a finite 3x3 matrix, got shape {K.shape}")
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or np.any(K[1:, 0] != 0) or K[2, 1] != 0 or K[2, 2] != 1:
-        raise ValueError(f"K is not a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0: {K.tolist()}")
-    if int(width) != width or int(height) != height or width <= 0 or height <= 0:
-        raise ValueError(f"image size must be positive integers, got {width}x{height}")
-    return K
-
-
-def check_pose(cam2world: np.ndarray) -> np.ndarray:
-    """Validate a 4x4 rigid camera-to-world pose; returns it as float64."""
-    T = np.asarray(cam2world, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise ValueError(f"cam2world must be a finite 4x4 matrix, got shape {T.shape}")
-    R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
-        raise ValueError("cam2world is not a rigid transform (rotation must be orthonormal, det +1, last row 0 0 0 1)")
-    return T
 
 
 class RayCaster:

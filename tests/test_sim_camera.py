@@ -1,0 +1,61 @@
+"""The habitat backend's camera mapping (centred square-pixel render + crop) and its import
+behaviour, testable without habitat_sim: the crop must reproduce the requested K exactly."""
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+
+from datagen.scenes.base import SceneDescription
+from datagen.sim import SimulatorError, open_scene
+from datagen.sim.camera import centered_crop_for, centered_intrinsics
+from slamformer.core.geometry import crop_intrinsics, make_intrinsics
+
+
+@pytest.mark.parametrize("fx,cx,cy,w,h", [
+    (200.0, 111.5, 111.5, 224, 224),  # centred: no enlargement
+    (300.0, 250.0, 180.5, 518, 392),  # slightly off centre
+    (150.0, 20.0, 300.0, 518, 392),  # far off centre, both directions
+    (90.0, 0.0, 0.0, 64, 48),  # principal point at the top-left pixel centre
+])
+def test_centered_crop_reproduces_K(fx, cx, cy, w, h):
+    K = make_intrinsics(fx, fx, cx, cy)
+    crop = centered_crop_for(K, w, h)
+    assert crop.x0 >= 0 and crop.y0 >= 0
+    assert crop.x0 + w <= crop.render_width and crop.y0 + h <= crop.render_height
+    K_big = centered_intrinsics(crop)
+    # The centred render's principal point is its centre; cropping moves it onto (cx, cy).
+    assert K_big[0, 2] == (crop.render_width - 1) / 2 and K_big[1, 2] == (crop.render_height - 1) / 2
+    np.testing.assert_allclose(crop_intrinsics(K_big, crop.x0, crop.y0), K, rtol=1e-12, atol=1e-9)
+    img = np.arange(crop.render_height * crop.render_width).reshape(crop.render_height, crop.render_width)
+    assert crop.crop(img).shape == (h, w)
+    assert crop.crop(img)[0, 0] == img[crop.y0, crop.x0]
+
+
+def test_centered_crop_is_minimal_when_centred():
+    crop = centered_crop_for(make_intrinsics(100.0, 100.0, 31.5, 23.5), 64, 48)
+    assert (crop.render_width, crop.render_height, crop.x0, crop.y0) == (64, 48, 0, 0)
+    assert crop.hfov_deg == pytest.approx(np.degrees(2 * np.arctan(32 / 100.0)))
+
+
+@pytest.mark.parametrize("K,match", [
+    (make_intrinsics(100.0, 110.0, 31.5, 23.5), "square pixels"),
+    (make_intrinsics(100.0, 100.0, 31.3, 23.5), "half-pixel"),
+    (np.array([[100.0, 2.0, 31.5], [0, 100.0, 23.5], [0, 0, 1]]), "skew"),
+])
+def test_centered_crop_refuses_what_it_cannot_honour(K, match):
+    with pytest.raises(ValueError, match=match):
+        centered_crop_for(K, 64, 48)
+
+
+def test_habitat_module_imports_without_habitat_sim():
+    import datagen.sim.habitat as habitat_backend
+
+    assert "conda install habitat-sim" in habitat_backend.INSTALL_HINT
+
+
+@pytest.mark.skipif(importlib.util.find_spec("habitat_sim") is not None, reason="habitat_sim is installed here")
+def test_habitat_backend_without_habitat_sim_says_how_to_install(tmp_path):
+    with pytest.raises(SimulatorError, match="conda install habitat-sim headless -c conda-forge -c aihabitat"):
+        open_scene(SceneDescription("x", tmp_path / "x.glb"), backend="habitat")
