@@ -26,6 +26,9 @@ BACKENDS = [
     pytest.param("habitat", marks=pytest.mark.skipif(not HABITAT, reason="habitat_sim does not import here "
                                                      "(conda install habitat-sim headless -c conda-forge -c aihabitat)")),
 ]
+# z-depth tolerance: the builtin ray caster is exact to float32 rounding; habitat reads a
+# rasterised depth buffer.
+DEPTH_ATOL = {"builtin": 1e-5, "habitat": 2e-3}
 needs_nav = pytest.mark.skipif(not NAVIGATION, reason="datagen.sim.navigation (NavGrid) is not in the tree yet")
 
 # Room interior: x in [-2, 2], y (up) in [0, 2.5], z in [-3, 3]; walls 0.1 m thick outside it.
@@ -189,7 +192,7 @@ def test_depth_facing_wall_is_exact(backend, box_room):
     x, y = (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
     on_wall = (np.abs(x) < 2 / 3 - 0.02) & (np.abs(y) < 1.25 / 3 - 0.02)
     assert on_wall.sum() > 0.5 * W * H
-    np.testing.assert_allclose(depth[on_wall], ROOM_Z, atol=1e-5)
+    np.testing.assert_allclose(depth[on_wall], ROOM_Z, atol=DEPTH_ATOL[backend])
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -214,7 +217,7 @@ def test_depth_offcentre_pixel_on_floor(backend, box_room):
         for u in (3, int(cx) + 7, W - 4):
             xw = 0.5 - (u - cx) / fx * z  # camera x points to world -x here
             if abs(xw) < ROOM_X - 0.05:
-                assert depth[v, u] == pytest.approx(z, abs=1e-5), (u, v)
+                assert depth[v, u] == pytest.approx(z, abs=DEPTH_ATOL[backend]), (u, v)
                 checked += 1
     assert checked > 20
 
@@ -236,7 +239,7 @@ def test_depth_offcentre_principal_point_on_wall(backend, box_room):
     hit = eye + t[..., None] * rays_world
     inside = (np.abs(hit[..., 0]) < ROOM_X - 0.05) & (hit[..., 1] > 0.05) & (hit[..., 1] < ROOM_H - 0.05)
     assert inside.sum() > 500
-    np.testing.assert_allclose(depth[inside], t[inside], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(depth[inside], t[inside], rtol=0, atol=DEPTH_ATOL[backend])
 
 
 # ---------------------------------------------------------------- surface accuracy, reprojection

@@ -5,7 +5,7 @@ renders unlit textured RGB and exact z-depth by Embree ray casting (datagen.sim.
 answers navigation queries from a walkable-cell grid built from the same mesh
 (datagen.sim.navigation.NavGrid, built lazily on the first navigation query because rendering
 alone does not need it). Rooms come from the HM3D-style semantic annotations when the scene has
-them (datagen.scenes.hm3d), else -1.
+them (datagen.scenes.semantic.RegionLookup), else -1.
 """
 from __future__ import annotations
 
@@ -74,13 +74,10 @@ class BuiltinSimulator(Simulator):
     def _region_lookup(self):
         if not self._regions_loaded:
             self._regions_loaded = True
-            if self.scene.semantic_txt_path is not None:
-                try:
-                    from ..scenes.hm3d import RegionLookup
-                except ImportError as exc:
-                    log.warning("scene '%s': region lookup unavailable (%s); regions are -1", self.scene.scene_id, exc)
-                else:
-                    self._regions = RegionLookup.from_scene(self.scene)
+            if self.scene.semantic_txt_path is not None and self.scene.semantic_mesh_path is not None:
+                from ..scenes.semantic import RegionLookup
+
+                self._regions = RegionLookup.from_scene(self.scene)
         return self._regions
 
     def region_of(self, point: np.ndarray) -> int:
