@@ -44,7 +44,9 @@ def _generate(argv) -> int:
     log.info("%s: %d sequences, %d frames, %d skipped%s", cfg.out, t["sequences"], t["frames"],
              sum(len(s["sequences"]) for s in manifest["skipped"]),
              "" if manifest["complete"] else " (incomplete: rerun to finish)")
-    return 0
+    for err in manifest.get("errors", []):
+        log.error("sequence %s failed: %s (rerun to retry)", err["sequence"], err["reason"])
+    return 1 if manifest.get("errors") else 0
 
 
 def _dataset_command(name, argv) -> int:

@@ -295,6 +295,11 @@ def _skip_record(out: Path, job: SequenceJob, chash: str, reason: str, status: s
     return rec
 
 
+# Exceptions that mean a bug in this code base rather than bad scene data: recorded as "error"
+# (retried by the next run, reported by a non-zero exit) instead of a permanent skip.
+_PROGRAMMING_ERRORS = (TypeError, AttributeError, NameError, ImportError, AssertionError, NotImplementedError)
+
+
 def run_scene(entry: SceneEntry, jobs: list[SequenceJob], cfg: DatagenConfig, chash: str,
               report: Callable = lambda m: None) -> list[dict]:
     """All pending sequences of one scene. Scene-level failures (unreadable files, no
@@ -305,7 +310,11 @@ def run_scene(entry: SceneEntry, jobs: list[SequenceJob], cfg: DatagenConfig, ch
     (out / SHARD_DIR).mkdir(parents=True, exist_ok=True)
     try:
         ctx = open_scene_context(entry, cfg)
-    except Exception as exc:  # any failure to load a scene skips it, with the reason
+    except _PROGRAMMING_ERRORS as exc:  # a bug, not a bad scene: retried by the next run
+        log.exception("scene %s failed", entry.key)
+        reason = f"{type(exc).__name__}: {exc}"
+        return [_skip_record(out, j, chash, reason, "error") for j in jobs]
+    except Exception as exc:  # unreadable or unusable scene files: skipped, with the reason
         reason = f"scene could not be opened: {type(exc).__name__}: {exc}"
         log.warning("scene %s skipped: %s", entry.key, reason)
         return [_skip_record(out, j, chash, reason, "skipped") for j in jobs]
@@ -317,7 +326,7 @@ def run_scene(entry: SceneEntry, jobs: list[SequenceJob], cfg: DatagenConfig, ch
             except NoValidPair as exc:
                 log.warning("sequence %s skipped: %s", job.sequence_id, exc)
                 rec = _skip_record(out, job, chash, str(exc), "skipped")
-            except Exception as exc:
+            except Exception as exc:  # a bug or a transient failure: retried by the next run
                 log.exception("sequence %s failed", job.sequence_id)
                 rec = _skip_record(out, job, chash, f"{type(exc).__name__}: {exc}", "error")
             records.append(rec)
@@ -342,9 +351,11 @@ def _init_worker(q) -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except Exception:
         pass
-    from slamformer.core.logs import setup_logging
+    import logging as _logging
 
-    setup_logging(quiet=True)
+    # workers only warn; their progress goes to the parent through the queue
+    _logging.basicConfig(level=_logging.WARNING, format="%(asctime)s %(levelname).1s %(name)s: %(message)s",
+                         datefmt="%H:%M:%S", force=True)
 
 
 def _worker_run_scene(entry, jobs, cfg, chash):

@@ -1,8 +1,8 @@
 """Random keyframe perturbations with rejection, and rendering at the accepted pose.
 
-A perturbation is a camera-frame rotation (yaw about the camera's vertical axis, positive turns
-right like the trajectory's yaw; pitch about the camera x axis, positive looks up; roll about
-the optical axis), applied as R' = R @ R_delta, and a world-frame translation t' = t + dt.
+A perturbation is a camera-frame rotation (yaw about the camera's up axis, right-handed, so
+positive turns left like the trajectory's yaw about world up; pitch about the camera x axis,
+positive looks up; roll about the optical axis), applied as R' = R @ R_delta, and a world-frame translation t' = t + dt.
 A drawn pose is rejected and redrawn when the camera centre is too close to (or inside)
 geometry or when too little of its render has valid depth; the render of the accepted pose is
 kept, so each keyframe is rendered once per draw. Must not import torch.

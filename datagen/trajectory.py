@@ -8,7 +8,8 @@ with smooth noise, and optional in-place look-around sweeps. Keyframes are the p
 camera has moved `tau` metres or turned a threshold angle since the previous keyframe.
 
 Poses are camera-to-world 4x4 float64, OpenCV axes (x right, y down, z forward). Yaw 0 looks
-along world +z, positive yaw turns towards +x; positive pitch looks up.
+along world +z, positive yaw turns towards +x (right-handed about world up: a left turn);
+positive pitch looks up.
 Must not import torch or any simulator.
 """
 from __future__ import annotations

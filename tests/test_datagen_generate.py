@@ -1,0 +1,263 @@
+"""End to end: `python -m datagen generate` on real procedural scenes with the builtin simulator
+(tiny resolution), checked against independent computation: geodesics and regions re-queried,
+camera clearance against the mesh by exact closest-point search, perturbations recomputed from
+the stored poses, frames re-rendered and compared with what plain webdataset reads back,
+resume after SIGKILL and worker-count independence compared byte for byte."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tarfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("embreex")
+
+from datagen.config import DatagenConfig  # noqa: E402
+from datagen.generate import generate, intrinsics  # noqa: E402
+from datagen.shards import SHARD_DIR, decode_sample, iter_shard, read_manifest, shard_paths  # noqa: E402
+from datagen.sources import load_description  # noqa: E402
+from slamformer.core.config import load_config  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = REPO / "configs" / "datagen" / "procedural.yaml"
+# small but real: two multi-room scenes (one with two floors), >= 10 m start-goal geodesic
+TINY = [
+    "scenes.count=2", "scenes.presets=[apartment,multi-floor]",
+    "render.width=64", "render.height=48", "render.rgb_format=png", "render.depth_format=npy",
+    "trajectory.step_m=0.05", "trajectory.keyframe_translation_m=0.25", "trajectory.keyframe_rotation_deg=20",
+    "trajectory.look_around_every_m=5", "start_goal.max_geodesic_m=12", "start_goal.candidates=200",
+]
+ENV = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+
+
+def _cfg(out: Path, extra=()) -> DatagenConfig:
+    return load_config(DatagenConfig, CONFIG, [f"out={out}", *TINY, *extra])
+
+
+def _cli(out: Path, *args, extra=()):
+    return [sys.executable, "-m", "datagen", "generate", "--config", str(CONFIG), f"out={out}", *TINY, *extra,
+            *args]
+
+
+def _dataset_bytes(out: Path) -> dict:
+    return {p.name: p.read_bytes() for p in sorted((out / SHARD_DIR).glob("*.tar"))}
+
+
+def _sequences(out: Path) -> list:
+    return read_manifest(out)["sequences"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("dg") / "ref"
+    subprocess.run(_cli(out), check=True, env=ENV, cwd=REPO, timeout=300)
+    return out
+
+
+@pytest.fixture(scope="module")
+def sims(dataset):
+    from datagen.sim import open_scene
+
+    cfg = _cfg(dataset)
+    opened = {}
+    for folder in sorted((dataset / "scenes").iterdir()):
+        desc = load_description(folder)
+        opened[desc.scene_id] = open_scene(desc, agent_radius=cfg.sim.agent_radius)
+    yield opened
+    for s in opened.values():
+        s.close()
+
+
+def _frames(out: Path, seq: dict):
+    return [decode_sample(s) for s in iter_shard(out / SHARD_DIR / seq["shard"])]
+
+
+def test_manifest_layout(dataset):
+    m = read_manifest(dataset)
+    assert m["complete"] and m["skipped"] == [] and len(m["sequences"]) == 2
+    cfg = _cfg(dataset)
+    for s in m["sequences"]:
+        for key in ("id", "scene_id", "shard", "num_frames", "path_length_m", "start_goal_geodesic_m", "floors",
+                    "regions", "category", "width", "height", "K"):
+            assert key in s
+        assert (s["width"], s["height"]) == (64, 48) and np.allclose(s["K"], intrinsics(cfg))
+        assert s["num_frames"] >= 30 and len(s["regions"]) >= 2
+        assert (dataset / s["trajectory"]).is_file()
+    assert m["sequences"][1]["category"] == "multi-floor"
+    assert {p.name for p in shard_paths(dataset)} == {"train-000000.tar", "train-000001.tar"}
+    assert m["format_version"] == 1 and m["config_hash"] and m["source"]["backend"] == "builtin"
+
+
+def test_start_goal_geodesic_and_regions(dataset, sims):
+    from datagen.scenes.semantic import RegionLookup
+
+    for s in _sequences(dataset):
+        sim = sims[s["scene_id"]]
+        start, goal = np.array(s["start"]), np.array(s["goal"])
+        d = sim.geodesic_distance(start, goal)
+        assert d >= 10.0 and abs(d - s["start_goal_geodesic_m"]) < 1e-6
+        # regions from the semantic files directly, not through the simulator
+        lookup = RegionLookup.from_scene(sim.scene)
+        r0, r1 = lookup.region_of(start), lookup.region_of(goal)
+        assert r0 >= 0 and r1 >= 0 and r0 != r1
+        # the planned path really is that long
+        with np.load(dataset / s["trajectory"]) as z:
+            assert abs(np.linalg.norm(np.diff(z["path"], axis=0), axis=1).sum() - d) < 1e-6
+            assert abs(z["arclength"][-1] - s["path_length_m"]) < 1e-6
+
+
+def test_keyframes_navigable_height_and_collision_free(dataset, sims):
+    import trimesh
+
+    cfg = _cfg(dataset)
+    for s in _sequences(dataset):
+        sim = sims[s["scene_id"]]
+        mesh = sim.mesh.to_trimesh()
+        frames = _frames(dataset, s)
+        planned = np.array([f.info["planned_cam2world"] for f in frames])
+        actual = np.array([f.cam2world for f in frames])
+        # planned camera: over navigable floor, at the configured height (smooth jitter, stairs)
+        for T in planned:
+            p = T[:3, 3]
+            floor_y = sim.floor_height(p - [0, cfg.trajectory.camera_height_m, 0])
+            assert sim.is_navigable(np.array([p[0], floor_y, p[2]]))
+            assert abs(p[1] - floor_y - cfg.trajectory.camera_height_m) < 4 * cfg.trajectory.height_jitter_m + 0.2
+        # stored (perturbed) camera centre: at least min_clearance from every triangle (exact)
+        _, dist, _ = trimesh.proximity.closest_point(mesh, actual[:, :3, 3])
+        assert dist.min() >= cfg.perturb.min_clearance_m - 1e-6, dist.min()
+        # and inside the building: the scene's floor is below and its ceiling above the camera
+        down = mesh.ray.intersects_any(actual[:, :3, 3], np.tile([0, -1, 0], (len(actual), 1)))
+        up = mesh.ray.intersects_any(actual[:, :3, 3], np.tile([0, 1, 0], (len(actual), 1)))
+        assert down.all() and up.all()
+        valid = np.array([(f.depth_m > 0).mean() for f in frames])
+        assert valid.min() >= cfg.perturb.min_valid_depth_fraction
+
+
+def test_perturbation_statistics_match_config(dataset):
+    from scipy.spatial.transform import Rotation
+
+    cfg = _cfg(dataset)
+    ang, tr = [], []
+    for s in _sequences(dataset):
+        for f in _frames(dataset, s):
+            P, T = np.array(f.info["planned_cam2world"]), f.cam2world
+            # recompute the perturbation from the two stored poses (scipy, camera-frame YXZ)
+            e = Rotation.from_matrix(P[:3, :3].T @ T[:3, :3]).as_euler("YXZ", degrees=True)
+            a = np.array([-e[0], e[1], e[2]])
+            rec = f.info["perturbation"]
+            assert np.allclose(a, [rec["rotation_deg"][k] for k in ("yaw", "pitch", "roll")], atol=1e-6)
+            assert np.allclose(T[:3, 3] - P[:3, 3], rec["translation_m"], atol=1e-9)
+            ang.append(a)
+            tr.append(T[:3, 3] - P[:3, 3])
+    ang, tr = np.array(ang), np.array(tr)
+    n = len(ang)
+    assert n >= 60
+    # std within ~4 standard errors of the configured magnitude (rejections near walls shrink
+    # translations a little), mean near zero
+    for got, want in ((ang.std(0), cfg.perturb.rotation_deg), (tr.std(0), cfg.perturb.translation_m)):
+        assert np.all(np.abs(got / np.array(want) - 1) < 4 / np.sqrt(2 * n) + 0.05), (got, want)
+    assert np.all(np.abs(ang.mean(0)) < 4 * np.array(cfg.perturb.rotation_deg) / np.sqrt(n))
+
+
+def test_webdataset_reads_back_the_rendered_arrays(dataset, sims):
+    import webdataset as wds
+
+    cfg = _cfg(dataset)
+    K = intrinsics(cfg)
+    for s in _sequences(dataset):
+        sim = sims[s["scene_id"]]
+        url = str(dataset / SHARD_DIR / s["shard"])
+        samples = list(wds.WebDataset(url, shardshuffle=False).decode("rgb8"))
+        assert len(samples) == s["num_frames"]
+        assert [x["__key__"] for x in samples] == [f"{s['id']}/{i:06d}" for i in range(s["num_frames"])]
+        for x in samples[::7]:
+            T = np.array(x["json"]["cam2world"])
+            rgb, depth = sim.render(K, 64, 48, T)
+            depth = np.where(depth <= cfg.perturb.max_depth_m, depth, 0)
+            assert x["rgb.png"].dtype == np.uint8 and np.array_equal(x["rgb.png"], rgb)
+            assert x["depth.npy"].dtype == np.float32 and np.array_equal(x["depth.npy"], depth)
+            assert np.allclose(x["json"]["K"], K) and x["json"]["is_keyframe"] is True
+
+
+def test_resume_after_kill_equals_uninterrupted_run(dataset, tmp_path):
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(_cli(out), env=ENV, cwd=REPO, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    first_record = out / SHARD_DIR / "train-000000.json"
+    deadline = time.time() + 240
+    while not first_record.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run finished before it could be killed"
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    ref = _dataset_bytes(dataset)
+    # no visible partial shard: every visible tar is complete (identical to the reference)
+    for name, data in _dataset_bytes(out).items():
+        assert data == ref[name], f"visible shard {name} differs from the uninterrupted run"
+    assert not (out / SHARD_DIR / "train-000001.json").exists()
+    subprocess.run(_cli(out), check=True, env=ENV, cwd=REPO, timeout=300)
+    assert _dataset_bytes(out) == ref
+    assert _sequences(out) == _sequences(dataset)
+    assert not list((out / SHARD_DIR).glob(".*.tmp"))
+    # a third run finds nothing to do and changes nothing
+    before = {p: p.stat().st_mtime_ns for p in (out / SHARD_DIR).iterdir()}
+    subprocess.run(_cli(out), check=True, env=ENV, cwd=REPO, timeout=120)
+    assert {p: p.stat().st_mtime_ns for p in (out / SHARD_DIR).iterdir()} == before
+
+
+def test_deterministic_and_independent_of_workers(dataset, tmp_path):
+    out = tmp_path / "two_workers"
+    generate(_cfg(out), workers=2)
+    assert _dataset_bytes(out) == _dataset_bytes(dataset)
+    assert _sequences(out) == _sequences(dataset)
+    # a different seed gives different poses
+    other = tmp_path / "seed1"
+    generate(_cfg(other, ["seed=1", "scenes.count=1"]))
+    a = _frames(dataset, _sequences(dataset)[0])[3].cam2world
+    b = _frames(other, _sequences(other)[0])[3].cam2world
+    assert not np.allclose(a, b)
+
+
+def test_array_job_split_and_merge(dataset, tmp_path):
+    out = tmp_path / "array"
+    for i in range(2):
+        subprocess.run(_cli(out, "--shard-index", str(i), "--num-shards", "2"), check=True, env=ENV, cwd=REPO, timeout=300)
+    assert _dataset_bytes(out) == _dataset_bytes(dataset)
+    subprocess.run([sys.executable, "-m", "datagen", "merge", str(out)], check=True, env=ENV, cwd=REPO)
+    m = read_manifest(out)
+    assert m["complete"] and m["sequences"] == _sequences(dataset)
+
+
+def test_corrupt_scene_is_skipped_with_reason(dataset, tmp_path):
+    cache = tmp_path / "scenes"
+    shutil.copytree(dataset / "scenes", cache)
+    glb = cache / "proc-apartment-0" / "proc-apartment-0.glb"
+    glb.write_bytes(glb.read_bytes()[:200])  # truncated file
+    out = tmp_path / "corrupt"
+    manifest = generate(_cfg(out, [f"scenes.cache_dir={cache}"]))
+    assert [s["id"] for s in manifest["sequences"]] == ["proc-multi-floor-1_000"]
+    (skip,) = manifest["skipped"]
+    assert skip["scene_id"] == "proc-apartment-0" and skip["sequences"] == ["proc-apartment-0_000"]
+    assert "could not be opened" in skip["reason"] and "proc-apartment-0" in skip["reason"]
+    assert not manifest["complete"] or manifest["planned_sequences"] == 2
+    # the healthy scene's sequence is exactly the reference one
+    assert (out / SHARD_DIR / "train-000001.tar").read_bytes() == (dataset / SHARD_DIR / "train-000001.tar").read_bytes()
+
+
+def test_config_mismatch_is_refused(tmp_path):
+    from datagen.generate import prepare_output
+    from slamformer.core.config import ConfigError
+
+    out = tmp_path / "mismatch"
+    prepare_output(_cfg(out))
+    prepare_output(_cfg(out))  # same config: fine (a resume)
+    with pytest.raises(ConfigError, match="another config"):
+        prepare_output(_cfg(out, ["seed=5"]))

@@ -1,0 +1,122 @@
+"""datagen.trajectory: planned waypoints -> camera poses and keyframes (pure geometry)."""
+import numpy as np
+import pytest
+
+from datagen.config import TrajectoryConfig
+from datagen.trajectory import look_rotation, plan_camera_trajectory, resample_polyline, select_keyframes
+from slamformer.core.geometry import rotation_angle_deg
+
+
+def test_look_rotation_is_opencv_camera():
+    rng = np.random.default_rng(0)
+    yaw, pitch, roll = rng.uniform(-3, 3, 50), rng.uniform(-1, 1, 50), rng.uniform(-0.5, 0.5, 50)
+    R = look_rotation(yaw, pitch, roll)
+    assert np.allclose(np.einsum("nji,njk->nik", R, R), np.eye(3), atol=1e-12)
+    assert np.allclose(np.linalg.det(R), 1.0)
+    # optical axis (camera z) points along yaw/pitch; yaw 0 looks along +z, yaw 90 deg along +x
+    z = R[:, :, 2]
+    assert np.allclose(z, np.stack([np.cos(pitch) * np.sin(yaw), np.sin(pitch), np.cos(pitch) * np.cos(yaw)], 1))
+    R0 = look_rotation(0.0, 0.0, 0.0)
+    assert np.allclose(R0[:, 1], [0, -1, 0])  # image down = world down
+    assert np.allclose(R0[:, 0], [-1, 0, 0])  # looking along +z with y up, right is -x
+    # roll turns the image about the optical axis only
+    Rr = look_rotation(0.3, 0.2, 0.25)
+    assert np.allclose(Rr[:, 2], look_rotation(0.3, 0.2, 0.0)[:, 2])
+    assert np.isclose(rotation_angle_deg(look_rotation(0.3, 0.2, 0.0).T @ Rr), np.degrees(0.25))
+
+
+def test_resample_polyline_fixed_step():
+    pts = np.array([[0, 0, 0], [3, 0, 0], [3, 0, 4.05]], float)
+    out, s = resample_polyline(pts, 0.1)
+    assert np.allclose(np.diff(s)[:-1], 0.1)
+    assert np.isclose(s[-1], 7.05) and np.allclose(out[-1], pts[-1]) and np.allclose(out[0], pts[0])
+    # resampled points lie on the polyline: x == 3 or z == 0
+    assert np.all(np.isclose(out[:, 0], 3) | np.isclose(out[:, 2], 0))
+    with pytest.raises(ValueError):
+        resample_polyline(pts[:1], 0.1)
+
+
+def _cfg(**kw):
+    base = dict(step_m=0.02, height_jitter_m=0.05, pitch_jitter_deg=2.0, look_around_every_m=0.0)
+    base.update(kw)
+    return TrajectoryConfig(**base)
+
+
+def _yaw(T):
+    z = T[:, :3, 2]
+    return np.unwrap(np.arctan2(z[:, 0], z[:, 2]))
+
+
+def test_trajectory_follows_path_with_bounded_yaw_rate_and_height():
+    way = np.array([[0, 0, 0], [0, 0, 5], [5, 0, 5], [5, 0, 10]], float)
+    cfg = _cfg(max_yaw_deg_per_m=60.0)
+    tr = plan_camera_trajectory(way, cfg, np.random.default_rng(1))
+    T = tr.cam2world
+    assert np.allclose(np.einsum("nji,njk->nik", T[:, :3, :3], T[:, :3, :3]), np.eye(3), atol=1e-9)
+    # positions stay on the planned path (xz) and at camera height above its floor
+    assert np.allclose(T[:, [0, 2], 3], tr.floor_points[:, [0, 2]])
+    h = T[:, 1, 3] - tr.floor_points[:, 1]
+    assert abs(h.mean() - cfg.camera_height_m) < 0.02 and 0.02 < h.std() < 0.08 and np.abs(h - 1.4).max() < 0.25
+    # yaw rate per metre of path is bounded
+    yaw = _yaw(T)
+    rate = np.degrees(np.abs(np.diff(yaw))) / cfg.step_m
+    assert rate.max() <= cfg.max_yaw_deg_per_m + 1e-6
+    # on the middle of the long straight legs the camera looks along the path
+    s = tr.arclength
+    first_leg = (s > 1.0) & (s < 3.0)
+    assert np.degrees(np.abs(yaw[first_leg])).max() < 5.0
+    second_leg = (s > 7.0) & (s < 8.5)
+    assert np.degrees(np.abs(yaw[second_leg] - np.pi / 2)).max() < 5.0
+
+
+def test_trajectory_follows_stairs():
+    # 3 m flat, a 4 m long stair ramp rising 2.7 m, 3 m flat on the upper floor
+    way = np.array([[0, 0, 0], [0, 0, 3], [0, 2.7, 7], [0, 2.7, 10]], float)
+    tr = plan_camera_trajectory(way, _cfg(height_jitter_m=0.0, pitch_jitter_deg=0.0), np.random.default_rng(0))
+    y = tr.cam2world[:, 1, 3]
+    assert np.isclose(y[0], 1.4, atol=1e-6) and np.isclose(y[-1], 4.1, atol=1e-6)
+    mid = np.argmin(np.abs(tr.cam2world[:, 2, 3] - 5.0))
+    assert abs(y[mid] - (1.35 + 1.4)) < 0.05  # halfway up the ramp
+    assert np.all(np.diff(y) > -1e-9)  # never goes down while climbing
+    pitch = np.degrees(np.arcsin(tr.cam2world[:, 1, 2]))
+    assert pitch[mid] > 5.0  # looks up the stairs (base pitch is -5 deg)
+
+
+def test_look_around_rotates_in_place():
+    way = np.array([[0, 0, 0], [0, 0, 12]], float)
+    cfg = _cfg(look_around_every_m=3.0, look_around_yaw_deg=60.0, look_around_step_deg=2.0, height_jitter_m=0.0)
+    tr = plan_camera_trajectory(way, cfg, np.random.default_rng(3))
+    assert tr.look_around.any()
+    idx = np.flatnonzero(tr.look_around)
+    # sweep poses stand where the path stopped, and turn up to 60 deg away from the path
+    for i in idx:
+        stop = np.flatnonzero(~tr.look_around[:i])[-1]
+        assert np.allclose(tr.cam2world[i, :3, 3], tr.cam2world[stop, :3, 3])
+        assert tr.arclength[i] == tr.arclength[stop]
+    yaw = np.degrees(np.abs(_yaw(tr.cam2world)))
+    assert 25.0 < yaw[idx].max() <= 60.0 + 1e-6
+    assert np.degrees(np.abs(np.diff(_yaw(tr.cam2world)))).max() <= 2.0 + 1e-6
+
+
+def test_select_keyframes_thresholds():
+    rng = np.random.default_rng(0)
+    way = np.array([[0, 0, 0], [0, 0, 4], [4, 0, 4], [4, 0, 0]], float)
+    cfg = _cfg(look_around_every_m=2.0)
+    T = plan_camera_trajectory(way, cfg, rng).cam2world
+    tau, rot = 0.1, 10.0
+    keys = select_keyframes(T, tau, rot)
+    assert keys[0] == 0 and keys[-1] == len(T) - 1 and np.all(np.diff(keys) > 0)
+
+    def moved(a, b):
+        return np.linalg.norm(T[a, :3, 3] - T[b, :3, 3]), rotation_angle_deg(T[a, :3, :3].T @ T[b, :3, :3])
+
+    for a, b in zip(keys[:-2], keys[1:-1]):
+        d, r = moved(a, b)
+        assert d >= tau or r >= rot  # each keyframe crossed a threshold...
+        for i in range(a + 1, b):  # ...and is the first pose that did
+            d, r = moved(a, i)
+            assert d < tau and r < rot
+    # a pure in-place rotation also produces keyframes
+    spin = np.tile(np.eye(4), (91, 1, 1))
+    spin[:, :3, :3] = look_rotation(np.radians(np.arange(91)), 0.0, 0.0)
+    assert len(select_keyframes(spin, tau, rot)) == 10  # 0, 10, ..., 90
