@@ -132,6 +132,8 @@ def check_round_trip(out: Path, expect: Expect) -> dict:
             assert np.array_equal(f.depth_m, want["depth"]), np.abs(f.depth_m - want["depth"]).max()
             if "depth_member" in want:
                 assert want["depth_member"] in sample
+            if "depth_bytes" in want:
+                assert sample["depth.png"] == want["depth_bytes"]  # unchanged mm PNG copied through
             np.testing.assert_allclose(f.K, want["K"], rtol=0, atol=1e-9)
             np.testing.assert_allclose(f.cam2world, want["cam2world"], rtol=0, atol=1e-9)
             if "timestamp" in want:

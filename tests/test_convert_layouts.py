@@ -38,7 +38,8 @@ def build_scannet(root: Path, rng) -> Expect:
             info = write_jpg(d / "color" / f"{b}.jpg", random_rgb(rng))
             depth = write_depth_mm(d / "depth" / f"{b}.png", random_depth(rng))
             save_cam(d / "cam" / f"{b}.npz", K, T)
-            frames[b] = frame(b, info, depth, K, T, depth_member="depth.png")
+            frames[b] = frame(b, info, depth, K, T, depth_member="depth.png",
+                              depth_bytes=(d / "depth" / f"{b}.png").read_bytes())
         np.savez(d / "new_scene_metadata.npz", images=np.array(names))
         keep = ["0", "10", "30"] if scene == "scene0001_00" else ["0", "10", "20", "30"]
         exp.sequences[f"scannet-{scene}"] = [frames[b] for b in keep]

@@ -9,7 +9,8 @@ module does the rest, identically for every layout:
   non-finite or non-rigid pose, bad intrinsics, empty or all-invalid depth, rgb/depth size mismatch) is
   skipped, counted by reason and logged with the file it concerns, never dropped silently;
   a bad sequence (missing or unreadable metadata, no valid frame) is skipped with a reason;
-- RGB JPEG (and 8-bit RGB PNG) bytes are copied through unchanged: no re-encode, lossless;
+- RGB JPEG (and 8-bit RGB PNG) bytes are copied through unchanged: no re-encode, lossless
+  (so are 16-bit millimetre depth PNGs that need no change);
 - depth: a uint16 PNG in millimetres is stored as `depth.png` (exact); every other source
   (float `.npy`/`.exr`, PNG with another scale such as TUM's 5000) as `depth.npy` float32
   metres (exact). Non-finite and negative depth become 0 (invalid);
@@ -53,7 +54,7 @@ import tarfile
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Iterable, Iterator
 
 import numpy as np
 
@@ -293,22 +294,25 @@ def _rgb_member(path: Path) -> tuple[str, bytes, int, int]:
     return "rgb.png", enc.tobytes(), w, h
 
 
-def _read_depth(ref: FrameRef) -> tuple[np.ndarray, np.ndarray | None]:
-    """(depth in metres float32, raw uint16 millimetres when the source is a mm PNG else None)."""
+def _read_depth(ref: FrameRef) -> tuple[np.ndarray, np.ndarray | None, bytes | None]:
+    """(depth in metres float32, raw uint16 millimetres and the file's bytes when the source is
+    a 16-bit millimetre PNG else None, None)."""
     path = ref.depth
     if not path.is_file():
         raise BadFrame(MISSING_FILE, path)
     suffix = path.suffix.lower()
     try:
         if suffix == ".png":
-            raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            data = path.read_bytes()
+            raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
             if raw is None:
                 raise ValueError("does not decode")
             if raw.ndim != 2 or raw.dtype not in (np.uint16, np.uint8):
                 raise ValueError(f"expected a single-channel 16-bit PNG, got {raw.dtype} {raw.shape}")
+            is_mm16 = raw.dtype == np.uint16 and ref.depth_scale == 1000.0
             raw = raw.astype(np.uint16)
             depth = raw.astype(np.float32) / np.float32(ref.depth_scale)
-            return depth, (raw if ref.depth_scale == 1000.0 else None)
+            return depth, (raw if ref.depth_scale == 1000.0 else None), (data if is_mm16 else None)
         if suffix == ".npy":
             depth = np.load(path, allow_pickle=False)
         elif suffix == ".exr":
@@ -320,7 +324,7 @@ def _read_depth(ref: FrameRef) -> tuple[np.ndarray, np.ndarray | None]:
             depth = depth[..., 0]
         if depth.ndim != 2:
             raise ValueError(f"depth of shape {depth.shape}")
-        return depth, None
+        return depth, None, None
     except BadFrame:
         raise
     except Exception as exc:
@@ -338,11 +342,14 @@ class EncodedFrame:
 
 def encode_members(rgb_ext: str, rgb_bytes: bytes, depth_m: np.ndarray, depth_mm: np.ndarray | None,
                    K: np.ndarray, cam2world: np.ndarray, width: int, height: int, timestamp: float,
-                   meta: dict) -> dict[str, bytes]:
-    """Members of one sample with pre-encoded rgb, in `datagen.shards.encode_frame`'s schema
-    (same member names and json fields). Belongs in datagen.shards once it accepts rgb bytes."""
+                   meta: dict, depth_png: bytes | None = None) -> dict[str, bytes]:
+    """Members of one sample with pre-encoded rgb (and optionally the depth PNG's bytes when
+    they already hold exactly `depth_mm`), in `datagen.shards.encode_frame`'s schema (same
+    member names and json fields). Belongs in datagen.shards once it accepts encoded bytes."""
     out = {rgb_ext: rgb_bytes}
-    if depth_mm is not None:
+    if depth_png is not None:
+        out["depth.png"] = depth_png
+    elif depth_mm is not None:
         ok, buf = cv2.imencode(".png", depth_mm.astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 1])
         if not ok:
             raise RuntimeError("opencv failed to encode depth")
@@ -440,7 +447,7 @@ class Converter:
         if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise BadFrame(BAD_INTRINSICS, cam_file, f"K = {K.tolist()}")
         rgb_ext, rgb_bytes, w, h = _rgb_member(ref.rgb)
-        depth, depth_mm = _read_depth(ref)
+        depth, depth_mm, depth_png = _read_depth(ref)
         depth_source_size = None
         if depth.shape != (h, w):
             depth_source_size = (int(depth.shape[1]), int(depth.shape[0]))
@@ -452,6 +459,7 @@ class Converter:
             depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
             if depth_mm is not None:
                 depth_mm = cv2.resize(depth_mm, (w, h), interpolation=cv2.INTER_NEAREST)
+            depth_png = None
         valid = np.isfinite(depth) & (depth > 0)
         depth = np.where(valid, depth, np.float32(0)).astype(np.float32)
         depth = np.asarray(self.filter_depth(depth), dtype=np.float32)
@@ -459,12 +467,16 @@ class Converter:
         if not valid.any():
             raise BadFrame(EMPTY_DEPTH, ref.depth, "no valid depth pixel")
         if depth_mm is not None:
+            n_source = np.count_nonzero(depth_mm)
             depth_mm = np.where(valid, depth_mm, 0).astype(np.uint16)
+            if np.count_nonzero(depth_mm) != n_source:
+                depth_png = None  # the layout's filter invalidated pixels: encode what is kept
+        # Unchanged millimetre PNGs are copied through like the JPEGs (saves the slow encode).
         if K_size is not None and tuple(K_size) != (w, h):
             K = scale_intrinsics(K, w / K_size[0], h / K_size[1])
         ts = float(ref.timestamp) if ref.timestamp is not None else float(source_index)
         members = encode_members(rgb_ext, rgb_bytes, depth, depth_mm, K, T, w, h, ts,
-                                 {"source_name": ref.name, "source_index": int(source_index)})
+                                 {"source_name": ref.name, "source_index": int(source_index)}, depth_png)
         return EncodedFrame(members, K, w, h, depth_source_size)
 
 
