@@ -27,10 +27,13 @@ def _rooms(scene):
     return json.loads(open(scene.metadata["rooms_json"]).read())
 
 
-def _walk_grid(mesh, cell=0.1, agent_height=1.5, max_climb=0.2):
+def _walk_grid(mesh, cell=0.1, agent_height=1.5, max_climb=0.2, erode=2, any_orientation=False):
     """Walkable nodes from the mesh alone: every upward-facing surface hit by vertical rays on a
-    cell grid with `agent_height` free above it, 4-connected where the height step <= max_climb,
-    eroded by one cell (agent radius). Returns node xyz and a sparse graph of metric edges."""
+    cell grid with `agent_height` free above it, 4-connected where the height step <= max_climb
+    and no face stands in the way (horizontal rays at 0.3 m and 1.0 m),
+    eroded `erode` cells (0.2 m: covers the 0.1 m default agent radius and datagen's 0.18 m).
+    any_orientation: every horizontal face is a candidate floor, as in navigation that cannot
+    trust the normals of scanned meshes. Returns node xyz, the kept mask and a sparse graph."""
     lo, hi = mesh.bounds
     xs = np.arange(lo[0] + 0.0137, hi[0], cell)
     zs = np.arange(lo[2] + 0.0137, hi[2], cell)
@@ -38,7 +41,7 @@ def _walk_grid(mesh, cell=0.1, agent_height=1.5, max_climb=0.2):
     origins = np.stack([gx.ravel(), np.full(gx.size, hi[1] + 1.0), gz.ravel()], 1)
     dirs = np.tile([0.0, -1.0, 0.0], (len(origins), 1))
     tri, ray, loc = mesh.ray.intersects_id(origins, dirs, multiple_hits=True, return_locations=True)
-    up = mesh.face_normals[tri][:, 1] > 0.7
+    up = np.abs(mesh.face_normals[tri][:, 1]) > 0.7 if any_orientation else mesh.face_normals[tri][:, 1] > 0.7
     nodes = {}  # (i, j) -> list of (y, node index)
     pts = []
     order = np.lexsort((loc[:, 1], ray))
@@ -62,12 +65,16 @@ def _walk_grid(mesh, cell=0.1, agent_height=1.5, max_climb=0.2):
             for yy, n in nodes.get((i + di, j + dj), []):
                 if abs(yy - y) <= max_climb:
                     yield n
-    # erode: keep nodes whose four neighbours are all present
-    keep = np.zeros(len(pts), bool)
-    for (i, j), lst in nodes.items():
-        for y, n in lst:
-            keep[n] = sum(1 for _ in neighbours(i, j, y)) == 4
-    rows, cols, w = [], [], []
+    # erode: repeatedly keep nodes whose four neighbours are all still kept
+    keep = np.ones(len(pts), bool)
+    for _ in range(erode):
+        nxt = keep.copy()
+        for (i, j), lst in nodes.items():
+            for y, n in lst:
+                nb = [m for m in neighbours(i, j, y) if keep[m]]
+                nxt[n] = keep[n] and len(nb) == 4
+        keep = nxt
+    rows, cols = [], []
     for (i, j), lst in nodes.items():
         for y, n in lst:
             if not keep[n]:
@@ -76,7 +83,18 @@ def _walk_grid(mesh, cell=0.1, agent_height=1.5, max_climb=0.2):
                 if keep[m]:
                     rows.append(n)
                     cols.append(m)
-                    w.append(float(np.linalg.norm(pts[m] - pts[n])))
+    rows, cols = np.asarray(rows, int), np.asarray(cols, int)
+    # vertical faces (furniture sides) block a step: horizontal rays at knee and chest height
+    free = np.ones(len(rows), bool)
+    step = pts[cols] - pts[rows]
+    step[:, 1] = 0.0
+    for h in (0.3, 1.0):
+        o = pts[rows] + np.array([0.0, h, 0.0])
+        t, r, loc = mesh.ray.intersects_id(o, step / cell, multiple_hits=False, return_locations=True)
+        hit = np.linalg.norm(loc - o[r], axis=1) <= cell + 1e-6
+        free[r[hit]] = False
+    rows, cols = rows[free], cols[free]
+    w = np.linalg.norm(pts[cols] - pts[rows], axis=1)
     graph = coo_matrix((w, (rows, cols)), shape=(len(pts), len(pts))).tocsr()
     return pts, keep, graph
 
@@ -157,6 +175,21 @@ def test_walkable_and_long_routes(scenes, preset):
     sample = in_main[:: max(1, len(in_main) // 300)]
     got = rl.regions_of(pts[sample] + np.array([0, 1.2, 0]))
     assert np.mean(got == regions[sample]) > 0.97
+
+
+@pytest.mark.parametrize("preset", ["apartment", "house"])
+def test_no_floor_pockets_behind_furniture(scenes, preset):
+    """Floor-level walkable cells all join the main component (furniture never walls off a
+    pocket, nor leaves headroom inside a tall closed box), even when face orientation is ignored."""
+    s = scenes[preset]
+    doc = _rooms(s)
+    pts, keep, graph = _walk_grid(trimesh.load(s.mesh_path, force="mesh"), erode=1, any_orientation=True)
+    _, labels = connected_components(graph, directed=False)
+    regions = np.array([_region_by_rect(doc, p) for p in pts])
+    at_floor = np.nonzero(keep & (regions >= 0))[0]
+    main = np.bincount(labels[at_floor]).argmax()
+    stray = at_floor[labels[at_floor] != main]
+    assert len(stray) == 0, pts[stray][:5]
 
 
 def test_deterministic_bytes(tmp_path):

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Optional
 
 from .base import SceneDescription
-from .semantic import SemanticError, SemanticObject
+from .semantic import RegionLookup, SemanticError, SemanticObject  # noqa: F401  (RegionLookup re-exported)
 
 log = logging.getLogger(__name__)
 

@@ -545,16 +545,23 @@ def _cells(rect, r, nx, nz):
     return (slice(i0, max(i0, i1)), slice(j0, max(j0, j1)))
 
 
-def _free_connected(blocked, door_cells):
-    """Free space (walls and furniture grown by the clearance) is one component reaching all doors."""
-    grow = int(math.ceil(_CLEAR / _CELL))
-    occ = ndimage.binary_dilation(blocked, iterations=grow) if blocked.any() else blocked
-    # walls also take the agent radius
-    wall = int(math.ceil(0.12 / _CELL))
-    occ = occ.copy()
+def _free_space(blocked, clear, wall_clear):
+    grow = int(math.ceil(clear / _CELL))
+    occ = ndimage.binary_dilation(blocked, iterations=grow) if blocked.any() else blocked.copy()
+    wall = int(math.ceil(wall_clear / _CELL))  # walls also take the agent radius
     occ[:wall, :] = occ[-wall:, :] = True
     occ[:, :wall] = occ[:, -wall:] = True
-    labels, n = ndimage.label(~occ)
+    return ~occ
+
+
+def _free_connected(blocked, door_cells):
+    """Free space (walls and furniture grown by the clearance) is one component reaching all
+    doors, and with a thin agent (0.1 m) the room has no pocket cut off behind furniture
+    (navigation would see such pockets as islands)."""
+    _, n_thin = ndimage.label(_free_space(blocked, 0.1, 0.1))
+    if n_thin != 1:
+        return False
+    labels, n = ndimage.label(_free_space(blocked, _CLEAR, 0.12))
     if n == 0:
         return False
     comps = set()

@@ -72,11 +72,20 @@ class _Object:
         self.verts.append(tris)
         self.uvs.append(tris[:, other] / TEXTURE_TILE_M)
 
-    def box(self, b, skip_bottom=False):
+    def box(self, b, on_floor=False):
+        """Closed box. A box standing on the floor gets its bottom 1 cm up: never coplanar with the
+        floor, yet it caps the volume, so a heightfield sees no headroom under a wardrobe or fridge
+        (an open-bottomed box taller than the agent would leave walkable floor inside it)."""
         x0, y0, z0, x1, y1, z1 = b
         self.quad([(x0, y1, z0), (x1, y1, z0), (x1, y1, z1), (x0, y1, z1)], (0, 1, 0))
-        if not skip_bottom:
-            self.quad([(x0, y0, z0), (x1, y0, z0), (x1, y0, z1), (x0, y0, z1)], (0, -1, 0))
+        yb = min(y0 + 0.01, y1) if on_floor else y0
+        self.quad([(x0, yb, z0), (x1, yb, z0), (x1, yb, z1), (x0, yb, z1)], (0, -1, 0))
+        # hidden internal shelves every 0.9 m: navigation that ignores face orientation must not
+        # find agent-height headroom on a surface inside a tall closed box either
+        ys = yb + 0.9
+        while ys < y1 - 0.05:
+            self.quad([(x0, ys, z0), (x1, ys, z0), (x1, ys, z1), (x0, ys, z1)], (0, 1, 0))
+            ys += 0.9
         self.quad([(x0, y0, z0), (x0, y1, z0), (x0, y1, z1), (x0, y0, z1)], (-1, 0, 0))
         self.quad([(x1, y0, z0), (x1, y1, z0), (x1, y1, z1), (x1, y0, z1)], (1, 0, 0))
         self.quad([(x0, y0, z0), (x1, y0, z0), (x1, y1, z0), (x0, y1, z0)], (0, 0, -1))
@@ -192,7 +201,7 @@ def _mesh_layout(layout: Layout, rng: np.random.Generator):
         o = new(fu.category, fu.region_id, f"furn_{key}")
         y_floor = layout.room(fu.region_id).y_floor
         for b in fu.boxes:
-            o.box(b, skip_bottom=abs(b[1] - y_floor) < 1e-6)
+            o.box(b, on_floor=abs(b[1] - y_floor) < 1e-6)
     return objects, materials
 
 
