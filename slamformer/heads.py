@@ -19,6 +19,11 @@ from torch import nn
 from slamformer.layers import Block
 
 
+def no_autocast(device: torch.device):
+    """Disable autocast on `device` (meta tensors, used for shape checks, have no autocast)."""
+    return torch.autocast(device_type="cpu" if device.type == "meta" else device.type, enabled=False)
+
+
 def _maybe_checkpoint(fn, *args, enabled: bool):
     if enabled and torch.is_grad_enabled():
         return torch.utils.checkpoint.checkpoint(fn, *args, use_reentrant=False)
@@ -161,7 +166,7 @@ class CameraHead(nn.Module):
         for blk in self.res_conv:
             x = blk(x)
         x = self.more_mlps(x.mean(dim=1))  # average pool over the patch grid
-        with torch.autocast(device_type=x.device.type, enabled=False):
+        with no_autocast(x.device):
             x = x.float()
             t = F.linear(x, self.fc_t.weight.float(), self.fc_t.bias.float())
             rot = svd_orthogonalize(F.linear(x, self.fc_rot.weight.float(), self.fc_rot.bias.float()))

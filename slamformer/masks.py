@@ -63,7 +63,7 @@ def _flex_attention():
     global _compiled_flex
     from torch.nn.attention.flex_attention import flex_attention
     if _compiled_flex is None:
-        _compiled_flex = torch.compile(flex_attention, dynamic=False)
+        _compiled_flex = torch.compile(flex_attention)
     return flex_attention, _compiled_flex
 
 
@@ -104,7 +104,9 @@ class FrameMask:
                 return allowed(mode, q_idx // P, kv_idx // P, split)
 
             L = self.num_tokens
-            self._block_mask = create_block_mask(mask_mod, None, None, L, L, device=device)
+            # Compiled on accelerators so the (L, L) predicate grid is never materialised.
+            self._block_mask = create_block_mask(mask_mod, None, None, L, L, device=device,
+                                                 _compile=torch.device(device).type != "cpu")
         return self._block_mask
 
     def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:

@@ -22,7 +22,7 @@ from torch import nn
 
 from slamformer.decoder import Decoder
 from slamformer.encoder import DinoVisionTransformer
-from slamformer.heads import CameraHead, ConvPointHead, LinearPts3d, TransformerDecoder
+from slamformer.heads import CameraHead, ConvPointHead, LinearPts3d, TransformerDecoder, no_autocast
 from slamformer.layers import RotaryEmbedding2D, patch_positions
 from slamformer.masks import MODES, FrameMask, default_impl
 
@@ -172,7 +172,7 @@ class SLAMFormer(nn.Module):
         conf_hidden = self.conf_decoder(x, rope)
         camera_hidden = self.camera_decoder(x, rope)
         # The output heads and the geometry run in float32 (as published), autocast or not.
-        with torch.autocast(device_type=map_tokens.device.type, enabled=False):
+        with no_autocast(map_tokens.device):
             if self.config.conv_point_head:
                 xy, z_raw = self.point_head(point_hidden[:, R:].float(), h, w)
                 z_raw = z_raw.clamp(max=15.0)

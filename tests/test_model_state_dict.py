@@ -64,3 +64,18 @@ def test_small_sizes_share_the_layout(size):
 def test_unknown_size_is_rejected():
     with pytest.raises(ValueError, match="unknown SLAMFormer size"):
         SLAMFormerConfig.named("huge")
+
+
+def test_large_forward_shapes_on_meta_device():
+    """The large network's three modes wired end to end at 518x392 (shapes only, no memory)."""
+    with torch.device("meta"):
+        model = SLAMFormer("large")
+        x = torch.rand(1, 2, 3, 392, 518)
+        out1 = model(x, mode="causal", attn_impl="blocks")
+        out2 = model(x, mode="mixed", map_tokens=out1["map_tokens"], attn_impl="blocks")
+        out3 = model(mode="full", map_tokens=out2["map_tokens"], image_size=(392, 518))
+    P = 5 + 28 * 37
+    for out in (out1, out2, out3):
+        assert out["map_tokens"].shape == (1, 2, P, 2048)
+        assert out["local_points"].shape == (1, 2, 392, 518, 3) and out["conf"].shape == (1, 2, 392, 518)
+        assert out["camera_poses"].shape == (1, 2, 4, 4) and out["points"].shape == (1, 2, 392, 518, 3)
