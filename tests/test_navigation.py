@@ -12,7 +12,7 @@ import pytest
 import trimesh
 
 from datagen.sim.base import NavSettings
-from datagen.sim.heightfield import _column_y_range
+from datagen.sim.heightfield import column_y_range
 from datagen.sim.navigation import NavGrid
 
 CS = 0.05
@@ -87,7 +87,7 @@ def test_column_y_range_matches_dense_sampling():
     s = rng.uniform(-1.5, 1.5, size=(100, 2, 1))
     tris[100:200, 1:, [0, 2]] = tris[100:200, :1, [0, 2]] + s * 0.1 * d[:, None, :]
     x0 = np.zeros(len(tris))
-    lo, hi = _column_y_range(tris, x0, x0, CS)
+    lo, hi = column_y_range(tris, x0, x0, CS)
     k = 400
     u, v = np.meshgrid(np.linspace(0, 1, k), np.linspace(0, 1, k))
     u, v = u.ravel(), v.ravel()
@@ -357,8 +357,12 @@ def test_save_load_round_trip(stairs_ok, tmp_path):
         NavGrid.load(path, NavSettings(agent_radius=0.2))
     bad = tmp_path / "bad.npz"
     np.savez(bad, something=np.zeros(2))
-    with pytest.raises(ValueError, match="bad.npz"):
+    with pytest.raises(ValueError, match="bad.npz.*not a navigation grid"):
         NavGrid.load(bad)
+    text = tmp_path / "text.npz"
+    text.write_text("hello")
+    with pytest.raises(ValueError, match="text.npz.*unreadable"):
+        NavGrid.load(text)
 
 
 def test_top_down_image(stairs_ok):

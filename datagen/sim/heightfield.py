@@ -15,9 +15,10 @@ rasterisation sees every triangle that enters a column, walls included.
 The y-range of a triangle inside a column is exact: the clipped polygon's vertices are the
 triangle's vertices inside the cell square, the square's corners inside the triangle (on its
 plane), and the crossings of triangle edges with the square's sides; the range is the min/max of
-those (vectorised over all triangle-cell pairs, chunked to bound memory). Cells are closed
-squares widened by a hair, so a wall lying exactly on a cell border blocks both cells: never an
-opening.
+those. That per-(triangle, cell) test runs in a compiled numba kernel (a vectorised numpy
+version took ~1 us per pair, a minute for a 2 M-triangle scan on a busy machine); everything
+after it (merging, headroom) is vectorised numpy. Cells are closed squares widened by a hair,
+so a wall lying exactly on a cell border blocks both cells: never an opening.
 
 Must not import torch.
 """
@@ -26,15 +27,15 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from slamformer.core.logs import progress
 
 log = logging.getLogger(__name__)
 
-# Triangle-cell pairs handled per vectorised chunk: ~19 candidate points x a few float64
-# temporaries per pair keeps a chunk near 200 MB.
-_PAIRS_PER_CHUNK = 1_000_000
+# Candidate triangle-cell pairs per compiled chunk (outputs are ~32 bytes per pair).
+_PAIRS_PER_CHUNK = 4_000_000
 # Spans whose gap is below this merge: only numerically touching triangles (shared edges).
 _MERGE_GAP = 1e-4
 
@@ -117,11 +118,11 @@ class SolidSpans:
         return (j < n) & (self.col[jj] == col) & (self.bottom[jj] <= hi) & (col >= 0)
 
 
-def rasterise_spans(vertices: np.ndarray, faces: np.ndarray, grid: GridSpec, walkable_tri: np.ndarray):
-    """All (column, ymin, ymax, walkable) spans of the triangles, one per triangle-column overlap.
-
-    Returns col int64, ymin float64, ymax float64, walkable bool (unsorted)."""
-    tri = vertices[faces]  # (T, 3, 3)
+def rasterise_spans(tri: np.ndarray, grid: GridSpec, walkable_tri: np.ndarray):
+    """All (column, ymin, ymax, walkable) spans of the triangles (T, 3, 3), one per
+    triangle-column overlap. Returns col int64, ymin float64, ymax float64, walkable bool
+    (unsorted)."""
+    tri = np.ascontiguousarray(tri, dtype=np.float64)
     cs = grid.cell_size
     eps = 1e-6 * max(1.0, cs)
     tmin, tmax = tri.min(axis=1), tri.max(axis=1)
@@ -129,69 +130,111 @@ def rasterise_spans(vertices: np.ndarray, faces: np.ndarray, grid: GridSpec, wal
     ix1 = np.floor((tmax[:, 0] + eps - grid.origin_x) / cs).astype(np.int64)
     iz0 = np.floor((tmin[:, 2] - eps - grid.origin_z) / cs).astype(np.int64)
     iz1 = np.floor((tmax[:, 2] + eps - grid.origin_z) / cs).astype(np.int64)
-    wx = ix1 - ix0 + 1
-    counts = wx * (iz1 - iz0 + 1)
-    starts = np.concatenate([[0], np.cumsum(counts)])
-    total = int(starts[-1])
+    counts = (ix1 - ix0 + 1) * (iz1 - iz0 + 1)
+    ends = np.cumsum(counts)
+    # chunks of whole triangles with about _PAIRS_PER_CHUNK candidate cells each (one huge
+    # triangle may make a chunk of its own); outputs are sized by the candidate count
+    bounds = np.unique(np.concatenate([[0], np.searchsorted(ends, np.arange(_PAIRS_PER_CHUNK, ends[-1], _PAIRS_PER_CHUNK)), [len(tri)]]))
     out_col, out_lo, out_hi, out_walk = [], [], [], []
-    chunks = range(0, total, _PAIRS_PER_CHUNK)
-    for p0 in progress(chunks, desc="rasterise", total=len(chunks), disable=len(chunks) < 4):
-        pair = np.arange(p0, min(p0 + _PAIRS_PER_CHUNK, total), dtype=np.int64)
-        t = np.searchsorted(starts, pair, side="right") - 1
-        local = pair - starts[t]
-        dz_, dx_ = np.divmod(local, wx[t])
-        ix, iz = ix0[t] + dx_, iz0[t] + dz_
-        lo, hi = _column_y_range(tri[t], grid.origin_x + ix * cs - eps, grid.origin_z + iz * cs - eps, cs + 2 * eps)
-        hit = lo <= hi
-        out_col.append((ix * grid.nz + iz)[hit])
-        out_lo.append(lo[hit])
-        out_hi.append(hi[hit])
-        out_walk.append(walkable_tri[t[hit]])
+    chunks = list(zip(bounds[:-1], bounds[1:]))
+    for t0, t1 in progress(chunks, desc="rasterise", total=len(chunks), disable=len(chunks) < 8):
+        if t1 <= t0:
+            continue
+        size = int(counts[t0:t1].sum())
+        col = np.empty(size, dtype=np.int64)
+        lo, hi = np.empty(size), np.empty(size)
+        which = np.empty(size, dtype=np.int64)
+        n = _rasterise_kernel(
+            tri[t0:t1], ix0[t0:t1], ix1[t0:t1], iz0[t0:t1], iz1[t0:t1],
+            grid.origin_x, grid.origin_z, cs, eps, grid.nz, col, lo, hi, which,
+        )
+        out_col.append(col[:n])
+        out_lo.append(lo[:n])
+        out_hi.append(hi[:n])
+        out_walk.append(walkable_tri[t0 + which[:n]])
     if not out_col:
         empty = np.zeros(0)
         return empty.astype(np.int64), empty, empty, empty.astype(bool)
     return np.concatenate(out_col), np.concatenate(out_lo), np.concatenate(out_hi), np.concatenate(out_walk)
 
 
-def _column_y_range(tri: np.ndarray, x0: np.ndarray, z0: np.ndarray, w: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact y-range of each triangle (P,3,3) inside its column square [x0, x0+w] x [z0, z0+w].
+@numba.njit(nogil=True, cache=True)
+def _rasterise_kernel(tri, ix0, ix1, iz0, iz1, ox, oz, cs, eps, nz, out_col, out_lo, out_hi, out_tri):
+    n = 0
+    for t in range(tri.shape[0]):
+        for ix in range(ix0[t], ix1[t] + 1):
+            x0 = ox + ix * cs - eps
+            for iz in range(iz0[t], iz1[t] + 1):
+                z0 = oz + iz * cs - eps
+                lo, hi = _y_range_in_cell(tri[t], x0, z0, x0 + cs + 2 * eps, z0 + cs + 2 * eps)
+                if lo <= hi:
+                    out_col[n] = ix * nz + iz
+                    out_lo[n] = lo
+                    out_hi[n] = hi
+                    out_tri[n] = t
+                    n += 1
+    return n
 
-    Returns (lo, hi); lo > hi where the triangle misses the square."""
-    x1, z1 = x0 + w, z0 + w
-    lo = np.full(len(tri), np.inf)
-    hi = np.full(len(tri), -np.inf)
 
-    def take(ok, y):
-        np.minimum(lo, np.where(ok, y, np.inf), out=lo)
-        np.maximum(hi, np.where(ok, y, -np.inf), out=hi)
-
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    for v in (a, b, c):  # triangle vertices inside the square
-        take((v[:, 0] >= x0) & (v[:, 0] <= x1) & (v[:, 2] >= z0) & (v[:, 2] <= z1), v[:, 1])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for p, q in ((a, b), (b, c), (c, a)):  # edge crossings of the square's four sides
-            d = q - p
-            for axis, other, planes, (o0, o1) in ((0, 2, (x0, x1), (z0, z1)), (2, 0, (z0, z1), (x0, x1))):
-                for plane in planes:
-                    s = (plane - p[:, axis]) / d[:, axis]
-                    u = p[:, other] + s * d[:, other]
-                    ok = (d[:, axis] != 0) & (s >= 0) & (s <= 1) & (u >= o0) & (u <= o1)
-                    take(ok, p[:, 1] + s * d[:, 1])
-        # square corners inside the triangle's XZ projection, lifted onto its plane
-        e1x, e1z = b[:, 0] - a[:, 0], b[:, 2] - a[:, 2]
-        e2x, e2z = c[:, 0] - a[:, 0], c[:, 2] - a[:, 2]
-        den = e1x * e2z - e2x * e1z
-        scale = np.maximum(np.abs(e1x * e2z) + np.abs(e2x * e1z), 1e-300)
-        proper = np.abs(den) > 1e-9 * scale  # not seen edge-on from above (walls are edge-on)
-        ylo, yhi = tri[:, :, 1].min(axis=1), tri[:, :, 1].max(axis=1)
-        for cx, cz in ((x0, z0), (x1, z0), (x0, z1), (x1, z1)):
-            rx, rz = cx - a[:, 0], cz - a[:, 2]
+@numba.njit(nogil=True, cache=True, inline="always")
+def _y_range_in_cell(P, x0, z0, x1, z1):
+    """Exact y-range of triangle P (3, 3) inside the column [x0, x1] x [z0, z1]; lo > hi if it
+    misses. The clipped polygon's vertices are the triangle's vertices inside the square, the
+    triangle's edge crossings of the square's sides, and the square's corners inside the
+    triangle's XZ projection (lifted onto its plane)."""
+    lo, hi = np.inf, -np.inf
+    for k in range(3):
+        x, y, z = P[k, 0], P[k, 1], P[k, 2]
+        if x0 <= x <= x1 and z0 <= z <= z1:
+            lo, hi = min(lo, y), max(hi, y)
+    for k in range(3):
+        px, py, pz = P[k, 0], P[k, 1], P[k, 2]
+        qx, qy, qz = P[(k + 1) % 3, 0], P[(k + 1) % 3, 1], P[(k + 1) % 3, 2]
+        dx, dy, dz = qx - px, qy - py, qz - pz
+        if dx != 0.0:
+            for plane in (x0, x1):
+                s = (plane - px) / dx
+                if 0.0 <= s <= 1.0:
+                    u = pz + s * dz
+                    if z0 <= u <= z1:
+                        y = py + s * dy
+                        lo, hi = min(lo, y), max(hi, y)
+        if dz != 0.0:
+            for plane in (z0, z1):
+                s = (plane - pz) / dz
+                if 0.0 <= s <= 1.0:
+                    u = px + s * dx
+                    if x0 <= u <= x1:
+                        y = py + s * dy
+                        lo, hi = min(lo, y), max(hi, y)
+    ax, ay, az = P[0, 0], P[0, 1], P[0, 2]
+    e1x, e1z = P[1, 0] - ax, P[1, 2] - az
+    e2x, e2z = P[2, 0] - ax, P[2, 2] - az
+    den = e1x * e2z - e2x * e1z
+    scale = abs(e1x * e2z) + abs(e2x * e1z)
+    if scale > 0.0 and abs(den) > 1e-9 * scale:  # not seen edge-on from above (walls are)
+        ylo = min(ay, min(P[1, 1], P[2, 1]))
+        yhi = max(ay, max(P[1, 1], P[2, 1]))
+        for corner in range(4):
+            cx = x0 if corner % 2 == 0 else x1
+            cz = z0 if corner < 2 else z1
+            rx, rz = cx - ax, cz - az
             w1 = (rx * e2z - e2x * rz) / den
             w2 = (e1x * rz - rx * e1z) / den
             w0 = 1.0 - w1 - w2
-            ok = proper & (w0 >= 0) & (w1 >= 0) & (w2 >= 0)
-            y = np.clip(w0 * a[:, 1] + w1 * b[:, 1] + w2 * c[:, 1], ylo, yhi)
-            take(ok, y)
+            if w0 >= 0.0 and w1 >= 0.0 and w2 >= 0.0:
+                y = min(max(w0 * ay + w1 * P[1, 1] + w2 * P[2, 1], ylo), yhi)
+                lo, hi = min(lo, y), max(hi, y)
+    return lo, hi
+
+
+@numba.njit(nogil=True, cache=True)
+def column_y_range(tri: np.ndarray, x0: np.ndarray, z0: np.ndarray, w: float):
+    """Exact y-range of each triangle (P, 3, 3) inside its square [x0, x0+w] x [z0, z0+w];
+    lo > hi where it misses (the rasteriser's per-cell test, exposed for checking)."""
+    lo, hi = np.empty(tri.shape[0]), np.empty(tri.shape[0])
+    for i in range(tri.shape[0]):
+        lo[i], hi[i] = _y_range_in_cell(tri[i], x0[i], z0[i], x0[i] + w, z0[i] + w)
     return lo, hi
 
 
@@ -203,10 +246,12 @@ def merge_spans(col, ymin, ymax, walk, max_climb: float):
     Returns merged col, bottom, top, walkable sorted by (col, bottom)."""
     if len(col) == 0:
         return col, ymin, ymax, walk
-    order = np.lexsort((ymin, col))
-    col, ymin, ymax, walk = col[order], ymin[order], ymax[order], walk[order]
     ybase = float(ymin.min())
     height = float(ymax.max()) - ybase + 1.0
+    # one float64 key (column-major, then bottom) sorts ~3x faster than a two-key lexsort; its
+    # resolution (col * height * 2^-52, well under a micrometre) is far below _MERGE_GAP
+    order = np.argsort(col * height + (ymin - ybase))
+    col, ymin, ymax, walk = col[order], ymin[order], ymax[order], walk[order]
     # Segmented running max of span tops: offsetting each column by col*height makes one global
     # cumulative max restart at every column (columns are sorted and never overlap in key).
     key_top = col * height + (ymax - ybase)
@@ -234,20 +279,24 @@ def walkable_surfaces(
     merged solid spans (to tell walls from drops beside a surface)."""
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
+    if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
+        raise ValueError(f"mesh faces index vertices outside 0..{len(vertices) - 1}")
     tri = vertices[faces]
+    if not np.isfinite(tri).all():
+        raise ValueError("mesh has non-finite vertex coordinates")
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     norm = np.linalg.norm(normal, axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         up = np.where(norm > 0, normal[:, 1] / norm, -1.0)
     walkable_tri = up >= np.cos(np.radians(max_slope_deg)) - 1e-9
-    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    lo, hi = tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0)  # referenced vertices only
     grid = GridSpec.covering(lo[[0, 2]], hi[[0, 2]], cell_size)
     if grid.num_columns > 2**31 - 1:
         raise ValueError(
             f"navigation grid of {grid.nx} x {grid.nz} columns at cell_size {cell_size} is too large "
             f"(scene extent {hi - lo} m); raise cell_size or crop the mesh"
         )
-    col, ymin, ymax, walk = rasterise_spans(vertices, faces, grid, walkable_tri)
+    col, ymin, ymax, walk = rasterise_spans(tri, grid, walkable_tri)
     m_col, m_bottom, m_top, m_walk = merge_spans(col, ymin, ymax, walk, max_climb)
     ceiling = np.full(len(m_col), np.inf)
     same = m_col[1:] == m_col[:-1]

@@ -32,6 +32,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+import zipfile
 from collections import OrderedDict
 from dataclasses import asdict
 from pathlib import Path
@@ -290,6 +291,8 @@ class NavGrid:
         }
         grid = cls(nav, surfaces, keep, info)
         grid.build_info["total_s"] = round(time.perf_counter() - t0, 3)
+        if grid.num_cells == 0:
+            log.warning("navigation grid: no navigable cell in a mesh of %d triangles (settings %s)", len(faces), nav)
         log.info(
             "navigation grid: %d triangles -> %d navigable cells (%.1f m^2), %d island(s), floors %s in %.1f s",
             len(faces), grid.num_cells, grid.navigable_area, grid.num_islands,
@@ -320,16 +323,22 @@ class NavGrid:
         path = Path(path)
         try:
             with np.load(path, allow_pickle=False) as z:
-                fmt = str(z["format"])
-                if fmt != FORMAT:
-                    raise ValueError(f"{path}: not a navigation grid cache (format '{fmt}', expected '{FORMAT}')")
-                stored = NavSettings(**json.loads(str(z["nav"])))
-                ox, oz, cs, nx, nz = z["grid"]
-                grid = GridSpec(float(ox), float(oz), float(cs), int(nx), int(nz))
-                surfaces = Surfaces(grid, z["surface_col"].astype(np.int64), z["surface_y"], z["surface_ceiling"])
-                mask, info = z["nav_mask"], json.loads(str(z["build_info"]))
-        except (KeyError, OSError, EOFError) as exc:
+                arrays = {k: z[k] for k in z.files}
+        except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
             raise ValueError(f"{path}: unreadable navigation grid cache ({exc})") from exc
+        fmt = str(arrays.get("format", "none"))
+        if fmt != FORMAT:
+            raise ValueError(f"{path}: not a navigation grid cache (format '{fmt}', expected '{FORMAT}')")
+        try:
+            stored = NavSettings(**json.loads(str(arrays["nav"])))
+            ox, oz, cs, nx, nz = arrays["grid"]
+            grid = GridSpec(float(ox), float(oz), float(cs), int(nx), int(nz))
+            surfaces = Surfaces(
+                grid, arrays["surface_col"].astype(np.int64), arrays["surface_y"], arrays["surface_ceiling"]
+            )
+            mask, info = arrays["nav_mask"], json.loads(str(arrays["build_info"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: corrupt navigation grid cache ({exc!r})") from exc
         if nav is not None and nav != stored:
             raise ValueError(f"{path}: cache was built with {stored}, not {nav}")
         if len(mask) != len(surfaces.col):
