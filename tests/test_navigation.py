@@ -141,6 +141,11 @@ def test_unroofed_islands_are_optional():
     assert np.all(roofed.sample_navigable(200, np.random.default_rng(1))[:, 1] == 0.0)
     open_floor = NavGrid.from_mesh(box([2.0, WALL, 2.0], [0, -WALL / 2, 0]), NAV)  # nothing is roofed: kept
     assert open_floor.num_islands == 1
+    # a scanned-style single-sided ceiling faces down: its back is not walkable, nothing to drop
+    ceiling = trimesh.Trimesh([[-1, 2.5, -1], [1, 2.5, -1], [1, 2.5, 1], [-1, 2.5, 1]], [[0, 1, 2], [0, 2, 3]])
+    assert ceiling.face_normals[0, 1] < 0
+    under = NavGrid.from_mesh(scene(box([2.0, WALL, 2.0], [0, -WALL / 2, 0]), ceiling), NAV, keep_unroofed=True)
+    assert under.num_islands == 1 and np.isfinite(under.ceiling).all()
 
 
 def test_sample_navigable_is_deterministic(single_room):
@@ -229,6 +234,32 @@ def test_random_paths_are_valid_and_consistent(doorway):
 
 
 # ---------------------------------------------------------------- obstacles
+def sheet(x, z0, z1, y0=0.0, y1=2.5, facing=1.0) -> trimesh.Trimesh:
+    """A zero-thickness wall quad in the plane x = const (as in scanned meshes: no top face)."""
+    v = np.array([[x, y0, z0], [x, y0, z1], [x, y1, z1], [x, y1, z0]])
+    f = np.array([[0, 1, 2], [0, 2, 3]]) if facing > 0 else np.array([[0, 2, 1], [0, 3, 2]])
+    return trimesh.Trimesh(v, f, process=False)
+
+
+@pytest.mark.parametrize("x_wall", [0.013, 0.025])  # inside a cell; exactly on a cell border
+def test_zero_thickness_wall_blocks(x_wall):
+    """Vertical rays would never hit a wall sheet; column rasterisation must, wherever it lies."""
+    parts = room(6.0, 4.0, x0=-3.0, z0=-2.0)
+    parts += [sheet(x_wall, -2.0, DOOR[0]), sheet(x_wall, DOOR[1], 2.0, facing=-1)]
+    mesh = scene(*parts)
+    grid = NavGrid.from_mesh(mesh, NAV)
+    a, b = [-1.5, 0.0, 1.5], [1.5, 0.0, 1.5]
+    path = grid.shortest_path(a, b)
+    crossing = path[np.argmin(np.abs(path[:, 0] - x_wall))]
+    assert DOOR[0] < crossing[2] < DOOR[1]
+    assert grid.geodesic_distance(a, b) > 3.0 + 1.0
+    assert_path_valid(grid, path, mesh)
+    # and no navigable cell within the radius (less half a cell) of the sheet outside the door
+    pts = grid.positions
+    near = (np.abs(pts[:, 0] - x_wall) < NAV.agent_radius - CS / 2) & ((pts[:, 2] < DOOR[0]) | (pts[:, 2] > DOOR[1]))
+    assert not near.any()
+
+
 def test_obstacle_between_climb_and_agent_height_blocks():
     # A corridor 1 m wide fully blocked by a 0.5 m high box: above max_climb, below agent_height.
     parts = room(6.0, 1.0)

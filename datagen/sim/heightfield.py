@@ -134,7 +134,8 @@ def rasterise_spans(tri: np.ndarray, grid: GridSpec, walkable_tri: np.ndarray):
     ends = np.cumsum(counts)
     # chunks of whole triangles with about _PAIRS_PER_CHUNK candidate cells each (one huge
     # triangle may make a chunk of its own); outputs are sized by the candidate count
-    bounds = np.unique(np.concatenate([[0], np.searchsorted(ends, np.arange(_PAIRS_PER_CHUNK, ends[-1], _PAIRS_PER_CHUNK)), [len(tri)]]))
+    cuts = np.searchsorted(ends, np.arange(_PAIRS_PER_CHUNK, ends[-1], _PAIRS_PER_CHUNK))
+    bounds = np.unique(np.concatenate([[0], cuts, [len(tri)]]))
     out_col, out_lo, out_hi, out_walk = [], [], [], []
     chunks = list(zip(bounds[:-1], bounds[1:]))
     for t0, t1 in progress(chunks, desc="rasterise", total=len(chunks), disable=len(chunks) < 8):
@@ -273,7 +274,12 @@ def merge_spans(col, ymin, ymax, walk, max_climb: float):
 
 
 def walkable_surfaces(
-    vertices: np.ndarray, faces: np.ndarray, cell_size: float, agent_height: float, max_climb: float, max_slope_deg: float
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    cell_size: float,
+    agent_height: float,
+    max_climb: float,
+    max_slope_deg: float,
 ) -> tuple[Surfaces, SolidSpans]:
     """Rasterise a mesh (world frame, Y-up, metres): walkable span tops with headroom, and all
     merged solid spans (to tell walls from drops beside a surface)."""

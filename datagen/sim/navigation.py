@@ -5,7 +5,7 @@ walkable cells, following habitat-sim's NavMeshSettings (agent_height, agent_rad
 agent_max_climb, agent_max_slope, cell_size, cell_height):
 
 1. `datagen.sim.heightfield` rasterises every triangle into the columns of a cell_size XZ grid
-   (Recast's voxelisation, vectorised): walkable surfaces are tops of solid spans reached by a
+   (Recast's voxelisation; vertical rays would miss wall sheets): walkable surfaces are tops of solid spans reached by a
    triangle no steeper than agent_max_slope with agent_height of free space above. A column can
    hold several surfaces (floors above each other, a table top over the floor).
 2. Each surface links to the surface in each of its 8 neighbour columns whose height differs by
@@ -21,11 +21,15 @@ agent_max_climb, agent_max_slope, cell_size, cell_height):
    a line-of-sight pass then shortens it, accepting a shortcut only when every cell the straight
    segment crosses (checked at quarter-cell steps, diagonal steps need both orthogonal cells) is
    navigable within half a climb of the segment's interpolated height and consecutive cells are
-   linked, so the path stays on walkable cells, follows the surface and clears walls. `geodesic_distance` is the length of that
-   polyline, so the two always agree.
+   linked, so the path stays on walkable cells, follows the surface and clears walls.
+   `geodesic_distance` is the length of that polyline, so the two always agree.
 
 Floors (`floor_heights`) are the heights of the largest flat navigable areas at least
-agent_height apart. Must not import torch.
+agent_height apart. Accuracy: the navigable boundary is within half a cell of the radius-inflated
+obstacles. Speed (2-core box, shared): a 1.7 M-triangle two-floor house at cell_size 0.05 builds
+in ~12 s and ~1 GB; a geodesic query is a Dijkstra from the start cell (cached per start) plus
+the shortening, tens of milliseconds. Must not import torch (or anything beyond numpy, scipy,
+numba and trimesh at the boundary).
 """
 from __future__ import annotations
 
@@ -228,7 +232,14 @@ class NavGrid:
     Points are world-frame (x, y, z) with y up; floor points have y on the walkable surface.
     A point is navigable when its column holds a navigable cell within `y_tolerance` of its
     height (max(cell_height, agent_max_climb): a point on a stair may sit a step below or above
-    the cell it is over)."""
+    the cell it is over).
+
+    Build: `from_mesh(mesh, nav)`, `load(path)`; `save(path)`. Points: `sample_navigable`,
+    `snap`, `is_navigable`, `floor_height`. Paths: `shortest_path`, `geodesic_distance`,
+    `grid_distance`. Structure: `num_floors`, `floor_heights`, `floor_index(p)`, `num_islands`,
+    `island_index(p)`, `island_area(i)` (island 0 is the largest), `navigable_area`, `stats()`,
+    `top_down_image()`. Arrays: `positions` (N, 3) navigable cell centres on the floor,
+    `island` (N,), `neighbours` (N, 8) linked cells (-1 none)."""
 
     def __init__(self, nav: NavSettings, surfaces: Surfaces, nav_mask: np.ndarray, build_info: Optional[dict] = None):
         self.nav = nav
@@ -252,7 +263,9 @@ class NavGrid:
         self.island = rank[labels] if len(sel) else labels
         self._island_cells = np.sort(sizes)[::-1]
         self._lookup = _Lookup(self.grid, self.col, self.y, margin=self.y_tolerance)
-        self._surface_lookup = _Lookup(self.grid, surfaces.col, surfaces.y, margin=nav.agent_max_climb + self.y_tolerance)
+        self._surface_lookup = _Lookup(
+            self.grid, surfaces.col, surfaces.y, margin=nav.agent_max_climb + self.y_tolerance
+        )
         cx, cz = self.grid.centre_xz(self.col)
         self.positions = np.stack([cx, self.y, cz], axis=1) if len(sel) else np.zeros((0, 3))
         self.floor_heights = _floor_levels(self.y, self.cell_area, nav.agent_height)
@@ -597,9 +610,10 @@ def _check_settings(nav: NavSettings) -> None:
 def _drop_unroofed_islands(nav: NavSettings, surfaces: Surfaces, keep: np.ndarray) -> np.ndarray:
     """Drop islands mostly open to the sky when at least one island is mostly roofed."""
     sel = np.flatnonzero(keep)
-    nb = _links(surfaces.grid, surfaces.col[sel], surfaces.y[sel], surfaces.ceiling[sel], nav.agent_max_climb, nav.agent_height)
-    n, labels = connected_components(_graph(surfaces.grid, nb, surfaces.y[sel]), directed=False)
-    roofed = np.isfinite(surfaces.ceiling[sel])
+    col, y, ceiling = surfaces.col[sel], surfaces.y[sel], surfaces.ceiling[sel]
+    nb = _links(surfaces.grid, col, y, ceiling, nav.agent_max_climb, nav.agent_height)
+    n, labels = connected_components(_graph(surfaces.grid, nb, y), directed=False)
+    roofed = np.isfinite(ceiling)
     frac = np.bincount(labels, weights=roofed, minlength=n) / np.bincount(labels, minlength=n)
     if not (frac >= 0.5).any():
         return keep
