@@ -420,3 +420,14 @@ def test_bad_input_is_a_clear_error():
         NavGrid.from_mesh(trimesh.Trimesh(), NAV)
     with pytest.raises(ValueError, match="cell_size"):
         NavGrid.from_mesh(box([1, 1, 1], [0, 0, 0]), NavSettings(cell_size=0.0))
+    with pytest.raises(ValueError, match="too large for this cell size"):
+        NavGrid.from_mesh(box([2000.0, 0.1, 2000.0], [0, 0, 0]), NAV)
+    with pytest.raises(ValueError, match="non-finite"):
+        NavGrid.from_mesh(trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 0, np.nan]], [[0, 1, 2]], process=False), NAV)
+
+
+def test_scene_input_equals_concatenated_mesh():
+    parts = room(2.0, 2.0)
+    from_scene = NavGrid.from_mesh(trimesh.Scene(parts), NAV)
+    from_mesh = NavGrid.from_mesh(scene(*parts), NAV)
+    np.testing.assert_array_equal(from_scene.positions, from_mesh.positions)

@@ -36,6 +36,8 @@ log = logging.getLogger(__name__)
 
 # Candidate triangle-cell pairs per compiled chunk (outputs are ~32 bytes per pair).
 _PAIRS_PER_CHUNK = 4_000_000
+# Beyond this many tests a scene is not a building at this cell size (a 2 M-triangle scan needs ~10 M).
+_MAX_PAIRS = 400_000_000
 # Spans whose gap is below this merge: only numerically touching triangles (shared edges).
 _MERGE_GAP = 1e-4
 
@@ -132,6 +134,11 @@ def rasterise_spans(tri: np.ndarray, grid: GridSpec, walkable_tri: np.ndarray):
     iz1 = np.floor((tmax[:, 2] + eps - grid.origin_z) / cs).astype(np.int64)
     counts = (ix1 - ix0 + 1) * (iz1 - iz0 + 1)
     ends = np.cumsum(counts)
+    if len(ends) and ends[-1] > _MAX_PAIRS:
+        raise ValueError(
+            f"rasterising {len(tri)} triangles at cell_size {cs} needs {int(ends[-1])} triangle-cell tests "
+            f"(> {_MAX_PAIRS}); the scene is too large for this cell size (crop it or raise cell_size)"
+        )
     # chunks of whole triangles with about _PAIRS_PER_CHUNK candidate cells each (one huge
     # triangle may make a chunk of its own); outputs are sized by the candidate count
     cuts = np.searchsorted(ends, np.arange(_PAIRS_PER_CHUNK, ends[-1], _PAIRS_PER_CHUNK))
