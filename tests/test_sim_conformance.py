@@ -493,3 +493,25 @@ def test_builtin_mipmaps_filter_distant_texture(tmp_path):
     assert (depth > 0).all()
     assert np.abs(filtered.astype(float) - 127.5).max() < 3
     assert aliased.astype(float).std() > 25 and np.ptp(aliased) > 150  # moire between black and white
+
+
+def test_builtin_ray_engines_agree(box_room):
+    """Embree 4 packets (the default) and embreex's single rays find the same surfaces: depth
+    equal to float32 rounding except where a ray grazes an edge between two parts."""
+    from datagen.sim import embree4
+    from datagen.sim.raycast import RayCaster
+    from datagen.sim.render_mesh import load_render_mesh
+
+    if not embree4.available():
+        pytest.skip("Embree 4 library not found next to embreex: only the single-ray engine exists here")
+    mesh = load_render_mesh(box_room[0].mesh_path)
+    packets, single = RayCaster(mesh, engine="packets"), RayCaster(mesh, engine="embreex")
+    K = make_intrinsics(150.0, 140.0, 80.3, 61.7)
+    for cam2world in _random_room_poses(3, np.random.default_rng(7)):
+        rgb_p, depth_p = packets.render(K, 161, 121, cam2world)  # odd sizes: partial packets
+        rgb_s, depth_s = single.render(K, 161, 121, cam2world)
+        same = np.abs(depth_p - depth_s) <= 1e-5 * np.maximum(depth_s, 1.0)
+        assert same.mean() > 0.999
+        assert np.abs(rgb_p.astype(int) - rgb_s.astype(int))[same].mean() < 0.5
+    packets.close()
+    single.close()

@@ -10,6 +10,8 @@ Why this design (see reference/RENDERING.md, measured on the 2-core target machi
   one fused nogil numba kernel.
 - Ray directions are rotated inside a numba kernel rather than with a numpy matmul: a small
   BLAS call wakes OpenBLAS worker threads that then spin on the other core.
+- Camera rays are coherent: by default they are traced in 4x2-pixel packets through Embree 4's
+  C API (datagen.sim.embree4, ~1.5x faster); embreex's single-ray `run` is the fallback.
 - Threads split the image into row bands (both Embree and the kernels drop the GIL). For the
   highest throughput run one single-threaded renderer per process instead.
 """
@@ -23,6 +25,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numba
 import numpy as np
 
+from . import embree4
 from .camera import check_intrinsics, check_pose
 from .render_mesh import KIND_TEXTURE, KIND_VERTEX_COLOR, RenderMesh
 
@@ -151,38 +154,57 @@ class RayCaster:
 
     threads: row bands rendered in parallel (1 = the calling thread only).
     mipmaps: pick the texture level from the pixel footprint (False: always full resolution).
+    engine: "packets" (Embree 4 ray packets), "embreex" (single rays) or "auto" (packets where
+    the Embree 4 library is found).
     """
 
-    def __init__(self, mesh: RenderMesh, threads: int = 1, mipmaps: bool = True):
-        from embreex import mesh_construction, rtcore_scene
-
+    def __init__(self, mesh: RenderMesh, threads: int = 1, mipmaps: bool = True, engine: str = "auto"):
+        if engine not in ("auto", "packets", "embreex"):
+            raise ValueError(f"unknown ray engine '{engine}'; choose auto, packets or embreex")
+        if engine == "auto":
+            engine = "packets" if embree4.available() else "embreex"
         self.mesh = mesh
+        self.engine = engine
         self.threads = max(1, int(threads))
         self.mipmaps = bool(mipmaps)
-        # robust=False: about 5-10 % faster, and primary rays from inside a room do not graze
-        # edges often enough to matter (the conformance tests check surface accuracy).
-        self._scene = rtcore_scene.EmbreeScene()
-        self._geometry = mesh_construction.TriangleMesh(self._scene, mesh.vertices, mesh.faces)
+        self._scene = self._geometry = self._packets = None
+        if engine == "packets":
+            self._packets = embree4.PacketScene(mesh.vertices, mesh.faces)
+        else:
+            from embreex import mesh_construction, rtcore_scene
+
+            # robust=False: about 5-10 % faster; primary rays from inside a room rarely graze
+            # edges (the conformance tests check surface accuracy).
+            self._scene = rtcore_scene.EmbreeScene()
+            self._geometry = mesh_construction.TriangleMesh(self._scene, mesh.vertices, mesh.faces)
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         self._buffers: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._lock = threading.Lock()
         self._committed = False
 
-    def _band_buffers(self, band: int, rows: int, width: int):
+    def _band_buffers(self, band: int, rows: int, width: int) -> dict:
         key = (band, rows, width)
         buf = self._buffers.get(key)
         if buf is None:
             n = rows * width
-            buf = (np.empty((n, 3), np.float32), np.empty((n, 3), np.float32))
+            buf = {"origins": np.empty((n, 3), np.float32), "dirs": np.empty((n, 3), np.float32),
+                   "primID": np.empty(n, np.int32), "u": np.empty(n, np.float32), "v": np.empty(n, np.float32),
+                   "tfar": np.empty(n, np.float32), "Ng": np.empty((n, 3), np.float32)}
             self._buffers[key] = buf
         return buf
 
     def _render_band(self, band, row0, row1, width, K, cam2world, rgb, depth):
-        origins, dirs = self._band_buffers(band, row1 - row0, width)
-        origins[:] = cam2world[:3, 3].astype(np.float32)
-        _camera_rays(K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1], width, row0, row1,
-                     np.ascontiguousarray(cam2world[:3, :3]), dirs)
-        hit = self._scene.run(origins, dirs, output=1)
+        buf = self._band_buffers(band, row1 - row0, width)
+        dirs = buf["dirs"]
+        if self._packets is not None:
+            embree4.trace_camera(self._packets, K, width, row0, row1, cam2world[:3, :3], cam2world[:3, 3], buf)
+            hit = buf
+        else:
+            origins = buf["origins"]
+            origins[:] = cam2world[:3, 3].astype(np.float32)
+            _camera_rays(K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1], width, row0, row1,
+                         np.ascontiguousarray(cam2world[:3, :3]), dirs)
+            hit = self._scene.run(origins, dirs, output=1)
         m = self.mesh
         pixel_angle = 1.0 / np.sqrt(K[0, 0] * K[1, 1]) if self.mipmaps else 0.0
         _shade(hit["primID"], hit["u"], hit["v"], hit["tfar"], dirs, hit["Ng"], pixel_angle, m.faces,
@@ -219,5 +241,8 @@ class RayCaster:
             self._pool.shutdown(wait=True)
             self._pool = None
         self._buffers.clear()
+        if self._packets is not None:
+            self._packets.close()
+            self._packets = None
         self._scene = None
         self._geometry = None
