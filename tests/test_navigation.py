@@ -13,7 +13,7 @@ import trimesh
 
 from datagen.sim.base import NavSettings
 from datagen.sim.heightfield import column_y_range
-from datagen.sim.navigation import NavGrid
+from datagen.sim.navigation import NavGrid, _links
 
 CS = 0.05
 WALL = 0.1
@@ -201,6 +201,7 @@ def _around_corner(p, centre, r, tangent_point):
 
 def test_geodesic_through_doorway_matches_analytic(doorway):
     mesh, grid = doorway
+    assert_links_recomputed(grid)
     r, h = NAV.agent_radius, WALL / 2
     a, b = np.array([-1.5, 0.0, 1.5]), np.array([1.5, 0.0, 1.5])
     path = grid.shortest_path(a, b)
@@ -279,6 +280,7 @@ def test_table_and_low_ceiling_block_the_floor_below():
     parts = room(5.0, 3.0)
     table = box([1.0, 0.04, 1.0], [2.5, 0.7, 1.5])  # a floating table top at 0.7 m
     grid = NavGrid.from_mesh(scene(*parts, table), NAV)
+    assert_links_recomputed(grid)
     assert not grid.is_navigable([2.5, 0.0, 1.5])  # under the table: no headroom
     assert grid.is_navigable([2.5, 0.0, 0.5])
     path = grid.shortest_path([1.0, 0.0, 1.5], [4.0, 0.0, 1.5])
@@ -344,8 +346,16 @@ def stairs_ok():
     return mesh, NavGrid.from_mesh(mesh, NAV)
 
 
+def assert_links_recomputed(grid: NavGrid):
+    """The links kept from the full walkable set equal links recomputed on the navigable cells."""
+    again = _links(grid.grid, grid.col, grid.y, grid.ceiling, NAV.agent_max_climb, NAV.agent_height)
+    np.testing.assert_array_equal(grid.neighbours, again)
+    assert (grid.neighbours >= 0).sum() > 6 * grid.num_cells  # mostly interior cells: 8 links
+
+
 def test_stairs_join_floors(stairs_ok):
     mesh, grid = stairs_ok
+    assert_links_recomputed(grid)
     assert grid.num_floors == 2
     np.testing.assert_allclose(grid.floor_heights, [0.0, 1.8], atol=1e-6)
     a, b = np.array([1.0, 0.0, 2.5]), np.array([5.0, 1.8, 1.5])

@@ -167,6 +167,28 @@ def _graph(grid: GridSpec, nb: np.ndarray, y: np.ndarray, horizontal_only: bool 
     return csr_matrix((w, (r, c)), shape=(S, S))
 
 
+def _restricted_links(nb: np.ndarray, keep: np.ndarray, surfaces: Surfaces, nav: NavSettings) -> np.ndarray:
+    """Links among the kept surfaces, renumbered: the full links minus those to dropped cells,
+    and minus diagonals whose orthogonal cells were dropped. This equals recomputing `_links` on
+    the subset when agent_height > 2 * max_climb (then a column has at most one candidate per
+    link); otherwise it recomputes."""
+    sel = np.flatnonzero(keep)
+    if nav.agent_height <= 2 * nav.agent_max_climb:
+        return _links(
+            surfaces.grid, surfaces.col[sel], surfaces.y[sel], surfaces.ceiling[sel],
+            nav.agent_max_climb, nav.agent_height,
+        )
+    renumber = np.full(len(keep), -1, dtype=np.int64)
+    renumber[sel] = np.arange(len(sel))
+    sub = nb[sel].astype(np.int64)
+    out = np.where(sub >= 0, renumber[np.clip(sub, 0, None)], -1)
+    for d in range(4, 8):
+        dx, dz = _DIRS[d]
+        ex, ez = int(_DIR_OF_STEP[(dx + 1) * 3 + 1]), int(_DIR_OF_STEP[3 + (dz + 1)])
+        out[:, d] = np.where((out[:, ex] >= 0) & (out[:, ez] >= 0), out[:, d], -1)
+    return out.astype(np.int32)
+
+
 def _eroded(surfaces: Surfaces, solid: SolidSpans, nb: np.ndarray, nav: NavSettings) -> np.ndarray:
     """Mask of surfaces at least agent_radius from an obstacle or a drop.
 
@@ -241,7 +263,16 @@ class NavGrid:
     `top_down_image()`. Arrays: `positions` (N, 3) navigable cell centres on the floor,
     `island` (N,), `neighbours` (N, 8) linked cells (-1 none)."""
 
-    def __init__(self, nav: NavSettings, surfaces: Surfaces, nav_mask: np.ndarray, build_info: Optional[dict] = None):
+    def __init__(
+        self,
+        nav: NavSettings,
+        surfaces: Surfaces,
+        nav_mask: np.ndarray,
+        build_info: Optional[dict] = None,
+        neighbours: Optional[np.ndarray] = None,
+    ):
+        """From walkable `surfaces` and the mask of navigable ones; `neighbours` (N, 8) are their
+        links when already known (computed otherwise)."""
         self.nav = nav
         self.grid = surfaces.grid
         self.surfaces = surfaces
@@ -253,7 +284,11 @@ class NavGrid:
         self._pull_tolerance = 0.5 * nav.agent_max_climb + 1e-6
         sel = np.flatnonzero(self.nav_mask)
         self.col, self.y, self.ceiling = surfaces.col[sel], surfaces.y[sel], surfaces.ceiling[sel]
-        self.neighbours = _links(self.grid, self.col, self.y, self.ceiling, nav.agent_max_climb, nav.agent_height)
+        if neighbours is None:
+            neighbours = _links(self.grid, self.col, self.y, self.ceiling, nav.agent_max_climb, nav.agent_height)
+        self.neighbours = np.asarray(neighbours, dtype=np.int32)
+        if self.neighbours.shape != (len(sel), 8):
+            raise ValueError(f"neighbours must be ({len(sel)}, 8), got {self.neighbours.shape}")
         self._graph = _graph(self.grid, self.neighbours, self.y)
         n_isl, labels = connected_components(self._graph, directed=False) if len(sel) else (0, np.zeros(0, np.int64))
         # number islands by area, largest first (habitat's island indices are arbitrary; ours are useful)
@@ -296,13 +331,13 @@ class NavGrid:
         keep = _eroded(surfaces, solid, nb, nav)
         t2 = time.perf_counter()
         if not keep_unroofed and keep.any():
-            keep = _drop_unroofed_islands(nav, surfaces, keep)
+            keep = _drop_unroofed_islands(nav, surfaces, keep, nb)
         info = {
             "triangles": int(len(faces)),
             "rasterise_s": round(t1 - t0, 3),
             "erode_s": round(t2 - t1, 3),
         }
-        grid = cls(nav, surfaces, keep, info)
+        grid = cls(nav, surfaces, keep, info, neighbours=_restricted_links(nb, keep, surfaces, nav))
         grid.build_info["total_s"] = round(time.perf_counter() - t0, 3)
         if grid.num_cells == 0:
             log.warning("navigation grid: no navigable cell in a mesh of %d triangles (settings %s)", len(faces), nav)
@@ -314,7 +349,7 @@ class NavGrid:
         return grid
 
     def save(self, path) -> None:
-        """Write an .npz cache (atomically): settings, grid and surfaces; links are rebuilt on load."""
+        """Write an .npz cache (atomically): settings, grid, surfaces, navigable mask and links."""
         g = self.grid
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as f:
@@ -328,6 +363,7 @@ class NavGrid:
                     surface_y=self.surfaces.y,
                     surface_ceiling=self.surfaces.ceiling,
                     nav_mask=self.nav_mask,
+                    neighbours=self.neighbours,
                 )
 
     @classmethod
@@ -349,14 +385,20 @@ class NavGrid:
             surfaces = Surfaces(
                 grid, arrays["surface_col"].astype(np.int64), arrays["surface_y"], arrays["surface_ceiling"]
             )
-            mask, info = arrays["nav_mask"], json.loads(str(arrays["build_info"]))
+            mask, info = arrays["nav_mask"].astype(bool), json.loads(str(arrays["build_info"]))
+            neighbours = arrays["neighbours"]
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{path}: corrupt navigation grid cache ({exc!r})") from exc
         if nav is not None and nav != stored:
             raise ValueError(f"{path}: cache was built with {stored}, not {nav}")
-        if len(mask) != len(surfaces.col):
-            raise ValueError(f"{path}: corrupt navigation grid cache (mask and surfaces differ in length)")
-        return cls(stored, surfaces, mask, info)
+        n = int(mask.sum())
+        if (
+            len(mask) != len(surfaces.col)
+            or neighbours.shape != (n, 8)
+            or (len(neighbours) and (neighbours.min() < -1 or neighbours.max() >= n))
+        ):
+            raise ValueError(f"{path}: corrupt navigation grid cache (surfaces, mask and links disagree)")
+        return cls(stored, surfaces, mask, info, neighbours=neighbours)
 
     # ------------------------------------------------------------------ summary
     @property
@@ -607,13 +649,12 @@ def _check_settings(nav: NavSettings) -> None:
         raise ValueError(f"navigation setting agent_max_slope must be in [0, 90) degrees, got {nav.agent_max_slope}")
 
 
-def _drop_unroofed_islands(nav: NavSettings, surfaces: Surfaces, keep: np.ndarray) -> np.ndarray:
+def _drop_unroofed_islands(nav: NavSettings, surfaces: Surfaces, keep: np.ndarray, nb_all: np.ndarray) -> np.ndarray:
     """Drop islands mostly open to the sky when at least one island is mostly roofed."""
     sel = np.flatnonzero(keep)
-    col, y, ceiling = surfaces.col[sel], surfaces.y[sel], surfaces.ceiling[sel]
-    nb = _links(surfaces.grid, col, y, ceiling, nav.agent_max_climb, nav.agent_height)
-    n, labels = connected_components(_graph(surfaces.grid, nb, y), directed=False)
-    roofed = np.isfinite(ceiling)
+    nb = _restricted_links(nb_all, keep, surfaces, nav)
+    n, labels = connected_components(_graph(surfaces.grid, nb, surfaces.y[sel]), directed=False)
+    roofed = np.isfinite(surfaces.ceiling[sel])
     frac = np.bincount(labels, weights=roofed, minlength=n) / np.bincount(labels, minlength=n)
     if not (frac >= 0.5).any():
         return keep
