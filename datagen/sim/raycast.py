@@ -90,9 +90,10 @@ def _shade(prim, bu, bv, tfar, dirs, normals, pixel_angle, faces, vertex_colors,
                 cos_inc = abs(dx * nx + dy * ny + dz * nz) / den if den > 0.0 else 1.0
                 if cos_inc < 0.05:
                     cos_inc = 0.05
-                texels = tfar[i] * pixel_angle * face_attr[f, 6] / math.sqrt(cos_inc)
-                if texels > 1.4142135:
-                    lvl = int(math.floor(math.log2(texels) + 0.5))
+                fp = tfar[i] * pixel_angle * face_attr[f, 6]
+                texels2 = fp * fp / cos_inc  # squared: one log2 and no second sqrt per pixel
+                if texels2 > 2.0:
+                    lvl = int(0.5 * math.log2(texels2) + 0.5)
                     if lvl > tex_levels[t] - 1:
                         lvl = tex_levels[t] - 1
             w = tex_width[t, lvl]
