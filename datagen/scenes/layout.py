@@ -399,6 +399,7 @@ def room_graph_longest_route(layout: Layout) -> tuple[float, tuple]:
 # ---------------------------------------------------------------- furniture
 _CELL = 0.05
 _CLEAR = 0.3  # free corridor kept around blocking furniture (agent radius 0.1 plus margin)
+_MIN_GAP = 0.5  # furniture stands against a wall or at least this far from walls and other pieces
 
 # category -> (width range, depth range, height, material, against wall?)
 _CATALOGUE = {
@@ -494,6 +495,7 @@ def place_furniture(layout: Layout, rng: np.random.Generator) -> None:
             sl = _cells(room.rect, r, nx, nz)
             keep_clear[sl] = True
             door_cells.append(sl)
+        placed: list[Furniture] = []
         for cat in cats:
             (wmin, wmax), (dmin, dmax), height, material, wall = _CATALOGUE[cat]
             for _attempt in range(12):
@@ -520,9 +522,24 @@ def place_furniture(layout: Layout, rng: np.random.Generator) -> None:
                         continue
                     fx0 = float(rng.uniform(x0 + 0.6, x1 - w - 0.6))
                     fz0 = float(rng.uniform(z0 + 0.6, z1 - dep - 0.6))
-                fp = (fx0, fz0, fx0 + w, fz0 + dep)
                 blocks = cat != "rug"
                 if blocks:
+                    # no slot narrower than _MIN_GAP next to a wall: snap into the corner instead
+                    if fx0 - x0 < _MIN_GAP:
+                        fx0 = x0 + 0.02
+                    if x1 - (fx0 + w) < _MIN_GAP:
+                        fx0 = x1 - 0.02 - w
+                    if fz0 - z0 < _MIN_GAP:
+                        fz0 = z0 + 0.02
+                    if z1 - (fz0 + dep) < _MIN_GAP:
+                        fz0 = z1 - 0.02 - dep
+                    if fx0 < x0 or fz0 < z0:
+                        continue
+                fp = (fx0, fz0, fx0 + w, fz0 + dep)
+                if blocks:
+                    # ... nor between two pieces: a narrow slot would be a pocket for some agent radius
+                    if any(_rect_gap(fp, other.footprint) < _MIN_GAP for other in placed):
+                        continue
                     sl = _cells(room.rect, fp, nx, nz)
                     if blocked[sl].any() or keep_clear[sl].any():
                         continue
@@ -532,8 +549,18 @@ def place_furniture(layout: Layout, rng: np.random.Generator) -> None:
                         continue
                     blocked = trial
                 boxes = _furniture_boxes(cat, *fp, room.y_floor, height, facing)
-                layout.furniture.append(Furniture(cat, room.region_id, boxes, fp, material, blocks))
+                piece = Furniture(cat, room.region_id, boxes, fp, material, blocks)
+                layout.furniture.append(piece)
+                if blocks:
+                    placed.append(piece)
                 break
+
+
+def _rect_gap(a, b) -> float:
+    """Clear distance between two rectangles (x0, z0, x1, z1); 0 when they touch or overlap."""
+    dx = max(a[0] - b[2], b[0] - a[2], 0.0)
+    dz = max(a[1] - b[3], b[1] - a[3], 0.0)
+    return math.hypot(dx, dz)
 
 
 def _cells(rect, r, nx, nz):
@@ -556,11 +583,12 @@ def _free_space(blocked, clear, wall_clear):
 
 def _free_connected(blocked, door_cells):
     """Free space (walls and furniture grown by the clearance) is one component reaching all
-    doors, and with a thin agent (0.1 m) the room has no pocket cut off behind furniture
+    doors, and for agent radii 0.1-0.2 m the room has no pocket cut off behind furniture
     (navigation would see such pockets as islands)."""
-    _, n_thin = ndimage.label(_free_space(blocked, 0.1, 0.1))
-    if n_thin != 1:
-        return False
+    for clear in (0.1, 0.15, 0.2):  # agent radii from habitat's default to datagen's 0.18 m
+        _, n_free = ndimage.label(_free_space(blocked, clear, clear))
+        if n_free != 1:
+            return False
     labels, n = ndimage.label(_free_space(blocked, _CLEAR, 0.12))
     if n == 0:
         return False
