@@ -10,7 +10,7 @@ import pytest
 
 from data_fixtures import PLANE_D, PLANE_N, make_K, make_frames, plane_depth, random_pose, unique_depth, unique_depth_pixel
 from datagen.shards import DecodedFrame
-from slamformer.core.geometry import depth_to_world_points, project_points, se3_inverse, transform_points
+from slamformer.core.geometry import depth_to_world_points, project_points, se3_inverse, transform_points, unproject_depth
 from training.data.augment import (JitterParams, apply_jitter, augment_views, choose_resolution, crop_resize, draw_jitter,
                                    points_from_depth, principal_point_crop)
 from training.data.config import RESOLUTIONS_518, WEIGHTS_518, JitterConfig
@@ -56,7 +56,7 @@ def test_without_resize_world_points_are_identical():
     np.testing.assert_allclose(depth_to_world_points(d2, K2, T), depth_to_world_points(depth, K, T)[1:41], atol=1e-12)
 
 
-@pytest.mark.parametrize("size", [(64, 48), (40, 22), (200, 150)])
+@pytest.mark.parametrize("size", [(64, 48), (40, 22), (200, 150), (130, 90)])  # area, area, bilinear up, bilinear down
 def test_resampled_colour_matches_the_original_where_the_ray_lands(size):
     # A linear colour ramp: area averaging and bilinear interpolation both reproduce a linear
     # function at the footprint centre, so the colour tells where a new pixel samples from.
@@ -108,6 +108,9 @@ def test_jitter_factors_and_hue_shift():
     out = apply_jitter(red.copy(), JitterParams(1.0, 1.0, 1.0, 0.1, (3, 0, 1, 2)))
     hue = cv2.cvtColor(out, cv2.COLOR_RGB2HSV)[..., 0]
     np.testing.assert_allclose(hue, 36.0, atol=0.5)  # 0.1 of the hue circle
+    out = apply_jitter(red.copy(), JitterParams(1.0, 1.0, 1.0, -0.1, (3, 0, 1, 2)))
+    np.testing.assert_allclose(cv2.cvtColor(out, cv2.COLOR_RGB2HSV)[..., 0], 324.0, atol=0.5)  # wraps below 0
+    np.testing.assert_allclose(out.max(axis=-1), 0.8, atol=1e-5)  # hue keeps value and saturation
     assert draw_jitter(JitterConfig(prob=0.0), np.random.default_rng(0)) is None
     rng = np.random.default_rng(1)
     for _ in range(100):
@@ -144,6 +147,23 @@ def test_augment_views_shares_one_jitter_and_keeps_geometry():
     assert np.abs(dist).max() <= 1.5 * step  # 0.5 px per axis, times the ray length (< 1.5)
     assert np.median(np.abs(dist)) < 0.5 * step
     assert (out["world_points"][~valid] == 0).all() and (out["local_points"][~valid] == 0).all()
+
+
+@pytest.mark.parametrize("skew", [0.0, 1.7])
+def test_points_from_depth_equals_the_geometry_module(skew):
+    rng = np.random.default_rng(3)
+    K = make_K(40, 30)
+    K[0, 1] = skew
+    T = random_pose(rng)
+    depth = rng.uniform(0.5, 20.0, (30, 40)).astype(np.float32)
+    depth[5, :7] = 0.0
+    local, world = points_from_depth(depth, K, T)
+    ref_local = unproject_depth(depth, K)
+    ref_world = transform_points(T, ref_local)
+    ok = depth > 0
+    np.testing.assert_allclose(local[ok], ref_local[ok], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(world[ok], ref_world[ok], rtol=1e-5, atol=1e-5)
+    assert (local[~ok] == 0).all() and (world[~ok] == 0).all()
 
 
 def test_points_from_depth_local_and_world_agree():

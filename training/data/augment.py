@@ -5,7 +5,7 @@ The geometric recipe (reference/DATASETS.md): crop the largest window centred on
 point, rescale it so it just covers the target (W, H) plus a random zoom of 0..zoom_px pixels,
 then centre-crop to (W, H). Intrinsics follow every step exactly (`crop_intrinsics`,
 `scale_intrinsics`: pixel centres at integer coordinates); RGB is resampled with area averaging
-when shrinking (anti-aliased) and bilinear when enlarging, depth with centre-aligned nearest
+when shrinking by more than 0.8 (anti-aliased) and bilinear otherwise, depth with centre-aligned nearest
 neighbour (`INTER_NEAREST_EXACT`: never blends a foreground and a background depth into a
 point floating in between). One colour jitter is drawn per sample and applied to all its views.
 Numpy + OpenCV only (runs inside DataLoader workers); no torch, no model imports.
@@ -17,9 +17,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from slamformer.core.geometry import crop_intrinsics, scale_intrinsics, transform_points, unproject_depth
+from slamformer.core.geometry import crop_intrinsics, scale_intrinsics
 
 from .config import JitterConfig
+
+
+_AREA_BELOW = 0.8
 
 
 def choose_resolution(resolutions, weights, rng: np.random.Generator) -> tuple[int, int]:
@@ -61,7 +64,9 @@ def crop_resize(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, size: tuple
     s = max((W + zoom_px) / w, (H + zoom_px) / h)
     nw, nh = max(W, int(round(w * s))), max(H, int(round(h * s)))
     if (nw, nh) != (w, h):
-        interp = cv2.INTER_AREA if nw < w and nh < h else cv2.INTER_LINEAR
+        # Area averaging anti-aliases real shrinks; for mild ones (>= 0.8, e.g. 640 -> 518 px)
+        # bilinear's aliasing is negligible and it costs a fifth.
+        interp = cv2.INTER_AREA if min(nw / w, nh / h) < _AREA_BELOW else cv2.INTER_LINEAR
         rgb = cv2.resize(rgb, (nw, nh), interpolation=interp)
         depth_m = cv2.resize(depth_m, (nw, nh), interpolation=cv2.INTER_NEAREST_EXACT)
         K = scale_intrinsics(K, nw / w, nh / h)  # the exact per-axis factors after rounding
@@ -98,60 +103,115 @@ def draw_jitter(cfg: JitterConfig, rng: np.random.Generator) -> JitterParams | N
     )
 
 
+_GRAY = np.array([0.299, 0.587, 0.114])  # OpenCV's (and torchvision's) RGB -> grey weights
+_EYE = np.eye(3)
+
+
 def apply_jitter(image: np.ndarray, p: JitterParams | None) -> np.ndarray:
-    """Jitter a float32 RGB image (H, W, 3) in [0, 1]; clipped to [0, 1] after each operation."""
+    """Jitter a float32 RGB image (H, W, 3) in [0, 1]; clipped to [0, 1] after each operation.
+
+    Brightness (x b), contrast (blend with the mean grey) and saturation (blend with each
+    pixel's grey) are affine colour maps, each applied in one `cv2.transform` pass; hue shifts
+    H in HSV. Does not modify `image`."""
     if p is None:
         return image
     img = image
     for op in p.order:
-        if op == 0 and p.brightness != 1.0:
-            img = img * np.float32(p.brightness)
-        elif op == 1 and p.contrast != 1.0:
-            mean = np.float32(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).mean())
-            img = (img - mean) * np.float32(p.contrast) + mean
-        elif op == 2 and p.saturation != 1.0:
-            gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)[..., None]
-            img = (img - gray) * np.float32(p.saturation) + gray
-        elif op == 3 and p.hue != 0.0:
+        if op == 3:
+            if p.hue == 0.0:
+                continue
             hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)  # float input: H in degrees [0, 360)
-            hsv[..., 0] = np.mod(hsv[..., 0] + np.float32(360.0 * p.hue), np.float32(360.0))
+            # No wrap needed: OpenCV's float HSV -> RGB folds any H back into [0, 360).
+            hsv[..., 0] += np.float32(360.0 * p.hue)
             img = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
         else:
-            continue
+            if op == 0 and p.brightness != 1.0:
+                M, offset = p.brightness * _EYE, 0.0
+            elif op == 1 and p.contrast != 1.0:
+                mean_gray = float(_GRAY @ np.asarray(cv2.mean(img)[:3]))
+                M, offset = p.contrast * _EYE, (1.0 - p.contrast) * mean_gray
+            elif op == 2 and p.saturation != 1.0:
+                M, offset = p.saturation * _EYE + (1.0 - p.saturation) * np.outer(np.ones(3), _GRAY), 0.0
+            else:
+                continue
+            affine = np.concatenate([M, np.full((3, 1), offset)], axis=1).astype(np.float32)
+            img = cv2.transform(img, affine)
         np.clip(img, 0.0, 1.0, out=img)
     return img
 
 
 # ---------------------------------------------------------------- whole sample
-def points_from_depth(depth_m: np.ndarray, K: np.ndarray, cam2world: np.ndarray):
-    """(local_points, world_points), each (H, W, 3) float32; zeros where depth is invalid."""
-    local = unproject_depth(depth_m, K)
-    world = transform_points(cam2world, local)
-    invalid = depth_m <= 0
-    local[invalid] = 0.0
-    world[invalid] = 0.0
-    return local.astype(np.float32), world.astype(np.float32)
+def points_from_depth(depth_m: np.ndarray, K: np.ndarray, cam2world: np.ndarray,
+                      local: np.ndarray | None = None, world: np.ndarray | None = None):
+    """(local_points, world_points), each (H, W, 3) float32; zeros where depth is invalid.
+    Written into `local` / `world` when given (contiguous float32 (H, W, 3)).
+
+    The same maths as `slamformer.core.geometry.unproject_depth` / `transform_points` (tested
+    against them), done in float32 with per-row / per-column ray factors: this runs for every
+    frame in every worker, and the float64 full-grid version costs ~5x more."""
+    depth = np.asarray(depth_m, dtype=np.float32)
+    H, W = depth.shape
+    K = np.asarray(K, dtype=np.float64)
+    fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    y = ((np.arange(H) - cy) / fy).astype(np.float32)  # (H,)
+    x_u = (np.arange(W) - cx) / fx  # (W,): x = (u - cx - skew * y) / fx
+    local = np.empty((H, W, 3), np.float32) if local is None else local
+    if skew == 0:
+        np.multiply(depth, x_u.astype(np.float32)[None, :], out=local[..., 0])
+    else:
+        x = (x_u[None, :] - (skew / fx) * y[:, None].astype(np.float64)).astype(np.float32)
+        np.multiply(depth, x, out=local[..., 0])
+    np.multiply(depth, y[:, None], out=local[..., 1])
+    local[..., 2] = depth
+    T = np.asarray(cam2world, dtype=np.float64)
+    # An affine 3x4 transform per pixel in one OpenCV pass (float32 in, float32 out).
+    if world is None:
+        world = cv2.transform(local, T[:3, :4].astype(np.float32))
+    else:
+        cv2.transform(local, T[:3, :4].astype(np.float32), dst=world)
+    invalid = depth <= 0
+    if invalid.any():
+        local[invalid] = 0.0
+        world[invalid] = 0.0
+    return local, world
 
 
-def augment_views(frames, size: tuple[int, int], zoom_px: int, jitter: JitterConfig, rng: np.random.Generator) -> dict:
+VIEW_ARRAYS = {  # name -> (shape after (N,) given H, W; dtype)
+    "images": (lambda H, W: (3, H, W), np.float32),
+    "depth": (lambda H, W: (H, W), np.float32),
+    "valid": (lambda H, W: (H, W), np.bool_),
+    "K": (lambda H, W: (3, 3), np.float32),
+    "cam2world": (lambda H, W: (4, 4), np.float32),
+    "local_points": (lambda H, W: (H, W, 3), np.float32),
+    "world_points": (lambda H, W: (H, W, 3), np.float32),
+}
+
+
+def allocate_views(lead: tuple[int, ...], size: tuple[int, int]) -> dict[str, np.ndarray]:
+    """Uninitialised arrays for `lead` = (N,) or (B, N) views at `size` = (W, H)."""
+    W, H = size
+    return {k: np.empty(tuple(lead) + shape(H, W), dtype) for k, (shape, dtype) in VIEW_ARRAYS.items()}
+
+
+def augment_views(frames, size: tuple[int, int], zoom_px: int, jitter: JitterConfig, rng: np.random.Generator,
+                  out: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Views of one sample -> numpy arrays at resolution `size` = (W, H).
 
     `frames` are `datagen.shards.DecodedFrame`s. Each view gets its own zoom; the colour
-    jitter is shared. Returns images (N, 3, H, W) float32 in [0, 1], depth (N, H, W) float32,
+    jitter is shared. Returns (or fills `out`, from `allocate_views`, so a batch is written in
+    place without another copy) images (N, 3, H, W) float32 in [0, 1], depth (N, H, W) float32,
     valid (N, H, W) bool, K (N, 3, 3), cam2world (N, 4, 4), local_points / world_points
     (N, H, W, 3), all float32."""
+    out = allocate_views((len(frames),), size) if out is None else out
     jit = draw_jitter(jitter, rng)
-    out = {k: [] for k in ("images", "depth", "valid", "K", "cam2world", "local_points", "world_points")}
-    for f in frames:
+    for i, f in enumerate(frames):
         zoom = int(rng.integers(0, zoom_px + 1)) if zoom_px > 0 else 0
         rgb, depth, K = crop_resize(f.rgb, f.depth_m, f.K, size, zoom)
         img = apply_jitter(rgb.astype(np.float32) * np.float32(1.0 / 255.0), jit)
-        local, world = points_from_depth(depth, K, f.cam2world)
-        out["images"].append(img.transpose(2, 0, 1))
-        out["depth"].append(depth)
-        out["valid"].append(depth > 0)
-        out["K"].append(K.astype(np.float32))
-        out["cam2world"].append(np.asarray(f.cam2world, dtype=np.float32))
-        out["local_points"].append(local)
-        out["world_points"].append(world)
-    return {k: np.stack(v) for k, v in out.items()}
+        out["images"][i] = img.transpose(2, 0, 1)
+        out["depth"][i] = depth
+        np.greater(depth, 0, out=out["valid"][i])
+        out["K"][i] = K
+        out["cam2world"][i] = f.cam2world
+        points_from_depth(depth, K, f.cam2world, out["local_points"][i], out["world_points"][i])
+    return out

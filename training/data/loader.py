@@ -11,7 +11,8 @@ across ranks and workers, exact resume. Do NOT pass it through `accelerator.prep
 shards by rank, and preparing would shard again. `build_stream_loader` streams any URL
 webdataset opens (e.g. `pipe:` commands for object storage) through webdataset stages; it has a
 defined length but no exact resume (a stream cannot seek).
-Must not import the model.
+With workers, the calling process's OpenCV is set to one thread (its pool does not survive
+fork). Must not import the model.
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_in
 
 from datagen.shards import read_manifest, shard_paths
 
-from .augment import augment_views, choose_resolution
+from .augment import allocate_views, augment_views, choose_resolution
 from .config import DataConfig, SourceConfig
 from .mixing import BatchPlan, epoch_plan, num_batches, rank_batches
 from .reader import (SequenceRecord, ShardReader, decode_view_sets, group_sequences, index_source,
@@ -37,14 +38,16 @@ log = logging.getLogger(__name__)
 ARRAY_KEYS = ("images", "depth", "valid", "K", "cam2world", "local_points", "world_points")
 
 
-def collate(samples: list[dict], meta: list[dict], global_index: int) -> dict[str, Any]:
-    """Stack per-sample arrays into the batch dict the trainer reads:
+def collate(arrays: dict[str, np.ndarray], meta: list[dict], global_index: int) -> dict[str, Any]:
+    """The batch dict the trainer reads, from (B, N, ...) arrays (`augment.allocate_views`) and
+    per-sample metadata:
     images (B,N,3,H,W) float32 in [0,1]; depth (B,N,H,W) float32 metres (0 = invalid);
     valid (B,N,H,W) bool; K (B,N,3,3), cam2world (B,N,4,4) float32 (OpenCV camera, world Y-up);
     local_points / world_points (B,N,H,W,3) float32 (zeros where invalid); metric (B,) bool;
-    frame_indices (B,N) int64; plan_index (B,) int64 (-1 when streamed); batch_index () int64;
-    source, sequence_id: lists of B str."""
-    batch: dict[str, Any] = {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in ARRAY_KEYS}
+    frame_indices (B,N) int64; plan_index (B,) int64 (-1 when streamed); batch_index () int64
+    (the step: shared by all ranks); source, sequence_id: lists of B str. Tensors share the
+    arrays' memory (no copy)."""
+    batch: dict[str, Any] = {k: torch.from_numpy(arrays[k]) for k in ARRAY_KEYS}
     batch["metric"] = torch.tensor([m["metric"] for m in meta], dtype=torch.bool)
     batch["frame_indices"] = torch.tensor([list(m["frame_indices"]) for m in meta], dtype=torch.int64)
     batch["plan_index"] = torch.tensor([m.get("plan_index", -1) for m in meta], dtype=torch.int64)
@@ -58,6 +61,15 @@ def _worker_init(_: int) -> None:
     # One opencv thread per worker: workers are the parallelism, and oversubscribed cores cost
     # more than they give.
     cv2.setNumThreads(1)
+
+
+def _before_fork(num_workers: int) -> None:
+    """OpenCV's thread pool does not survive fork(): a worker forked from a process whose pool
+    has run hangs in its first OpenCV call (seen with cv2 5.1). Dropping the parent to one
+    OpenCV thread before the workers start avoids that; the main process of a trainer does no
+    OpenCV work worth threads."""
+    if num_workers > 0 and cv2.getNumThreads() != 1:
+        cv2.setNumThreads(1)
 
 
 def _check_views(cfg: DataConfig) -> int:
@@ -83,15 +95,17 @@ class PlanDataset(Dataset):
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         plan = self.batches[i]
-        samples, meta = [], []
-        for d in plan.draws:
+        arrays = allocate_views((len(plan.draws), len(plan.draws[0].frames)), plan.size)
+        meta = []
+        for b, d in enumerate(plan.draws):
             rec = self.records[d.source][d.sequence]
             frames = self.reader.read_frames(rec.shard, rec.sequence_id, d.frames)
-            rng = np.random.default_rng(d.aug_seed)
-            samples.append(augment_views(frames, plan.size, self.cfg.buckets.zoom_px, self.cfg.jitter, rng))
+            rng = np.random.default_rng(d.aug_seed)  # per draw: the same pixels whichever worker runs it
+            augment_views(frames, plan.size, self.cfg.buckets.zoom_px, self.cfg.jitter, rng,
+                          out={k: v[b] for k, v in arrays.items()})
             meta.append({"source": rec.source, "sequence_id": rec.sequence_id, "metric": rec.metric,
                          "frame_indices": d.frames, "plan_index": d.plan_index})
-        return collate(samples, meta, plan.global_index)
+        return collate(arrays, meta, plan.global_index)
 
 
 class TrainLoader:
@@ -115,6 +129,7 @@ class TrainLoader:
         kwargs: dict[str, Any] = {}
         if self.num_workers > 0:
             kwargs = {"worker_init_fn": _worker_init, "prefetch_factor": self.prefetch_factor}
+            _before_fork(self.num_workers)
         dl = DataLoader(self.dataset, batch_size=None, sampler=range(start, len(self.dataset)),
                         num_workers=self.num_workers, pin_memory=self.pin_memory, **kwargs)
         for batch in dl:
@@ -234,10 +249,12 @@ class _StreamDataset(IterableDataset):
         rng = np.random.default_rng([self.seed, self.epoch, 0x57E, self.rank, worker])
         # Worker w makes batches w, w + W, ...: the DataLoader's round-robin returns them in order.
         mine = len(range(worker, self.batches_per_rank, num_workers))
+        num_views = self.cfg.sources[0].num_views
         for b in range(mine):
-            samples, meta = [], []
+            meta = []
             size = choose_resolution(self.cfg.buckets.resolutions, self.cfg.buckets.weights, rng)
-            while len(samples) < self.batch_size:
+            arrays = allocate_views((self.batch_size, num_views), size)
+            while len(meta) < self.batch_size:
                 if not streams:
                     raise RuntimeError(f"rank {self.rank} worker {worker}: every source stream is empty "
                                        "(fewer shards than ranks x workers?)")
@@ -248,10 +265,11 @@ class _StreamDataset(IterableDataset):
                 if vs is None:
                     del streams[si]
                     continue
-                samples.append(augment_views(vs["frames"], size, self.cfg.buckets.zoom_px, self.cfg.jitter, rng))
+                augment_views(vs["frames"], size, self.cfg.buckets.zoom_px, self.cfg.jitter, rng,
+                              out={k: v[len(meta)] for k, v in arrays.items()})
                 meta.append({"source": self.cfg.sources[si].name, "sequence_id": vs["sequence_id"],
                              "metric": self.metric[si], "frame_indices": vs["frame_indices"]})
-            yield collate(samples, meta, worker + b * num_workers)
+            yield collate(arrays, meta, worker + b * num_workers)
 
 
 def build_stream_loader(cfg: DataConfig, *, rank: int = 0, world_size: int = 1, epoch: int = 0, batch_size: int = 1,
@@ -267,4 +285,5 @@ def build_stream_loader(cfg: DataConfig, *, rank: int = 0, world_size: int = 1, 
     ds = _StreamDataset(cfg, rank=rank, world_size=world_size, epoch=epoch, batch_size=batch_size, seed=seed,
                         batches_per_rank=n)
     kwargs: dict[str, Any] = {"worker_init_fn": _worker_init, "prefetch_factor": cfg.prefetch_factor} if num_workers else {}
+    _before_fork(num_workers)
     return DataLoader(ds, batch_size=None, num_workers=num_workers, pin_memory=cfg.pin_memory, **kwargs)
