@@ -2,7 +2,6 @@
 scenes that must be reported naming the bad file."""
 import io
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -154,4 +153,3 @@ def test_check_glb_rejects_non_glb(tmp_path):
         check_glb(p)
     with pytest.raises(SemanticError, match="not found"):
         parse_semantic_txt(tmp_path / "missing.semantic.txt")
-    shutil.rmtree(tmp_path)

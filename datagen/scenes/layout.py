@@ -337,20 +337,13 @@ def room_graph_longest_route(layout: Layout) -> tuple[float, tuple]:
     """Longest over room pairs of the shortest route through door centres (Euclidean legs, plus
     each flight's length); with the pair's room interior centres. An estimate used to size
     layouts: tests check the true walkable geodesic independently."""
-    nodes = {}  # door index -> point
-    pts = [d.centre() for d in layout.doors]
-    for i, p in enumerate(pts):
-        nodes[i] = p
+    pts = [d.centre() for d in layout.doors]  # graph nodes: door centres
     adj = {i: [] for i in range(len(pts))}
     room_doors = {r.region_id: [] for r in layout.rooms}
     for i, d in enumerate(layout.doors):
         room_doors[d.a].append(i)
         room_doors[d.b].append(i)
-    stair_link = {}
-    for s in layout.stairs:
-        stair_link[s.lower_region] = s.upper_region
-    for rid, ds in room_doors.items():
-        extra = 0.0
+    for ds in room_doors.values():
         for i in ds:
             for j in ds:
                 if i < j:
@@ -363,7 +356,6 @@ def room_graph_longest_route(layout: Layout) -> tuple[float, tuple]:
             for j in room_doors[s.upper_region]:
                 adj[i].append((j, flight))
                 adj[j].append((i, flight))
-    del extra, stair_link
 
     def centre(r):
         x0, z0, x1, z1 = r.floor_rects[0]

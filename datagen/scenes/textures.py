@@ -68,7 +68,6 @@ def _tiles(rng, size):
     n = int(rng.choice([2, 4, 8]))  # tiles per repeat: 1 m, 50 cm or 25 cm tiles
     pal = random_palette(rng, 3, value=(0.45, 0.95))
     step = size // n
-    tile_idx = (np.arange(size) // step)
     jitter = rng.normal(0, 0.06, (n, n))
     checker = rng.random() < 0.4
     base = np.zeros((size, size, 3))
@@ -82,14 +81,12 @@ def _tiles(rng, size):
     line = (pos < grout)
     mask = line[:, None] | line[None, :]
     base[mask] = pal[2] * 0.6
-    del tile_idx
     return base
 
 
 def _wood(rng, size):
     n = int(rng.choice([4, 6, 8]))  # planks per repeat
     pal = random_palette(rng, 3, saturation=(0.35, 0.7), value=(0.3, 0.8))
-    pal[:, :] = np.clip(pal, 0, 1)
     # wood hues: push towards orange/brown
     brown = np.array([[0.55, 0.36, 0.2], [0.75, 0.55, 0.35], [0.25, 0.15, 0.08]]) * rng.uniform(0.7, 1.2)
     pal = np.clip(0.6 * brown + 0.4 * pal, 0, 1)
