@@ -101,3 +101,22 @@ def test_stream_loader_batches_from_pipe_urls(dataset):
         assert np.abs(wp @ PLANE_N - PLANE_D).max() < 0.05  # depth resampled, geometry intact
         assert b["metric"].tolist() == [True, True]  # a URL source without a flag is metric
         assert all(s == "syn" for s in b["source"])
+
+
+def test_stream_loader_splits_shards_across_ranks_and_workers(tmp_path):
+    # 8 sequences, 2 per shard: 4 shards for 2 ranks x 2 workers, one shard each.
+    ds = make_dataset(tmp_path / "s", {f"q-{i}": 5 for i in range(8)}, seqs_per_shard=2, H=24, W=32)
+    shard_of = {f"q-{i}": i // 2 for i in range(8)}
+    urls = [f"pipe:cat {p}" for p in shard_paths(ds)]
+    cfg = DataConfig(sources=[SourceConfig(name="s", urls=urls, samples_per_epoch=16, num_views=3, max_interval=2,
+                                           stream_buffer_sequences=1)],
+                     buckets=BucketConfig(resolutions=[[16, 16]], weights=[1.0], zoom_px=0))
+    seen = {}
+    for rank in range(2):
+        batches = list(build_stream_loader(cfg, rank=rank, world_size=2, batch_size=2, num_workers=2, seed=1, epoch=4))
+        assert len(batches) == 16 // (2 * 2)
+        for b in batches:
+            worker = int(b["batch_index"]) % 2  # worker w makes batches w, w + 2, ...
+            seen.setdefault((rank, worker), set()).update(shard_of[s] for s in b["sequence_id"])
+    assert len(seen) == 4 and all(len(v) == 1 for v in seen.values())  # one shard per (rank, worker)
+    assert set().union(*seen.values()) == {0, 1, 2, 3}  # disjoint and covering

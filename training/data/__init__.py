@@ -13,7 +13,7 @@ import importlib
 
 _EXPORTS = {
     "DataConfig": "config", "SourceConfig": "config", "BucketConfig": "config", "JitterConfig": "config",
-    "RESOLUTIONS_518": "config", "WEIGHTS_518": "config", "RESOLUTIONS_224": "config", "WEIGHTS_224": "config",
+    "check_data_config": "config", "RESOLUTIONS_518": "config", "WEIGHTS_518": "config", "RESOLUTIONS_224": "config", "WEIGHTS_224": "config",
     "build_train_loader": "loader", "build_stream_loader": "loader", "TrainLoader": "loader",
     "index_sources": "loader", "collate": "loader", "ARRAY_KEYS": "loader",
 }

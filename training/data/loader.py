@@ -28,7 +28,7 @@ from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_in
 from datagen.shards import read_manifest, shard_paths
 
 from .augment import allocate_views, augment_views, choose_resolution
-from .config import DataConfig, SourceConfig
+from .config import DataConfig, SourceConfig, check_data_config
 from .mixing import BatchPlan, epoch_plan, num_batches, rank_batches
 from .reader import (SequenceRecord, ShardReader, decode_view_sets, group_sequences, index_source,
                      manifest_metric, sample_view_sets)
@@ -73,9 +73,8 @@ def _before_fork(num_workers: int) -> None:
 
 
 def _check_views(cfg: DataConfig) -> int:
+    check_data_config(cfg)
     views = {s.num_views for s in cfg.sources}
-    if not cfg.sources:
-        raise ValueError("data.sources is empty")
     if len(views) != 1:
         raise ValueError(f"all sources of one loader must use the same num_views (a batch is one tensor), got "
                          f"{ {s.name: s.num_views for s in cfg.sources} }")
@@ -219,15 +218,19 @@ class _StreamDataset(IterableDataset):
 
     def _source_stream(self, si: int, worker: int, num_workers: int) -> Iterator[dict]:
         src = self.cfg.sources[si]
+        # The (rank, worker) -> shards assignment is fixed for the epoch, so no two workers
+        # ever read the same shard in it; a worker that runs out re-reads its own shards
+        # (in a new order, with new view draws) until the epoch's batch count is reached.
+        order = np.random.default_rng([self.seed, self.epoch, si]).permutation(len(self.urls[si]))
+        mine = [self.urls[si][j] for j in order][self.rank * num_workers + worker::self.world_size * num_workers]
+        if not mine:
+            return
         cycle = 0
-        while True:  # a source repeats (reshuffled) until the epoch's batch count is reached
-            order = np.random.default_rng([self.seed, self.epoch, si, cycle]).permutation(len(self.urls[si]))
-            mine = [self.urls[si][j] for j in order][self.rank * num_workers + worker::self.world_size * num_workers]
-            if not mine:
-                return
-            rng_seed = [self.seed, self.epoch, si, cycle, self.rank, worker]
+        while True:
+            rng_seed = [self.seed, self.epoch, si, self.rank, worker, cycle]
+            shards = [mine[j] for j in np.random.default_rng(rng_seed).permutation(len(mine))]
             pipeline = wds.DataPipeline(
-                wds.SimpleShardList(mine),
+                wds.SimpleShardList(shards),
                 wds.tarfile_to_samples(),
                 group_sequences(),
                 sample_view_sets(src.num_views, src.max_interval, src.unordered_prob, src.stream_buffer_sequences,
