@@ -40,6 +40,7 @@ def tree(tmp_path_factory):
     (trunc / "truncatedGl.glb").write_bytes(data[: len(data) // 2])
     half = write_scene_folder(procs[2], root, "minival", 8, "halfSemanti")
     (half / "halfSemanti.semantic.glb").unlink()
+    (half / "halfSemanti.basis.navmesh").write_bytes(b"")
     (split / "README").mkdir()
     (split / CONFIG_BASIS).write_text("{}")
     (split / CONFIG_ANNOTATED).write_text("{}")
@@ -59,6 +60,7 @@ def test_scan_reports_found_and_skipped(tree):
     assert "README" in skipped[str(split / "README")]
     warn = dict(rep.warnings)
     assert any(k.endswith("halfSemanti.semantic.glb") for k in warn)
+    assert "empty navmesh" in warn[str(split / "00008-halfSemanti" / "halfSemanti.basis.navmesh")]
     assert "5 scenes (3 annotated), 4 skipped" in rep.summary()
 
 
@@ -75,7 +77,7 @@ def test_scene_descriptions(tree):
     b = scenes["basisOnly01"]
     assert b.mesh_path.name == "basisOnly01.basis.glb" and b.metadata["glb_path"] is None
     assert b.navmesh_path.name == "basisOnly01.basis.navmesh"
-    assert scenes["halfSemanti"].semantic_mesh_path is None
+    assert scenes["halfSemanti"].semantic_mesh_path is None and scenes["halfSemanti"].navmesh_path is None
     # filters
     good2 = tree["good2"].name.split("-", 1)[1]
     assert len(good2) == 11 and good2 in scenes

@@ -239,3 +239,29 @@ def test_bad_parameters_are_named(tmp_path):
         generate(0, tmp_path, preset="loft", wings=3)
     with pytest.raises(SceneGenerationError, match="ceiling_height"):
         generate(0, tmp_path, preset="apartment", ceiling_height=2.0)
+
+
+def test_builtin_simulator_sees_closed_rooms(scenes):
+    """Through the builtin backend (when present): from inside every room, looking four ways,
+    every pixel hits a surface (no gaps to the outside) and region_of names the room."""
+    pytest.importorskip("datagen.sim.builtin", reason="builtin simulator backend not available")
+    from datagen.sim import open_scene
+    from slamformer.core.geometry import make_intrinsics
+
+    s = scenes["multi-floor"]
+    doc = _rooms(s)
+    K = make_intrinsics(40.0, 40.0, 31.5, 23.5)
+    with open_scene(s, "builtin") as sim:
+        for r in doc["rooms"]:
+            x0, z0, x1, z1 = r["floor_rects"][0]
+            eye = np.array([(x0 + x1) / 2, r["y_floor"] + 1.4, (z0 + z1) / 2])
+            assert sim.region_of(eye) == r["region_id"]
+            for yaw in np.deg2rad([0, 90, 180, 270]):
+                fwd = np.array([np.cos(yaw), 0.0, np.sin(yaw)])
+                down = np.array([0.0, -1.0, 0.0])
+                cam2world = np.eye(4)
+                cam2world[:3, :3] = np.stack([np.cross(down, fwd), down, fwd], axis=1)  # OpenCV x, y, z
+                cam2world[:3, 3] = eye
+                rgb, depth = sim.render(K, 64, 48, cam2world)
+                assert (depth > 0).all(), (r["name"], yaw)
+                assert rgb.reshape(-1, 3).std(axis=0).max() > 2  # textured, not flat
