@@ -239,6 +239,20 @@ def test_bad_parameters_are_named(tmp_path):
         generate(0, tmp_path, preset="loft", wings=3)
     with pytest.raises(SceneGenerationError, match="ceiling_height"):
         generate(0, tmp_path, preset="apartment", ceiling_height=2.0)
+    with pytest.raises(SceneGenerationError, match="'rooms'.*range"):
+        generate(0, tmp_path, preset="apartment", rooms=[1, 2, 3])
+    with pytest.raises(SceneGenerationError, match="depth >= 7.9"):
+        generate(0, tmp_path, preset="apartment", depth=6.0)
+
+
+def test_ranges_from_yaml_lists(tmp_path):
+    """Ranges given as YAML lists (OmegaConf ListConfig) are drawn like tuples."""
+    from omegaconf import OmegaConf
+    params = OmegaConf.create({"rooms": [5, 5], "length": [15.0, 15.0], "texture_size": 32})
+    s = generate(2, tmp_path, preset="apartment", **dict(params))
+    doc = _rooms(s)
+    assert sum(r["type"] != "hallway" for r in doc["rooms"]) == 5
+    assert doc["params"]["length"] == 15.0
 
 
 def test_builtin_simulator_sees_closed_rooms(scenes):

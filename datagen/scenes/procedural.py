@@ -248,7 +248,11 @@ def resolve_params(preset: str, rng: np.random.Generator, params: dict) -> dict:
     out = {}
     for key in sorted(merged):
         v = merged[key]
-        if isinstance(v, (tuple, list)) and len(v) == 2:
+        if not isinstance(v, (str, bytes)) and hasattr(v, "__len__"):
+            v = list(v)  # tuples, lists, and OmegaConf ListConfig from YAML
+            if len(v) != 2:
+                raise SceneGenerationError(f"parameter '{key}': give a value or a [lo, hi] range, got {v}")
+        if isinstance(v, list):
             lo, hi = v
             v = int(rng.integers(int(lo), int(hi) + 1)) if isinstance(lo, int) and isinstance(hi, int) else float(rng.uniform(lo, hi))
         out[key] = v
