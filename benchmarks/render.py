@@ -25,6 +25,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # spinning BLAS threads steal the other core
 
 import argparse
+import dataclasses
 import json
 import logging
 import multiprocessing as mp
@@ -178,52 +179,59 @@ def intrinsics(width: int, height: int) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ timing
-def _worker(mesh_path, poses_bytes, width, height, frames, barrier, queue):
+def _worker(mesh_npz, poses_bytes, jobs, frames, barrier, queue):
+    """Render `frames` frames for each (width, height, trial) job, starting each job together
+    with the other workers; report (job, start, end, frames, hit fraction, CPU seconds)."""
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
-    from datagen.scenes.base import SceneDescription
-    from datagen.sim import open_scene
+    from datagen.sim.raycast import RayCaster
+    from datagen.sim.render_mesh import RenderMesh
 
+    with np.load(mesh_npz) as z:
+        mesh = RenderMesh(**{k: z[k] for k in z.files})
+    caster = RayCaster(mesh)  # what BuiltinSimulator.render runs
     poses = np.frombuffer(poses_bytes).reshape(-1, 4, 4)
-    K = intrinsics(width, height)
-    with open_scene(SceneDescription("bench", Path(mesh_path))) as sim:
+    for job, (width, height, _trial) in enumerate(jobs):
+        K = intrinsics(width, height)
         for T in poses[:3]:  # warm-up: BVH build, kernel load, buffers
-            sim.render(K, width, height, T)
+            caster.render(K, width, height, T)
         barrier.wait()
         t0, c0 = time.perf_counter(), time.process_time()
         hits = 0.0
         for i in range(frames):
-            _, depth = sim.render(K, width, height, poses[i % len(poses)])
+            _, depth = caster.render(K, width, height, poses[i % len(poses)])
             hits += float((depth > 0).mean())
         t1, c1 = time.perf_counter(), time.process_time()
-    queue.put((t0, t1, frames, hits / frames, c1 - c0))
+        queue.put((job, t0, t1, frames, hits / frames, c1 - c0))
+    caster.close()
 
 
-def measure(mesh_path: Path, poses, width, height, frames_per_proc, processes, trials: int = 1) -> dict:
-    """Best of `trials` runs (other work on a shared machine only ever slows a run down)."""
-    runs = [_measure_once(mesh_path, poses, width, height, frames_per_proc, processes) for _ in range(trials)]
-    return max(runs, key=lambda r: r["fps"])
-
-
-def _measure_once(mesh_path: Path, poses, width, height, frames_per_proc, processes) -> dict:
+def measure_scene(mesh_npz: Path, poses, resolutions, frames_per_proc, processes, trials) -> dict:
+    """{(width, height): best-of-trials result} with `processes` workers rendering at once.
+    Best of trials: other work on a shared machine only ever slows a run down."""
     ctx = mp.get_context("spawn")  # fresh interpreters: no inherited Embree/numba threads
     barrier = ctx.Barrier(processes)
     queue = ctx.Queue()
+    jobs = [(w, h, t) for (w, h) in resolutions for t in range(trials)]
     poses_bytes = np.ascontiguousarray(np.stack(poses), dtype=np.float64).tobytes()
-    procs = [ctx.Process(target=_worker, args=(str(mesh_path), poses_bytes, width, height, frames_per_proc,
-                                               barrier, queue)) for _ in range(processes)]
+    procs = [ctx.Process(target=_worker, args=(str(mesh_npz), poses_bytes, jobs, frames_per_proc, barrier, queue))
+             for _ in range(processes)]
     for p in procs:
         p.start()
-    results = [queue.get() for _ in procs]
+    reports = [queue.get() for _ in range(processes * len(jobs))]
     for p in procs:
         p.join()
-    start = min(r[0] for r in results)
-    end = max(r[1] for r in results)
-    frames = sum(r[2] for r in results)
-    # cpu_fps: frames per CPU-second of each process, summed: what the processes would reach
-    # with a core each to themselves (a check on wall-clock numbers taken on a loaded machine).
-    return {"fps": frames / (end - start), "frames": frames, "processes": processes,
-            "cpu_fps": float(sum(r[2] / r[4] for r in results)),
-            "hit_fraction": float(np.mean([r[3] for r in results]))}
+    best: dict = {}
+    for job, (w, h, _t) in enumerate(jobs):
+        rs = [r for r in reports if r[0] == job]
+        start, end = min(r[1] for r in rs), max(r[2] for r in rs)
+        frames = sum(r[3] for r in rs)
+        # cpu_fps: frames per CPU-second of each process, summed: what the processes would
+        # reach with a core each to themselves (a check on numbers taken on a loaded machine).
+        res = {"fps": frames / (end - start), "frames": frames, "processes": processes,
+               "cpu_fps": float(sum(r[3] / r[5] for r in rs)), "hit_fraction": float(np.mean([r[4] for r in rs]))}
+        if (w, h) not in best or res["fps"] > best[(w, h)]["fps"]:
+            best[(w, h)] = res
+    return best
 
 
 def main(argv=None) -> int:
@@ -271,19 +279,22 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             with open_scene(SceneDescription(name, path)) as sim:
                 load_s = time.perf_counter() - t0
+                npz = tmp / f"{name}.npz"
+                np.savez(npz, **dataclasses.asdict(sim.mesh))  # workers skip the GLB decode
             entry = {"scene": name, "triangles": n_faces, "load_s": round(load_s, 2), "reference": ref_key, "results": {}}
+            multi = measure_scene(npz, poses, RESOLUTIONS, args.frames, args.processes, args.trials)
+            single = measure_scene(npz, poses, RESOLUTIONS, args.frames, 1, args.trials)
             for width, height in RESOLUTIONS:
                 key = f"{width}x{height}"
-                multi = measure(path, poses, width, height, args.frames, args.processes, args.trials)
-                single = measure(path, poses, width, height, args.frames, 1, args.trials)
+                m, s1 = multi[(width, height)], single[(width, height)]
                 ref = REFERENCE_FPS[ref_key][key]
-                entry["results"][key] = {"fps": round(multi["fps"], 1), "fps_1_process": round(single["fps"], 1),
-                                         "cpu_fps": round(multi["cpu_fps"], 1),
-                                         "reference_fps": ref, "ratio": round(multi["fps"] / ref, 2),
-                                         "hit_fraction": round(multi["hit_fraction"], 3)}
-                print(f"{name:>16s} ({n_faces:>9,d} tris) {key:>8s}: {multi['fps']:7.1f} fps "
-                      f"({args.processes} proc), {single['fps']:6.1f} fps (1 proc); "
-                      f"habitat ref {ref:5.1f} -> x{multi['fps'] / ref:.2f}", flush=True)
+                entry["results"][key] = {"fps": round(m["fps"], 1), "fps_1_process": round(s1["fps"], 1),
+                                         "cpu_fps": round(m["cpu_fps"], 1),
+                                         "reference_fps": ref, "ratio": round(m["fps"] / ref, 2),
+                                         "hit_fraction": round(m["hit_fraction"], 3)}
+                print(f"{name:>16s} ({n_faces:>9,d} tris) {key:>8s}: {m['fps']:7.1f} fps "
+                      f"({args.processes} proc), {s1['fps']:6.1f} fps (1 proc), cpu_fps {m['cpu_fps']:6.1f}; "
+                      f"habitat ref {ref:5.1f} -> x{m['fps'] / ref:.2f}", flush=True)
             results["scenes"].append(entry)
 
     # The targets: beat habitat at every size, and by 4x on the 2 M-triangle scene.
