@@ -86,7 +86,7 @@ def draw_scene_map(dataset: Path, scene_id: str, seqs: list[dict], frames_by_seq
 
     rng = np.random.default_rng(0)
     floors = sorted({f for s in seqs for f in s.get("floors", [0])}) or [0]
-    fig, axes = plt.subplots(1, len(floors), figsize=(7 * len(floors), 6.5), squeeze=False)
+    fig, axes = plt.subplots(1, len(floors), figsize=(7 * len(floors), 6.5), squeeze=False, sharex=True, sharey=True)
     colours = plt.cm.tab10(np.arange(len(seqs)) % 10)
     # world points seen by the keyframes, per floor (by the keyframe's floor index)
     pts_by_floor = defaultdict(list)

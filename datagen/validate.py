@@ -20,16 +20,15 @@ import numpy as np
 from slamformer.core.geometry import depth_to_world_points, project_points
 from slamformer.core.logs import progress
 
-from .shards import SHARD_DIR, ShardFormatError, decode_sample, iter_shard, read_manifest
+from .shards import SHARD_DIR, ShardFormatError, decode_sample, iter_shard, read_manifest, sample_key
 
 log = logging.getLogger(__name__)
 
-REPROJ_REL_TOL = 0.02  # |z_projected - depth_next| / depth_next
+REPROJ_REL_TOL = 0.02  # relative to the next frame's depth
 REPROJ_ABS_TOL = 0.005  # metres, for the millimetre quantisation of depth.png
-REPROJ_MIN_AGREE = 0.5  # share of the co-visible pixels that must agree, per pair (occlusions at
-# door frames make single pairs drop to ~0.65 with correct poses; a wrong pose gives ~0.35)
-REPROJ_MIN_MEDIAN_AGREE = 0.9  # median over a sequence's pairs (correct poses: ~0.99)
-REPROJ_MIN_OVERLAP = 0.2  # consecutive keyframes must share this much of the view
+REPROJ_MIN_AGREE = 0.97  # share of the non-occluded co-visible pixels that must agree, per pair
+REPROJ_MIN_MEDIAN_AGREE = 0.99  # median over a sequence's pairs (correct poses: ~1.0)
+REPROJ_MIN_OVERLAP = 0.05  # below this shared view a pair is not compared
 MAX_PROBLEMS_PER_SEQUENCE = 5
 
 
@@ -48,37 +47,44 @@ def _rigid_problem(T: np.ndarray, what: str) -> str | None:
     return None
 
 
-def _bilinear_valid(depth: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bilinear depth at uv (N, 2) where all four neighbours are valid; (values, ok mask)."""
+def _neighbour_range(depth: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Min and max depth of the four pixels around each uv (N, 2), and where all four are
+    valid. A bracket rather than an interpolation: at a depth edge an interpolated value lies
+    on neither surface, while a correct projection always lies within the bracket."""
     h, w = depth.shape
     u, v = uv[:, 0], uv[:, 1]
     ok = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1)
     u0 = np.clip(np.floor(np.where(ok, u, 0)).astype(int), 0, w - 2)
     v0 = np.clip(np.floor(np.where(ok, v, 0)).astype(int), 0, h - 2)
-    fu, fv = np.where(ok, u, 0) - u0, np.where(ok, v, 0) - v0
-    d00, d01, d10, d11 = depth[v0, u0], depth[v0, u0 + 1], depth[v0 + 1, u0], depth[v0 + 1, u0 + 1]
-    ok &= (d00 > 0) & (d01 > 0) & (d10 > 0) & (d11 > 0)
-    val = (1 - fv) * ((1 - fu) * d00 + fu * d01) + fv * ((1 - fu) * d10 + fu * d11)
-    return val, ok
+    n = np.stack([depth[v0, u0], depth[v0, u0 + 1], depth[v0 + 1, u0], depth[v0 + 1, u0 + 1]], axis=1)
+    ok &= (n > 0).all(axis=1)
+    return n.min(axis=1), n.max(axis=1), ok
 
 
-def reprojection_agreement(depth_a, K_a, T_a, depth_b, K_b, T_b, stride: int = 2) -> tuple[float, float]:
-    """(share of frame a's sampled valid pixels that project inside frame b's valid depth,
-    share of those whose projected z agrees with frame b's depth)."""
-    pts = depth_to_world_points(depth_a, K_a, T_a)[::stride, ::stride].reshape(-1, 3)
-    valid = depth_a[::stride, ::stride].reshape(-1) > 0
-    pts = pts[valid]
+def reprojection_agreement(depth_a, K_a, T_a, depth_b, K_b, T_b) -> tuple[float, float]:
+    """(share of frame a's valid pixels that project inside frame b's valid depth, share of
+    the non-occluded ones whose projected z agrees with frame b's depth).
+
+    A point of a that lands behind b's surface (z beyond the depth of b's four neighbouring
+    pixels) is occluded in b by something nearer (a door frame passing by) and is not counted;
+    one that lands in front of it means b sees through a surface a saw, which correct poses and
+    z-depth never produce. Measured on the procedural scenes: correct poses agree on >= 99.7 %
+    of such pixels at 64x48 to 160x120; a pose 3 degrees off typically on 60-90 %."""
+    pts = depth_to_world_points(depth_a, K_a, T_a).reshape(-1, 3)
+    pts = pts[np.asarray(depth_a).reshape(-1) > 0]
     if len(pts) == 0:
         return 0.0, 0.0
     uv, z = project_points(pts, K_b, T_b)
-    d, ok = _bilinear_valid(np.asarray(depth_b, np.float64), uv)
+    lo, hi, ok = _neighbour_range(np.asarray(depth_b, np.float64), uv)
     ok &= z > 0
     overlap = float(ok.mean())
     if not ok.any():
         return overlap, 0.0
-    err = np.abs(z[ok] - d[ok])
-    agree = err <= REPROJ_REL_TOL * d[ok] + REPROJ_ABS_TOL
-    return overlap, float(agree.mean())
+    z, lo, hi = z[ok], lo[ok], hi[ok]
+    tol = REPROJ_REL_TOL * lo + REPROJ_ABS_TOL
+    visible = z <= hi + tol
+    agree = visible & (z >= lo - tol)
+    return overlap, float(agree.sum() / max(visible.sum(), 1))
 
 
 def validate_sequence(dataset_dir: Path, seq: dict, limits: dict) -> list[str]:
@@ -88,6 +94,7 @@ def validate_sequence(dataset_dir: Path, seq: dict, limits: dict) -> list[str]:
         return [f"{shard}: shard of sequence '{seq['id']}' is missing"]
     K_manifest = np.asarray(seq.get("K")) if seq.get("K") is not None else None
     expected = 0
+    count = 0
     prev = None
     seen_other_after = False
     agreements: list[float] = []
@@ -108,17 +115,19 @@ def validate_sequence(dataset_dir: Path, seq: dict, limits: dict) -> list[str]:
             if fr.frame_index != expected:
                 problems.append(f"{where}: frame {fr.frame_index} out of order (expected {expected})")
             expected = fr.frame_index + 1
-            problems += [f"{where}: {p}" for p in _frame_problems(fr, seq, K_manifest, limits)]
-            if prev is not None and not problems:
+            count += 1
+            frame_problems = [f"{where}: {p}" for p in _frame_problems(fr, seq, K_manifest, limits)]
+            problems += frame_problems
+            if prev is not None and not frame_problems:
                 overlap, agree = reprojection_agreement(prev.depth_m, prev.K, prev.cam2world, fr.depth_m, fr.K, fr.cam2world)
-                agreements.append(agree)
-                if overlap < REPROJ_MIN_OVERLAP:
-                    problems.append(f"{where}: only {overlap:.0%} of the previous keyframe's pixels are in view "
-                                    f"(consecutive keyframes should overlap)")
-                elif agree < REPROJ_MIN_AGREE:
-                    problems.append(f"{where}: depth disagrees with the previous keyframe by reprojection "
-                                    f"({agree:.0%} of co-visible pixels agree, need {REPROJ_MIN_AGREE:.0%})")
-            prev = fr
+                # too little shared view (a sharp turn at a door) leaves nothing to compare
+                if overlap >= REPROJ_MIN_OVERLAP:
+                    agreements.append(agree)
+                    if agree < REPROJ_MIN_AGREE:
+                        problems.append(f"{where}: depth disagrees with the previous keyframe "
+                                        f"'{sample_key(prev.sequence_id, prev.frame_index)}' by reprojection "
+                                        f"({agree:.1%} of co-visible pixels agree, need {REPROJ_MIN_AGREE:.0%})")
+            prev = None if frame_problems else fr
             if len(problems) >= MAX_PROBLEMS_PER_SEQUENCE:
                 problems.append(f"{shard.name}: sequence '{seq['id']}': further checks stopped")
                 return problems
@@ -127,8 +136,8 @@ def validate_sequence(dataset_dir: Path, seq: dict, limits: dict) -> list[str]:
     if agreements and np.median(agreements) < REPROJ_MIN_MEDIAN_AGREE:
         problems.append(f"{shard.name}: sequence '{seq['id']}': consecutive keyframes agree by reprojection on a median "
                         f"{np.median(agreements):.0%} of co-visible pixels (need {REPROJ_MIN_MEDIAN_AGREE:.0%}): wrong poses or depth?")
-    if expected != seq["num_frames"]:
-        problems.append(f"{shard.name}: sequence '{seq['id']}' has {expected} frames, the manifest says {seq['num_frames']}")
+    if count != seq["num_frames"]:
+        problems.append(f"{shard.name}: sequence '{seq['id']}' has {count} frames, the manifest says {seq['num_frames']}")
     return problems
 
 

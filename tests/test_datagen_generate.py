@@ -5,6 +5,7 @@ the stored poses, frames re-rendered and compared with what plain webdataset rea
 resume after SIGKILL and worker-count independence compared byte for byte."""
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
@@ -30,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "configs" / "datagen" / "procedural.yaml"
 # small but real: two multi-room scenes (one with two floors), >= 10 m start-goal geodesic
 TINY = [
-    "scenes.count=2", "scenes.presets=[apartment,multi-floor]",
+    "scenes.count=2", "scenes.presets=[apartment,multi-floor]", "trajectories_per_scene=1",
     "render.width=64", "render.height=48", "render.rgb_format=png", "render.depth_format=npy",
     "trajectory.step_m=0.05", "trajectory.keyframe_translation_m=0.25", "trajectory.keyframe_rotation_deg=20",
     "trajectory.look_around_every_m=5", "start_goal.max_geodesic_m=12", "start_goal.candidates=200",
@@ -261,3 +262,107 @@ def test_config_mismatch_is_refused(tmp_path):
     prepare_output(_cfg(out))  # same config: fine (a resume)
     with pytest.raises(ConfigError, match="another config"):
         prepare_output(_cfg(out, ["seed=5"]))
+
+
+# ---------------------------------------------------------------- validate and inspect
+def _copy_with(dataset: Path, dst: Path, shard: str, edit) -> Path:
+    """Copy the dataset, rewriting one shard's samples through edit(key, members) -> members | None."""
+    shutil.copytree(dataset, dst, ignore=shutil.ignore_patterns("scenes", "inspect"))
+    path = dst / SHARD_DIR / shard
+    samples = list(iter_shard(path))
+    with tarfile.open(path, "w") as tar:
+        for s in samples:
+            members = edit(s["__key__"], {k: v for k, v in s.items() if not k.startswith("__")})
+            if members is None:
+                continue
+            for ext, data in members.items():
+                ti = tarfile.TarInfo(f"{s['__key__']}.{ext}")
+                ti.size = len(data)
+                tar.addfile(ti, io.BytesIO(data))
+    return dst
+
+
+def _edit_json(target_key, fn):
+    def edit(key, members):
+        if key == target_key:
+            info = json.loads(members["json"])
+            fn(info)
+            members["json"] = json.dumps(info).encode()
+        return members
+    return edit
+
+
+def test_validate_passes_on_generated_dataset(dataset):
+    from datagen.validate import validate_dataset
+
+    assert validate_dataset(dataset) == []
+    r = subprocess.run([sys.executable, "-m", "datagen", "validate", str(dataset)], env=ENV, cwd=REPO,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+
+
+def test_validate_catches_a_wrong_pose(dataset, tmp_path):
+    from scipy.spatial.transform import Rotation
+
+    seq = _sequences(dataset)[0]
+    key = f"{seq['id']}/000010"
+
+    def turn(info):  # still a rigid pose, but 3 degrees off: only reprojection can tell
+        T = np.array(info["cam2world"])
+        T[:3, :3] = T[:3, :3] @ Rotation.from_euler("y", 3, degrees=True).as_matrix()
+        info["cam2world"] = T.tolist()
+
+    bad = _copy_with(dataset, tmp_path / "turned", seq["shard"], _edit_json(key, turn))
+    r = subprocess.run([sys.executable, "-m", "datagen", "validate", str(bad)], env=ENV, cwd=REPO,
+                       capture_output=True, text=True)
+    # the pair that disagrees is named: the turned frame and its predecessor or successor
+    assert r.returncode == 1 and "reprojection" in r.stderr and f"'{key}'" in r.stderr, r.stderr
+
+
+def test_validate_catches_schema_and_depth_problems(dataset, tmp_path):
+    from datagen.validate import validate_dataset
+    from slamformer.core.geometry import unproject_depth
+
+    seq = _sequences(dataset)[1]
+
+    def scale(info):
+        T = np.array(info["cam2world"])
+        T[:3, :3] *= 1.01
+        info["cam2world"] = T.tolist()
+
+    bad = _copy_with(dataset, tmp_path / "scaled", seq["shard"], _edit_json(f"{seq['id']}/000004", scale))
+    (p,) = validate_dataset(bad)
+    assert f"sample '{seq['id']}/000004'" in p and "orthonormal" in p
+
+    def ray_length(key, members):  # store ray length instead of z-depth in one frame
+        if key == f"{seq['id']}/000007":
+            d = np.load(io.BytesIO(members["depth.npy"]))
+            K = np.array(json.loads(members["json"])["K"])
+            buf = io.BytesIO()
+            np.save(buf, np.linalg.norm(unproject_depth(d, K), axis=-1).astype(np.float32))
+            members["depth.npy"] = buf.getvalue()
+        return members
+
+    problems = validate_dataset(_copy_with(dataset, tmp_path / "raylen", seq["shard"], ray_length))
+    assert problems and all(f"{seq['id']}/00000" in p and "reprojection" in p for p in problems)
+
+    drop = lambda key, m: None if key == f"{seq['id']}/000003" else m
+    problems = validate_dataset(_copy_with(dataset, tmp_path / "dropped", seq["shard"], drop))
+    assert any("out of order" in p and f"{seq['id']}/000004" in p for p in problems)
+    assert any("the manifest says" in p for p in problems)
+
+
+def test_inspect_writes_summary_and_pictures(dataset, tmp_path):
+    from PIL import Image
+
+    out = tmp_path / "inspect"
+    r = subprocess.run([sys.executable, "-m", "datagen", "inspect", str(dataset), "--out", str(out)], env=ENV,
+                       cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "sequences: 2, frames:" in r.stdout and "skipped: 0" in r.stdout
+    names = sorted(p.name for p in out.glob("*.png"))
+    assert names == ["contact_proc-apartment-0_000.png", "contact_proc-multi-floor-1_000.png",
+                     "map_proc-apartment-0.png", "map_proc-multi-floor-1.png"]
+    for n in names:
+        im = np.asarray(Image.open(out / n).convert("L"))
+        assert im.shape[0] > 200 and im.std() > 5  # a drawn picture, not a blank canvas

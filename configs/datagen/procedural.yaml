@@ -3,11 +3,11 @@
 #   python -m datagen generate --config configs/datagen/procedural.yaml out=/tmp/procedural
 seed: 0
 split: train
-trajectories_per_scene: 1
+trajectories_per_scene: 2
 scenes:
   source: procedural
-  count: 3
-  presets: [apartment, loft, multi-floor]
+  count: 4
+  presets: [apartment, loft, multi-floor, house]
   seed: 0
 sim:
   backend: builtin
@@ -16,7 +16,7 @@ sim:
   cell_size: 0.05
 start_goal:
   min_geodesic_m: 10.0        # the paper's constraint
-  max_geodesic_m: 13.0        # keeps the default small: ~100-150 keyframes per sequence
+  max_geodesic_m: 14.0        # keeps the default small: ~100-170 keyframes per sequence
   require_different_regions: true
   require_floor_change: false
   candidates: 400
