@@ -23,6 +23,7 @@ from typing import Optional
 
 import numba
 import numpy as np
+from llvmlite import binding as llvm
 
 log = logging.getLogger(__name__)
 
@@ -35,7 +36,11 @@ _RTC_FORMAT_UINT3, _RTC_FORMAT_FLOAT3 = 0x5003, 0x9003
 _RTC_BUILD_QUALITY_HIGH = 2  # slower build, faster traversal: scenes render thousands of frames
 
 _lib = None
-_tracer = None
+# rtcIntersect8(const int* valid, RTCScene, RTCRayHit8*, RTCIntersectArguments*), pointers as
+# integers. Declared by symbol name and registered with LLVM once the library is loaded, so the
+# kernel below can be cached on disk (a ctypes function object would pin a per-process address).
+_rtc_intersect8 = numba.types.ExternalFunction(
+    "rtcIntersect8", numba.types.void(numba.types.intp, numba.types.intp, numba.types.intp, numba.types.intp))
 
 
 def _load_library() -> Optional[ctypes.CDLL]:
@@ -71,9 +76,7 @@ def _load_library() -> Optional[ctypes.CDLL]:
         lib.rtcReleaseScene.argtypes = [P]
         lib.rtcReleaseDevice.argtypes = [P]
         lib.rtcGetDeviceError.restype, lib.rtcGetDeviceError.argtypes = ctypes.c_int, [P]
-        # Pointers passed as integers: the kernel hands numba array addresses (intp) over.
-        lib.rtcIntersect8.restype = None
-        lib.rtcIntersect8.argtypes = [ctypes.c_size_t] * 4
+        llvm.add_symbol("rtcIntersect8", ctypes.cast(lib.rtcIntersect8, P).value)
         _lib = lib
     except (ImportError, AttributeError, OSError) as exc:
         log.debug("Embree 4 packet API unavailable: %s", exc)
@@ -127,84 +130,76 @@ class PacketScene:
             self._device = None
 
 
-def _make_tracer():
-    intersect8 = _load_library().rtcIntersect8
+@numba.njit(nogil=True, cache=True)
+def _trace(scene_ptr, fx, fy, cx, cy, skew, width, row0, row1, rot, origin, prim, bu, bv, tfar, normals, dirs):
+    """Trace pixel rows [row0, row1) in 4x2 packets; see trace_camera."""
     N = PACKET
-
-    # Not cached on disk: the kernel calls a function pointer that differs between processes.
-    @numba.njit(nogil=True)
-    def trace(scene_ptr, fx, fy, cx, cy, skew, width, row0, row1, rot, origin,
-              prim, bu, bv, tfar, normals, dirs):
-        buf = np.empty(48 * N + 16, np.float32)  # RTCRayHit8 (+ slack), 64-byte aligned below
-        off = ((64 - buf.ctypes.data % 64) % 64) // 4
-        rh = buf[off:off + 48 * N - 16]
-        rhu = rh.view(np.uint32)
-        vbuf = np.empty(N + 16, np.int32)
-        voff = ((64 - vbuf.ctypes.data % 64) % 64) // 4
-        valid = vbuf[voff:voff + N]
-        pix = np.empty(N, np.int64)
-        for ty in range(row0, row1, TILE_H):
-            for tx in range(0, width, TILE_W):
-                k = 0
-                for v in range(ty, ty + TILE_H):
-                    y = (v - cy) / fy
-                    for u in range(tx, tx + TILE_W):
-                        if u < width and v < row1:
-                            x = (u - cx - skew * y) / fx
-                            dx = rot[0, 0] * x + rot[0, 1] * y + rot[0, 2]
-                            dy = rot[1, 0] * x + rot[1, 1] * y + rot[1, 2]
-                            dz = rot[2, 0] * x + rot[2, 1] * y + rot[2, 2]
-                            i = (v - row0) * width + u
-                            dirs[i, 0] = dx
-                            dirs[i, 1] = dy
-                            dirs[i, 2] = dz
-                            valid[k] = -1
-                            pix[k] = i
-                            rh[k] = origin[0]
-                            rh[N + k] = origin[1]
-                            rh[2 * N + k] = origin[2]
-                            rh[3 * N + k] = 0.0  # tnear
-                            rh[4 * N + k] = dirs[i, 0]
-                            rh[5 * N + k] = dirs[i, 1]
-                            rh[6 * N + k] = dirs[i, 2]
-                            rh[7 * N + k] = 0.0  # time
-                            rh[8 * N + k] = np.inf  # tfar
-                            rhu[9 * N + k] = 0xFFFFFFFF  # mask
-                            rhu[10 * N + k] = k  # id
-                            rhu[11 * N + k] = 0  # flags
-                            rhu[17 * N + k] = 0xFFFFFFFF  # primID
-                            rhu[18 * N + k] = 0xFFFFFFFF  # geomID
-                        else:
-                            valid[k] = 0
-                            pix[k] = -1
-                        k += 1
-                intersect8(valid.ctypes.data, scene_ptr, rh.ctypes.data, 0)
-                for k in range(N):
-                    i = pix[k]
-                    if i < 0:
-                        continue
-                    if rhu[18 * N + k] == 0xFFFFFFFF:
-                        prim[i] = -1
-                        tfar[i] = 0.0
+    buf = np.empty(48 * N + 16, np.float32)  # RTCRayHit8 (+ slack), 64-byte aligned below
+    off = ((64 - buf.ctypes.data % 64) % 64) // 4
+    rh = buf[off:off + 48 * N - 16]
+    rhu = rh.view(np.uint32)
+    vbuf = np.empty(N + 16, np.int32)
+    voff = ((64 - vbuf.ctypes.data % 64) % 64) // 4
+    valid = vbuf[voff:voff + N]
+    pix = np.empty(N, np.int64)
+    for ty in range(row0, row1, TILE_H):
+        for tx in range(0, width, TILE_W):
+            k = 0
+            for v in range(ty, ty + TILE_H):
+                y = (v - cy) / fy
+                for u in range(tx, tx + TILE_W):
+                    if u < width and v < row1:
+                        x = (u - cx - skew * y) / fx
+                        dx = rot[0, 0] * x + rot[0, 1] * y + rot[0, 2]
+                        dy = rot[1, 0] * x + rot[1, 1] * y + rot[1, 2]
+                        dz = rot[2, 0] * x + rot[2, 1] * y + rot[2, 2]
+                        i = (v - row0) * width + u
+                        dirs[i, 0] = dx
+                        dirs[i, 1] = dy
+                        dirs[i, 2] = dz
+                        valid[k] = -1
+                        pix[k] = i
+                        rh[k] = origin[0]
+                        rh[N + k] = origin[1]
+                        rh[2 * N + k] = origin[2]
+                        rh[3 * N + k] = 0.0  # tnear
+                        rh[4 * N + k] = dirs[i, 0]
+                        rh[5 * N + k] = dirs[i, 1]
+                        rh[6 * N + k] = dirs[i, 2]
+                        rh[7 * N + k] = 0.0  # time
+                        rh[8 * N + k] = np.inf  # tfar
+                        rhu[9 * N + k] = 0xFFFFFFFF  # mask
+                        rhu[10 * N + k] = k  # id
+                        rhu[11 * N + k] = 0  # flags
+                        rhu[17 * N + k] = 0xFFFFFFFF  # primID
+                        rhu[18 * N + k] = 0xFFFFFFFF  # geomID
                     else:
-                        prim[i] = rhu[17 * N + k]
-                        tfar[i] = rh[8 * N + k]
-                        bu[i] = rh[15 * N + k]
-                        bv[i] = rh[16 * N + k]
-                        normals[i, 0] = rh[12 * N + k]
-                        normals[i, 1] = rh[13 * N + k]
-                        normals[i, 2] = rh[14 * N + k]
+                        valid[k] = 0
+                        pix[k] = -1
+                    k += 1
+            _rtc_intersect8(valid.ctypes.data, scene_ptr, rh.ctypes.data, 0)
+            for k in range(N):
+                i = pix[k]
+                if i < 0:
+                    continue
+                if rhu[18 * N + k] == 0xFFFFFFFF:
+                    prim[i] = -1
+                    tfar[i] = 0.0
+                else:
+                    prim[i] = rhu[17 * N + k]
+                    tfar[i] = rh[8 * N + k]
+                    bu[i] = rh[15 * N + k]
+                    bv[i] = rh[16 * N + k]
+                    normals[i, 0] = rh[12 * N + k]
+                    normals[i, 1] = rh[13 * N + k]
+                    normals[i, 2] = rh[14 * N + k]
 
-    return trace
 
 
 def trace_camera(scene: PacketScene, K: np.ndarray, width: int, row0: int, row1: int, rot: np.ndarray,
                  origin: np.ndarray, out: dict) -> None:
     """First hits of the camera rays of pixel rows [row0, row1) into `out`'s arrays (primID -1
     and tfar 0 on a miss; u, v, Ng as Embree gives them; dirs = world directions, camera z = 1)."""
-    global _tracer
-    if _tracer is None:
-        _tracer = _make_tracer()
-    _tracer(scene.ptr, K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1], width, row0, row1,
+    _trace(scene.ptr, K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1], width, row0, row1,
             np.ascontiguousarray(rot, dtype=np.float64), np.asarray(origin, dtype=np.float32),
             out["primID"], out["u"], out["v"], out["tfar"], out["Ng"], out["dirs"])
