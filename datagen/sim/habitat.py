@@ -201,8 +201,8 @@ class HabitatSimulator(Simulator):
             centres, ids = [], []
             semantic = getattr(self._sim, "semantic_scene", None)
             for obj in (getattr(semantic, "objects", None) or []):
-                region = getattr(obj, "region", None)
-                if obj is None or region is None:
+                region = getattr(obj, "region", None) if obj is not None else None
+                if region is None:
                     continue
                 m = re.search(r"(\d+)$", str(region.id))
                 if m is None:
