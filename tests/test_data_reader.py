@@ -55,7 +55,8 @@ def test_random_access_equals_sequential_decode(dataset):
     with pytest.raises(ShardFormatError, match="no sample 'room_a-000/000099'"):
         reader.read_frames(rec.shard, "room_a-000", [99])
     idx = index_tar(shard_paths(dataset)[0])
-    assert set(idx["room_a-000/000000"]) == {"rgb.jpg", "depth.npy", "json"}
+    assert set(idx) == {"room_a-000", "room_b-001"}
+    assert idx["room_a-000"].exts == ("depth.npy", "json", "rgb.jpg") and idx["room_a-000"].offsets.shape == (14, 3, 2)
 
 
 def test_streaming_stages_over_pipe_url_regroup_sequences(dataset):
@@ -120,3 +121,18 @@ def test_stream_loader_splits_shards_across_ranks_and_workers(tmp_path):
             seen.setdefault((rank, worker), set()).update(shard_of[s] for s in b["sequence_id"])
     assert len(seen) == 4 and all(len(v) == 1 for v in seen.values())  # one shard per (rank, worker)
     assert set().union(*seen.values()) == {0, 1, 2, 3}  # disjoint and covering
+
+
+def test_unreadable_shard_is_named_and_a_rewritten_shard_is_reindexed(tmp_path):
+    from training.data.reader import shard_index
+
+    bad = tmp_path / "bad.tar"
+    bad.write_bytes(b"not a tar file at all" * 40)
+    with pytest.raises(ShardFormatError, match="bad.tar: not a readable tar shard"):
+        ShardReader().read_raw(str(bad), "x", [0])
+    ds = make_dataset(tmp_path / "r", {"a-0": 3}, seqs_per_shard=1, seed=0)
+    shard = shard_paths(ds)[0]
+    assert shard_index(shard)["a-0"].offsets.shape[0] == 3
+    make_dataset(tmp_path / "r", {"a-0": 5}, seqs_per_shard=1, seed=1)  # same path, new content
+    assert shard_index(shard)["a-0"].offsets.shape[0] == 5
+    assert ShardReader().read_frames(str(shard), "a-0", [4])[0].frame_index == 4

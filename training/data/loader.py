@@ -30,7 +30,7 @@ from datagen.shards import read_manifest, shard_paths
 from .augment import allocate_views, augment_views, choose_resolution
 from .config import DataConfig, SourceConfig, check_data_config
 from .mixing import BatchPlan, epoch_plan, num_batches, rank_batches
-from .reader import (SequenceRecord, ShardReader, decode_view_sets, group_sequences, index_source,
+from .reader import (SequenceRecord, ShardReader, decode_view_sets, group_sequences, index_shards, index_source,
                      manifest_metric, sample_view_sets)
 
 log = logging.getLogger(__name__)
@@ -168,6 +168,9 @@ def build_train_loader(cfg: DataConfig, *, rank: int = 0, world_size: int = 1, e
         if s.urls and not s.paths:
             raise ValueError(f"source '{s.name}' has only urls: use build_stream_loader for streamed sources")
     records = records if records is not None else index_sources(cfg)
+    # Member offsets of every shard, read here once per process (cached across epochs) so
+    # forked workers inherit them rather than each re-reading headers every epoch.
+    index_shards(r.shard for recs in records for r in recs)
     plan = epoch_plan(cfg, records, seed, epoch)
     batches = rank_batches(plan, cfg.buckets, batch_size, rank, world_size, seed, epoch)
     if not batches:

@@ -2,8 +2,9 @@
 
 Two ways in, one decoder (`datagen.shards.decode_sample`):
 - random access (local dataset folders): `index_source` reads the manifests into
-  `SequenceRecord`s; `ShardReader` indexes each tar's member offsets once (kept in memory, per
-  process) and then reads just the frames a sample needs with a seek per member. This is what
+  `SequenceRecord`s; `index_shards` reads each tar's headers once into a compact per-process
+  member index (built in the main process, inherited by forked workers); `ShardReader` then
+  reads just the frames a sample needs with a seek per member. This is what
   gives exact epochs and exact resume.
 - streaming (any URL webdataset opens: local paths, `pipe:` commands for object storage, http):
   webdataset-style stages that run after `wds.tarfile_to_samples()`: `group_sequences` turns
@@ -15,8 +16,8 @@ Imports no model code.
 from __future__ import annotations
 
 import logging
+import os
 import tarfile
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
@@ -25,6 +26,7 @@ import numpy as np
 import webdataset as wds
 
 from datagen.shards import SHARD_DIR, DecodedFrame, ShardFormatError, decode_sample, read_manifest, sample_key, split_key
+from slamformer.core.logs import progress
 
 from .config import SourceConfig
 from .views import sample_views
@@ -85,9 +87,19 @@ def index_source(cfg: SourceConfig) -> list[SequenceRecord]:
 
 
 # ---------------------------------------------------------------- random access
-def index_tar(path: str | Path) -> dict[str, dict[str, tuple[int, int]]]:
-    """{sample key: {member extension: (data offset, size)}} of a local tar shard (headers only)."""
-    out: dict[str, dict[str, tuple[int, int]]] = {}
+@dataclass(frozen=True)
+class SequenceMembers:
+    """Where one sequence's frames lie in its tar: `offsets[frame, j]` = (data offset, size) of
+    member `exts[j]`; size -1 where a frame lacks that member (or the frame is missing).
+    Compact on purpose (~50 bytes a frame): every worker holds the index of every shard."""
+
+    exts: tuple[str, ...]
+    offsets: np.ndarray  # (num_frames, len(exts), 2) int64
+
+
+def index_tar(path: str | Path) -> dict[str, SequenceMembers]:
+    """{sequence id: SequenceMembers} of a local tar shard, from one pass over its headers."""
+    frames: dict[str, dict[int, dict[str, tuple[int, int]]]] = {}
     try:
         with tarfile.open(path, "r:") as tar:
             for m in tar:
@@ -95,48 +107,68 @@ def index_tar(path: str | Path) -> dict[str, dict[str, tuple[int, int]]]:
                     continue
                 head, _, base = m.name.rpartition("/")
                 stem, _, ext = base.partition(".")
-                key = f"{head}/{stem}" if head else stem
-                out.setdefault(key, {})[ext] = (m.offset_data, m.size)
+                seq, idx = split_key(f"{head}/{stem}")
+                frames.setdefault(seq, {}).setdefault(idx, {})[ext] = (m.offset_data, m.size)
     except (tarfile.TarError, OSError) as exc:
         raise ShardFormatError(f"{path}: not a readable tar shard: {exc}") from None
+    except ShardFormatError as exc:
+        raise ShardFormatError(f"{path}: {exc}") from None
+    out = {}
+    for seq, by_frame in frames.items():
+        exts = tuple(sorted({e for members in by_frame.values() for e in members}))
+        offsets = np.full((max(by_frame) + 1, len(exts), 2), -1, dtype=np.int64)
+        for i, members in by_frame.items():
+            for j, e in enumerate(exts):
+                if e in members:
+                    offsets[i, j] = members[e]
+        out[seq] = SequenceMembers(exts, offsets)
     return out
 
 
+# Per process; filled in the main process before workers fork (`index_shards`), so workers
+# inherit it instead of each re-reading every shard's headers every epoch.
+_TAR_INDEX: dict[str, tuple[tuple[int, int], dict[str, SequenceMembers]]] = {}
+
+
+def shard_index(shard: str | Path) -> dict[str, SequenceMembers]:
+    """The (cached) member index of a shard; re-read when the file's size or mtime changed."""
+    shard = str(shard)
+    try:
+        st = os.stat(shard)
+    except OSError as exc:
+        raise ShardFormatError(f"{shard}: cannot read shard: {exc}") from None
+    stamp = (st.st_size, st.st_mtime_ns)
+    hit = _TAR_INDEX.get(shard)
+    if hit is None or hit[0] != stamp:
+        hit = (stamp, index_tar(shard))
+        _TAR_INDEX[shard] = hit
+    return hit[1]
+
+
+def index_shards(shards: Iterable[str | Path]) -> None:
+    """Index every shard now (with a progress bar), e.g. in the main process before forking."""
+    shards = sorted({str(s) for s in shards})
+    for s in progress(shards, desc="index shards", total=len(shards)):
+        shard_index(s)
+
+
 class ShardReader:
-    """Reads chosen frames of a sequence from local shards by seeking to their members.
-
-    Each process (DataLoader worker) keeps the member index of the last `max_shards` shards it
-    touched; an index costs one pass over the tar headers."""
-
-    def __init__(self, max_shards: int = 512):
-        self.max_shards = max_shards
-        self._index: OrderedDict[str, dict] = OrderedDict()
-
-    def _shard_index(self, shard: str) -> dict:
-        idx = self._index.get(shard)
-        if idx is None:
-            idx = index_tar(shard)
-            self._index[shard] = idx
-            if len(self._index) > self.max_shards:
-                self._index.popitem(last=False)
-        else:
-            self._index.move_to_end(shard)
-        return idx
+    """Reads chosen frames of a sequence from local shards by seeking to their members."""
 
     def read_raw(self, shard: str, sequence_id: str, frame_indices: Iterable[int]) -> list[dict[str, Any]]:
         """Raw webdataset-style samples ({"__key__", "__url__", ext: bytes}) of the given frames."""
-        idx = self._shard_index(shard)
+        members = shard_index(shard).get(sequence_id)
         out = []
         with open(shard, "rb") as fh:
             for i in frame_indices:
                 key = sample_key(sequence_id, int(i))
-                members = idx.get(key)
-                if members is None:
+                if members is None or not 0 <= i < len(members.offsets) or (members.offsets[i, :, 1] < 0).all():
                     raise ShardFormatError(f"{shard}: no sample '{key}' (manifest and shard disagree)")
                 sample: dict[str, Any] = {"__key__": key, "__url__": shard}
-                for ext, (offset, size) in members.items():
-                    fh.seek(offset)
-                    sample[ext] = fh.read(size)
+                for ext, (offset, size) in zip(members.exts, members.offsets[i].tolist()):
+                    if size >= 0:
+                        fh.seek(offset)
+                        sample[ext] = fh.read(size)
                 out.append(sample)
         return out
 
