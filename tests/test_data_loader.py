@@ -7,7 +7,6 @@ import pytest
 import torch
 
 from data_fixtures import PLANE_D, PLANE_N, make_dataset
-from slamformer.core.geometry import se3_inverse
 from training.data import BucketConfig, DataConfig, JitterConfig, SourceConfig, build_train_loader, index_sources
 from training.data.mixing import epoch_plan, rank_batches, source_counts
 
@@ -150,4 +149,20 @@ def test_mixed_num_views_is_rejected(datasets):
     cfg = make_cfg(datasets)
     cfg.sources[1].num_views = 4
     with pytest.raises(ValueError, match="same num_views"):
+        build_train_loader(cfg, batch_size=2)
+
+
+def test_batches_do_not_depend_on_the_number_of_workers(datasets):
+    cfg = make_cfg(datasets)
+    kw = dict(rank=0, world_size=1, epoch=0, batch_size=3, seed=2)
+    serial = _collect(build_train_loader(cfg, num_workers=0, **kw))
+    parallel = _collect(build_train_loader(cfg, num_workers=2, **kw))
+    assert len(serial) == len(parallel) == 20 // 3
+    assert all(_same(a, b) for a, b in zip(serial, parallel))
+
+
+def test_url_sources_are_refused_by_the_random_access_loader(datasets):
+    cfg = make_cfg(datasets)
+    cfg.sources[0].urls = ["pipe:cat x.tar"]
+    with pytest.raises(ValueError, match="use build_stream_loader"):
         build_train_loader(cfg, batch_size=2)

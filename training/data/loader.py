@@ -17,7 +17,7 @@ fork). Must not import the model.
 from __future__ import annotations
 
 import logging
-from typing import Any, Iterable, Iterator
+from typing import Any, Iterator
 
 import cv2
 import numpy as np
@@ -165,8 +165,9 @@ def build_train_loader(cfg: DataConfig, *, rank: int = 0, world_size: int = 1, e
     `records` (from `index_sources`) may be passed to skip re-reading the manifests."""
     _check_views(cfg)
     for s in cfg.sources:
-        if s.urls and not s.paths:
-            raise ValueError(f"source '{s.name}' has only urls: use build_stream_loader for streamed sources")
+        if s.urls:
+            raise ValueError(f"source '{s.name}' has urls: random access reads dataset folders (paths) only; "
+                             "use build_stream_loader for streamed sources")
     records = records if records is not None else index_sources(cfg)
     # Member offsets of every shard, read here once per process (cached across epochs) so
     # forked workers inherit them rather than each re-reading headers every epoch.

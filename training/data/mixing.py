@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .augment import choose_resolution
-from .config import BucketConfig, DataConfig, SourceConfig
+from .config import BucketConfig, DataConfig
 from .views import sample_views
 
 # Fixed stream tags so the plan, the buckets and the augmentation draw independent streams.
