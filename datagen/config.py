@@ -60,13 +60,16 @@ class StartGoalConfig:
     max_tries: geodesic-distance queries before giving up on a trajectory;
     max_geodesic_m: 0 = no upper bound (an upper bound keeps small configs small);
     require_floor_change: start and goal on different floors (scenes without several floors
-    then cannot give a pair and are skipped with that reason).
+    then cannot give a pair and are skipped with that reason);
+    floor_change_fraction: otherwise, this share of each multi-floor scene's trajectories must
+    change floor (trajectory k does when floor((k + 1) f) > floor(k f): exact and deterministic).
     """
 
     min_geodesic_m: float = 10.0
     max_geodesic_m: float = 0.0
     require_different_regions: bool = True
     require_floor_change: bool = False
+    floor_change_fraction: float = 0.0
     candidates: int = 400
     max_tries: int = 200
 
@@ -175,6 +178,8 @@ def check_config(cfg: DatagenConfig) -> None:
         bad("trajectories_per_scene", "must be >= 1 (or set num_trajectories)")
     if cfg.start_goal.max_geodesic_m and cfg.start_goal.max_geodesic_m < cfg.start_goal.min_geodesic_m:
         bad("start_goal.max_geodesic_m", "is below start_goal.min_geodesic_m")
+    if not 0.0 <= cfg.start_goal.floor_change_fraction <= 1.0:
+        bad("start_goal.floor_change_fraction", "must be in [0, 1]")
     t = cfg.trajectory
     for key in ("step_m", "keyframe_translation_m", "keyframe_rotation_deg", "lookahead_m", "max_yaw_deg_per_m"):
         if getattr(t, key) <= 0:

@@ -23,6 +23,7 @@ opening its own simulator per scene, and die with their parent.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import multiprocessing as mp
@@ -94,6 +95,12 @@ def plan_jobs(cfg: DatagenConfig, scenes: list[SceneEntry]) -> list[SequenceJob]
             jobs.append(SequenceJob(idx, entry, t, cfg.split))
             idx += 1
     return jobs
+
+
+def takes_stairs(trajectory: int, fraction: float) -> bool:
+    """Whether trajectory k of a multi-floor scene must change floor: exactly floor(n * fraction)
+    of the first n trajectories do, spread evenly."""
+    return int(np.floor((trajectory + 1) * fraction + 1e-9)) > int(np.floor(trajectory * fraction + 1e-9))
 
 
 def rng_for(seed: int, scene_key: str, trajectory: int, purpose: int) -> np.random.Generator:
@@ -219,7 +226,11 @@ def generate_sequence(ctx: SceneContext, job: SequenceJob, cfg: DatagenConfig, o
     """Plan, render and write one sequence; returns its record (also written to disk)."""
     t0 = time.perf_counter()
     key = job.scene.key
-    sg = sample_start_goal(ctx.sim, rng_for(cfg.seed, key, job.trajectory, _START_GOAL), cfg.start_goal,
+    sg_cfg = cfg.start_goal
+    if not sg_cfg.require_floor_change and len(ctx.levels) > 1 and \
+            takes_stairs(job.trajectory, sg_cfg.floor_change_fraction):
+        sg_cfg = dataclasses.replace(sg_cfg, require_floor_change=True)
+    sg = sample_start_goal(ctx.sim, rng_for(cfg.seed, key, job.trajectory, _START_GOAL), sg_cfg,
                            ctx.levels, ctx.candidates)
     path = np.asarray(ctx.sim.shortest_path(sg.start, sg.goal), dtype=np.float64)
     if len(path) < 2:

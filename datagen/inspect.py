@@ -108,6 +108,8 @@ def draw_scene_map(dataset: Path, scene_id: str, seqs: list[dict], frames_by_seq
         for s, col in zip(seqs, colours):
             traj = _load_trajectory(dataset, s)
             frs = [fr for fr in frames_by_seq[s["id"]] if fr.info.get("floor_index", 0) == f]
+            if not frs:
+                continue
             if traj is not None:
                 eye = traj["planned_cam2world"][:, :3, 3]
                 fl = np.array([fr.info.get("floor_index", 0) for fr in frames_by_seq[s["id"]]])

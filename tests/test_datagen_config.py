@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from datagen.config import DatagenConfig, check_config
-from datagen.generate import hashed_config, intrinsics, plan_jobs, trajectories_per_scene
+from datagen.generate import hashed_config, intrinsics, plan_jobs, takes_stairs, trajectories_per_scene
 from datagen.sources import list_scenes
 from slamformer.core.config import ConfigError, config_hash, load_config
 
@@ -57,3 +57,10 @@ def test_job_plan_and_hash():
     K = intrinsics(cfg)
     assert K[0, 2] == (cfg.render.width - 1) / 2 and K[1, 2] == (cfg.render.height - 1) / 2
     assert K[0, 0] == K[1, 1] and np.isclose(K[0, 0], cfg.render.width / 2)  # 90 deg hfov
+
+
+def test_floor_change_fraction_is_exact():
+    for f in (0.0, 0.3, 0.5, 1.0):
+        picks = [takes_stairs(k, f) for k in range(20)]
+        assert sum(picks) == int(20 * f)
+    assert [takes_stairs(k, 0.5) for k in range(4)] == [False, True, False, True]

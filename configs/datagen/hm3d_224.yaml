@@ -19,6 +19,7 @@ start_goal:
   min_geodesic_m: 10.0
   max_geodesic_m: 0.0          # no upper bound
   require_different_regions: true
+  floor_change_fraction: 0.3   # part of the multi-floor scenes' trajectories take the stairs
   candidates: 1000
   max_tries: 400
 trajectory:

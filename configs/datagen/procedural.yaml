@@ -19,6 +19,7 @@ start_goal:
   max_geodesic_m: 14.0        # keeps the default small: ~100-170 keyframes per sequence
   require_different_regions: true
   require_floor_change: false
+  floor_change_fraction: 0.5  # every second trajectory of a multi-floor scene takes the stairs
   candidates: 400
   max_tries: 200
 trajectory:
