@@ -39,6 +39,9 @@ def test_epoch_plan_counts_determinism_and_even_sequence_use(datasets):
     assert uses.max() - uses.min() <= 1  # 13 draws over 5 sequences: 2 or 3 each
     for d in plan:
         assert max(d.frames) < records[d.source][d.sequence].num_frames and len(set(d.frames)) == 3
+        if d.source == 0:  # A: ordered only, strides bounded by its own max_interval (2)
+            assert all(1 <= b - a <= 2 for a, b in zip(d.frames, d.frames[1:]))
+    assert any(list(d.frames) != sorted(d.frames) for d in plan if d.source == 1)  # B: some unordered
     assert plan == epoch_plan(cfg, records, seed=5, epoch=0)
     assert plan != epoch_plan(cfg, records, seed=5, epoch=1) and plan != epoch_plan(cfg, records, seed=6, epoch=0)
 

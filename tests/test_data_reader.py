@@ -136,3 +136,10 @@ def test_unreadable_shard_is_named_and_a_rewritten_shard_is_reindexed(tmp_path):
     make_dataset(tmp_path / "r", {"a-0": 5}, seqs_per_shard=1, seed=1)  # same path, new content
     assert shard_index(shard)["a-0"].offsets.shape[0] == 5
     assert ShardReader().read_frames(str(shard), "a-0", [4])[0].frame_index == 4
+
+
+def test_stream_loader_over_folders_takes_the_manifest_metric_flag(dataset):
+    cfg = DataConfig(sources=[SourceConfig(name="syn", paths=[str(dataset)], samples_per_epoch=2, num_views=4)],
+                     buckets=BucketConfig(resolutions=[[16, 16]], weights=[1.0], zoom_px=0))
+    (batch,) = list(build_stream_loader(cfg, batch_size=2))
+    assert batch["metric"].tolist() == [False, False]  # the fixture's manifest says source.metric = false
