@@ -41,8 +41,9 @@ class SourceConfig:
     num_views: int = 12
     max_interval: int = 8  # largest stride between consecutive ordered views, in frames
     unordered_prob: float = 0.0  # chance a sample is an unordered subset instead of a subsequence
-    # Streaming only: sequences held in the buffer views are drawn from, and draws per sequence.
-    stream_buffer_sequences: int = 8
+    # Streaming only: sequences held in the buffer views are drawn from (each held as raw bytes:
+    # a 300-frame 640x480 sequence is ~110 MB, per worker and source), and draws per sequence.
+    stream_buffer_sequences: int = 4
     stream_draws_per_sequence: int = 1
 
 
