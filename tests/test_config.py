@@ -80,3 +80,21 @@ def test_saved_config_reloads_identically(tmp_path):
     assert again == cfg
     assert config_hash(again) == config_hash(cfg)
     assert config_hash(load_config(Schema, None, ["out=/o"])) != config_hash(cfg)
+
+
+@dataclass
+class Source:
+    name: str = "s"
+    weight: float = 1.0
+
+
+@dataclass
+class WithList:
+    sources: List[Source] = field(default_factory=lambda: [Source("a"), Source("b")])
+
+
+def test_list_index_overrides():
+    cfg = load_config(WithList, None, ["sources.1.weight=2.5"])
+    assert [s.weight for s in cfg.sources] == [1.0, 2.5] and isinstance(cfg.sources[1], Source)
+    with pytest.raises(ConfigError, match=r"sources\.0\.wieght"):
+        load_config(WithList, None, ["sources.0.wieght=1"])

@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 from typing import Any, Sequence, TypeVar
 
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from .io import atomic_write_text
@@ -68,12 +68,17 @@ def load_config(schema: type[T], path: str | Path | None = None, overrides: Sequ
             cfg = OmegaConf.merge(cfg, file_cfg)
         except OmegaConfBaseException as exc:
             raise ConfigError(f"{path}: {_describe(exc)}") from exc
-    if overrides:
+    for item in split_overrides(overrides):
+        key, _, text = item.partition("=")
         try:
-            cli_cfg = OmegaConf.from_dotlist(split_overrides(overrides))
-            cfg = OmegaConf.merge(cfg, cli_cfg)
+            # OmegaConf's own grammar types the value ("3" -> int, "[a,b]" -> list); `update`
+            # then walks the key, so list indices work (`sources.0.weight=2`).
+            value = OmegaConf.from_dotlist([f"v={text}"])["v"]
+            if isinstance(value, (DictConfig, ListConfig)):
+                value = OmegaConf.to_container(value)
+            OmegaConf.update(cfg, key, value, merge=True)
         except OmegaConfBaseException as exc:
-            raise ConfigError(f"command line: {_describe(exc)}") from exc
+            raise ConfigError(f"command line: '{item}': {_describe(exc)}") from exc
     missing = sorted(OmegaConf.missing_keys(cfg))
     if missing:
         where = f"{path} and command line" if path else "command line"
