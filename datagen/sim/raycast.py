@@ -101,24 +101,28 @@ def _shade(prim, bu, bv, tfar, dirs, normals, pixel_angle, faces, vertex_colors,
             off = tex_offset[t, lvl]
             tu = b0 * face_attr[f, 0] + b1 * face_attr[f, 2] + b2 * face_attr[f, 4]
             tv = b0 * face_attr[f, 1] + b1 * face_attr[f, 3] + b2 * face_attr[f, 5]
-            x = tu * w - 0.5
-            y = (1.0 - tv) * h - 0.5
+            # Wrap in floating point first: an integer modulo per pixel costs a slow division.
+            tu = tu - math.floor(tu)
+            tv = 1.0 - tv
+            tv = tv - math.floor(tv)
+            x = tu * w - 0.5  # in [-0.5, w - 0.5]
+            y = tv * h - 0.5
             xf = math.floor(x)
             yf = math.floor(y)
             ax = x - xf
             ay = y - yf
-            x0 = int(xf) % w
-            y0 = int(yf) % h
+            x0 = int(xf)
+            y0 = int(yf)
             if x0 < 0:
                 x0 += w
             if y0 < 0:
                 y0 += h
             x1 = x0 + 1
-            if x1 == w:
-                x1 = 0
+            if x1 >= w:
+                x1 -= w
             y1 = y0 + 1
-            if y1 == h:
-                y1 = 0
+            if y1 >= h:
+                y1 -= h
             p00 = off + (y0 * w + x0) * 3
             p01 = off + (y0 * w + x1) * 3
             p10 = off + (y1 * w + x0) * 3
