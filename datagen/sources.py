@@ -45,7 +45,9 @@ def list_scenes(cfg: DatagenConfig) -> list[SceneEntry]:
     elif sc.source == "hm3d":
         from .scenes.hm3d import discover
 
-        found = sorted(discover(sc.root, sc.split), key=lambda d: d.scene_id)
+        # the builtin renderer reads textured .glb; habitat can also use .basis.glb
+        found = sorted(discover(sc.root, sc.split, semantic_only=sc.semantic_only,
+                                require_glb=cfg.sim.backend == "builtin"), key=lambda d: d.scene_id)
         if sc.semantic_only:
             found = [d for d in found if d.semantic_txt_path is not None]
         entries = [SceneEntry(i, d.scene_id, description=d) for i, d in enumerate(found)]

@@ -366,3 +366,23 @@ def test_inspect_writes_summary_and_pictures(dataset, tmp_path):
     for n in names:
         im = np.asarray(Image.open(out / n).convert("L"))
         assert im.shape[0] > 200 and im.std() > 5  # a drawn picture, not a blank canvas
+
+
+def test_hm3d_source(dataset, tmp_path):
+    """configs/datagen/hm3d.yaml on an HM3D-layout tree (the procedural scenes written with HM3D
+    file names by the HM3D reader's own writer)."""
+    from datagen.scenes.hm3d import write_scene_folder
+    from datagen.validate import validate_dataset
+
+    root = tmp_path / "hm3d"
+    for i, folder in enumerate(sorted((dataset / "scenes").iterdir())):
+        write_scene_folder(load_description(folder), root, "train", i)
+    (root / "train" / "00007-brokenScene").mkdir()  # a folder without files: not a scene
+    out = tmp_path / "hm3d_out"
+    cfg = load_config(DatagenConfig, REPO / "configs" / "datagen" / "hm3d_224.yaml",
+                      [f"out={out}", f"scenes.root={root}", "num_trajectories=2", *TINY[3:], "sim.agent_radius=0.18"])
+    manifest = generate(cfg)
+    assert manifest["complete"] and len(manifest["sequences"]) == 2, manifest["skipped"]
+    assert manifest["source"]["scenes"] == "hm3d" and manifest["source"]["root"] == str(root)
+    assert all(s["start_goal_geodesic_m"] >= 10.0 and len(s["regions"]) >= 2 for s in manifest["sequences"])
+    assert validate_dataset(out) == []
