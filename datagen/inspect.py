@@ -11,20 +11,24 @@ Needs only the dataset folder (not the scene files). Must not import torch.
 """
 from __future__ import annotations
 
+import json
 import logging
 from collections import Counter, defaultdict
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
 from slamformer.core.geometry import depth_to_world_points
 
-from .shards import SHARD_DIR, decode_sample, iter_shard, read_manifest
+from .shards import SHARD_DIR, decode_sample, iter_shard, read_manifest, split_key
 
 log = logging.getLogger(__name__)
 
 CONTACT_FRAMES = 8
-MAP_POINTS_PER_FRAME = 1000
+MAP_FRAMES = 80  # frames per sequence whose depth is drawn into the map
+MAP_POINTS_PER_FRAME = 1500
 
 
 def summarize(manifest: dict) -> str:
@@ -64,9 +68,39 @@ def summarize(manifest: dict) -> str:
     return "\n".join(lines)
 
 
-def _read_sequence(dataset: Path, seq: dict):
-    frames = [decode_sample(s) for s in iter_shard(dataset / SHARD_DIR / seq["shard"])]
-    return [f for f in frames if f.sequence_id == seq["id"]]
+@dataclass
+class _FrameView:
+    """What the pictures need of one frame; images only for the frames picked for drawing."""
+
+    frame_index: int
+    cam2world: np.ndarray
+    K: np.ndarray
+    info: dict
+    rgb: Optional[np.ndarray] = None
+    depth_m: Optional[np.ndarray] = None
+
+
+def _contact_indices(n: int) -> np.ndarray:
+    return np.unique(np.linspace(0, max(n - 1, 0), min(CONTACT_FRAMES, n)).round().astype(int))
+
+
+def _read_sequence(dataset: Path, seq: dict) -> list[_FrameView]:
+    """Every frame's pose and json; images decoded for at most MAP_FRAMES of them (plus the
+    contact-sheet frames), so long 518x392 sequences do not fill the memory."""
+    n = int(seq["num_frames"])
+    picked = set(np.linspace(0, max(n - 1, 0), min(MAP_FRAMES, n)).round().astype(int)) | set(_contact_indices(n))
+    out = []
+    for raw in iter_shard(dataset / SHARD_DIR / seq["shard"]):
+        sid, idx = split_key(raw["__key__"])
+        if sid != seq["id"]:
+            continue
+        if idx in picked:
+            fr = decode_sample(raw)
+            out.append(_FrameView(idx, fr.cam2world, fr.K, fr.info, fr.rgb, fr.depth_m))
+        else:
+            info = json.loads(raw["json"])
+            out.append(_FrameView(idx, np.asarray(info["cam2world"], float), np.asarray(info["K"], float), info))
+    return out
 
 
 def _load_trajectory(dataset: Path, seq: dict):
@@ -92,6 +126,8 @@ def draw_scene_map(dataset: Path, scene_id: str, seqs: list[dict], frames_by_seq
     pts_by_floor = defaultdict(list)
     for s in seqs:
         for fr in frames_by_seq[s["id"]]:
+            if fr.depth_m is None:
+                continue
             valid = np.flatnonzero(fr.depth_m.reshape(-1) > 0)
             if len(valid) == 0:
                 continue
@@ -150,13 +186,13 @@ def draw_contact_sheet(seq: dict, frames: list, out_path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    n = min(CONTACT_FRAMES, len(frames))
-    idx = np.linspace(0, len(frames) - 1, n).round().astype(int)
-    valid = np.concatenate([f.depth_m[f.depth_m > 0] for f in frames]) if frames else np.zeros(1)
+    by_index = {f.frame_index: f for f in frames}
+    shown = [by_index[i] for i in _contact_indices(len(frames)) if i in by_index and by_index[i].rgb is not None]
+    n = len(shown)
+    valid = np.concatenate([f.depth_m[f.depth_m > 0] for f in shown]) if shown else np.zeros(0)
     vmax = float(np.percentile(valid, 99)) if valid.size else 1.0
     fig, axes = plt.subplots(2, n, figsize=(2.4 * n, 4.4), squeeze=False)
-    for c, i in enumerate(idx):
-        fr = frames[i]
+    for c, fr in enumerate(shown):
         axes[0, c].imshow(fr.rgb)
         axes[0, c].set_title(f"#{fr.frame_index} r{fr.info.get('region_id')} f{fr.info.get('floor_index')}", fontsize=8)
         im = axes[1, c].imshow(np.where(fr.depth_m > 0, fr.depth_m, np.nan), cmap="turbo", vmin=0, vmax=vmax)

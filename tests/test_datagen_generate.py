@@ -188,22 +188,27 @@ def test_webdataset_reads_back_the_rendered_arrays(dataset, sims):
             assert np.allclose(x["json"]["K"], K) and x["json"]["is_keyframe"] is True
 
 
-def test_resume_after_kill_equals_uninterrupted_run(dataset, tmp_path):
+@pytest.mark.parametrize("workers", [1, 2])
+def test_resume_after_kill_equals_uninterrupted_run(dataset, tmp_path, workers):
     out = tmp_path / "killed"
-    proc = subprocess.Popen(_cli(out), env=ENV, cwd=REPO, start_new_session=True,
+    proc = subprocess.Popen(_cli(out, "--workers", str(workers)), env=ENV, cwd=REPO,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    first_record = out / SHARD_DIR / "train-000000.json"
+    records = lambda: sorted((out / SHARD_DIR).glob("*.json")) if (out / SHARD_DIR).is_dir() else []
     deadline = time.time() + 240
-    while not first_record.exists() and proc.poll() is None and time.time() < deadline:
+    while not records() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)
     assert proc.poll() is None, "the run finished before it could be killed"
-    os.killpg(proc.pid, signal.SIGKILL)
+    os.kill(proc.pid, signal.SIGKILL)  # the driver only: its workers must die with it
     proc.wait()
+    time.sleep(2.0)
     ref = _dataset_bytes(dataset)
+    written = sorted(p.name for p in (out / SHARD_DIR).iterdir())
+    time.sleep(1.0)
+    assert sorted(p.name for p in (out / SHARD_DIR).iterdir()) == written, "a worker outlived the killed driver"
     # no visible partial shard: every visible tar is complete (identical to the reference)
     for name, data in _dataset_bytes(out).items():
         assert data == ref[name], f"visible shard {name} differs from the uninterrupted run"
-    assert not (out / SHARD_DIR / "train-000001.json").exists()
+    assert len(records()) == 1  # killed with one sequence finished and one not
     subprocess.run(_cli(out), check=True, env=ENV, cwd=REPO, timeout=300)
     assert _dataset_bytes(out) == ref
     assert _sequences(out) == _sequences(dataset)
