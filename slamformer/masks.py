@@ -82,6 +82,7 @@ class FrameMask:
         if self.impl not in IMPLS:
             raise ValueError(f"unknown attention implementation {self.impl!r}; expected one of {IMPLS}")
         self._block_mask = None
+        self._dense = None
 
     @property
     def num_tokens(self) -> int:
@@ -91,9 +92,11 @@ class FrameMask:
         return torch.arange(self.num_tokens, device=device) // self.tokens_per_frame
 
     def dense(self, device=None) -> torch.Tensor:
-        """(L, L) boolean mask, True = may attend. Reference path only."""
-        f = self.frame_ids(device)
-        return allowed(self.mode, f[:, None], f[None, :], self.split)
+        """(L, L) boolean mask, True = may attend. Reference path only; built once per pass."""
+        if self._dense is None or self._dense.device != torch.device(device or "cpu"):
+            f = self.frame_ids(device)
+            self._dense = allowed(self.mode, f[:, None], f[None, :], self.split)
+        return self._dense
 
     def flex_block_mask(self, device):
         if self._block_mask is None:

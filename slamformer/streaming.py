@@ -10,7 +10,14 @@ cached keyframes, frame-major, which is exactly what a new frame's global attent
   appended. Init followed by steps equals the batched `causal` pass.
 - `Backend(map_tokens, image_size)`: all keyframes' map tokens (block -2 halves) refined with
   full attention (= batched `full`); its K/V replace the frontend cache, after which steps
-  equal the batched `mixed` pass with those map tokens as the first half.
+  equal the batched `mixed` pass with those map tokens as the first half. As in the published
+  code, each backend pass starts again from the frontend's map tokens (backend outputs are
+  not fed back as map tokens).
+
+Why (b) holds: in the mixed mask the first N//2 frames see only each other, so their K/V in
+every global block are those of a full-attention pass over them alone, i.e. the backend's; the
+second half attends to all of them and causally to itself, which is what successive frontend
+steps on that cache do. Frame blocks and heads are per frame, so they agree trivially.
 Imports only torch and the model modules; never `datagen` or `training`.
 """
 from __future__ import annotations

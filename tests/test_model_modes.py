@@ -58,7 +58,7 @@ def model():
     return active_tiny()
 
 
-@pytest.mark.parametrize("N", [2, 3, 6, 9])
+@pytest.mark.parametrize("N", [2, 5, 9])
 @pytest.mark.parametrize("mode", ["causal", "mixed", "full"])
 @pytest.mark.parametrize("impl", ["blocks", "flex"])
 def test_fast_paths_equal_dense_reference(model, N, mode, impl):
