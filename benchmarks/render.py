@@ -14,7 +14,7 @@ Reference points (habitat-sim 0.2.2 on llvmpipe, same 2-core machine, RGB + dept
 Ratios are printed against the 128k reference for the procedural scene and against the 2 M
 reference for the dense meshes (no 1 M reference was measured: the 2 M one is the closest).
 
-    OPENBLAS_NUM_THREADS=1 python benchmarks/render.py [--frames 60] [--processes 2]
+    OPENBLAS_NUM_THREADS=1 python benchmarks/render.py [--frames 25] [--trials 5] [--processes 2]
 
 Writes benchmarks/results/render.json and render.md.
 """
@@ -236,9 +236,9 @@ def measure_scene(mesh_npz: Path, poses, resolutions, frames_per_proc, processes
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--frames", type=int, default=60, help="frames per process per measurement")
+    parser.add_argument("--frames", type=int, default=25, help="frames per process per measurement")
     parser.add_argument("--processes", type=int, default=2)
-    parser.add_argument("--trials", type=int, default=3, help="repeat each measurement, keep the best")
+    parser.add_argument("--trials", type=int, default=5, help="repeat each measurement, keep the best")
     parser.add_argument("--sizes", default="1000000,2000000", help="dense mesh triangle counts")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     add_logging_args(parser)
