@@ -50,6 +50,7 @@ class AttentionBenchConfig:
     modes: list[str] = field(default_factory=lambda: ["causal", "mixed", "full"])
     dtype: str = "fp32"          # fp32 | bf16 (autocast)
     backward: bool = False       # time forward + backward
+    grad_checkpointing: bool = False  # recompute decoder/head activations in backward
     scope: str = "decoder"       # decoder | model
     repeats: int = 5
     threads: int = 1             # CPU threads for torch (1: CPU time is immune to other load)
@@ -62,6 +63,7 @@ def _build(cfg: AttentionBenchConfig):
     torch.manual_seed(0)
     model = SLAMFormer(cfg.size).to(cfg.device)
     model.train(cfg.backward)
+    model.set_grad_checkpointing(decoder=cfg.grad_checkpointing, heads=cfg.grad_checkpointing)
     return model
 
 

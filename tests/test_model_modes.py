@@ -5,7 +5,7 @@ may and may not depend on."""
 import pytest
 import torch
 
-from _model_helpers import IMAGE_SIZE, OUTPUT_KEYS, active_tiny, assert_outputs_close, images
+from _model_helpers import IMAGE_SIZE, active_tiny, assert_outputs_close, images
 from slamformer.masks import FrameMask, allowed, key_ranges
 from slamformer.model import full_mode_input
 
