@@ -102,6 +102,8 @@ class ConvPointHead(nn.Module):
                 nn.ConvTranspose2d(c_in + 2, c_out, kernel_size=2, stride=2),
                 nn.Conv2d(c_out, c_out, 3, padding=1, padding_mode="replicate"),
             )
+            with torch.no_grad():  # start as nearest-neighbour upsampling: equal 2x2 taps (MoGe init)
+                upsampler[0].weight.copy_(upsampler[0].weight[:, :, :1, :1].expand_as(upsampler[0].weight))
             res = [ResidualConvBlock(c_out, hidden_mult * c_out) for _ in range(num_res_blocks)]
             blocks.append(nn.Sequential(upsampler, *res))
         self.upsample_blocks = nn.ModuleList(blocks)
