@@ -91,11 +91,14 @@ def _shade(prim, bu, bv, tfar, dirs, normals, pixel_angle, faces, vertex_colors,
                 if cos_inc < 0.05:
                     cos_inc = 0.05
                 fp = tfar[i] * pixel_angle * face_attr[f, 6]
-                texels2 = fp * fp / cos_inc  # squared: one log2 and no second sqrt per pixel
-                if texels2 > 2.0:
-                    lvl = int(0.5 * math.log2(texels2) + 0.5)
-                    if lvl > tex_levels[t] - 1:
-                        lvl = tex_levels[t] - 1
+                texels2 = fp * fp / cos_inc  # squared: no second sqrt per pixel
+                # Nearest level: texels in [2^(L - 1/2), 2^(L + 1/2)), i.e. texels^2 in
+                # [2^(2L - 1), 2^(2L + 1)); a few compares are cheaper than a libm log2 call.
+                top_level = tex_levels[t] - 1
+                bound = 2.0
+                while texels2 >= bound and lvl < top_level:
+                    lvl += 1
+                    bound *= 4.0
             w = tex_width[t, lvl]
             h = tex_height[t, lvl]
             off = tex_offset[t, lvl]
