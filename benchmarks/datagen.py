@@ -47,7 +47,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--resolutions", nargs="+", default=[f"{w}x{h}" for w, h in RESOLUTIONS],
+                    help="WIDTHxHEIGHT; rows of other resolutions already in the results are kept")
     args = ap.parse_args()
+    resolutions = [tuple(int(v) for v in r.split("x")) for r in args.resolutions]
     tmp = Path(tempfile.mkdtemp(prefix="bench_datagen_"))
     try:
         cache = tmp / "scenes"
@@ -56,10 +59,11 @@ def main() -> int:
         _run(tmp / "warm", cache, 32, 24, 1)
         warm_wall = time.perf_counter() - t0
         rows = []
-        for width, height in RESOLUTIONS:
+        for width, height in resolutions:
             for workers in args.workers:
-                walls = []
+                walls, loads = [], []
                 for r in range(args.repeats):
+                    loads.append(round(os.getloadavg()[0], 2))
                     out = tmp / f"run_{width}x{height}_{workers}_{r}"
                     wall, manifest = _run(out, cache, width, height, workers)
                     walls.append(wall)
@@ -68,7 +72,7 @@ def main() -> int:
                 frames = manifest["totals"]["frames"]
                 rows.append({"width": width, "height": height, "workers": workers, "sequences": manifest["totals"]["sequences"],
                              "keyframes": frames, "wall_s": round(wall, 2), "keyframes_per_s": round(frames / wall, 1),
-                             "walls_s": [round(w, 2) for w in walls]})
+                             "walls_s": [round(w, 2) for w in walls], "load_avg_1min_before": loads})
                 print(rows[-1], flush=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -84,15 +88,25 @@ def main() -> int:
         "rows": rows,
     }
     res_dir = ROOT / "benchmarks" / "results"
+    old = res_dir / "datagen.json"
+    if old.is_file():  # keep the rows of configurations not measured now
+        measured = {(r["width"], r["height"], r["workers"]) for r in rows}
+        kept = [r for r in json.loads(old.read_text()).get("rows", [])
+                if (r["width"], r["height"], r["workers"]) not in measured]
+        rows = sorted(kept + rows, key=lambda r: (r["width"] * r["height"], r["workers"]))
+        result["rows"] = rows
     atomic_write_json(res_dir / "datagen.json", result)
     lines = ["# datagen: end-to-end generation throughput", "", result["note"], "",
              f"Machine: {result['machine']['cpus']} CPUs, {result['machine']['platform']}; measured {result['when']}.",
              f"First run including procedural generation of the 4 scenes (32x24 frames): "
              f"{result['first_run_with_scene_generation_s']} s.", "",
-             "| resolution | workers | sequences | keyframes | wall (s) | keyframes/s |", "|---|---|---|---|---|---|"]
+             "Wall time is the best of the repeats; the 1-minute load average before each repeat shows how "
+             "busy the shared machine was (2 cores: a load above 2 means other jobs competed).", "",
+             "| resolution | workers | sequences | keyframes | wall (s) | keyframes/s | all walls (s) | load before |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['width']}x{r['height']} | {r['workers']} | {r['sequences']} | {r['keyframes']} | "
-                     f"{r['wall_s']} | {r['keyframes_per_s']} |")
+                     f"{r['wall_s']} | {r['keyframes_per_s']} | {r.get('walls_s')} | {r.get('load_avg_1min_before', '')} |")
     atomic_write_text(res_dir / "datagen.md", "\n".join(lines) + "\n")
     return 0
 

@@ -152,6 +152,8 @@ class SceneContext:
 
 
 def open_scene_context(entry: SceneEntry, cfg: DatagenConfig) -> SceneContext:
+    """Materialise and open the scene; draw its floor levels and start/goal candidates from the
+    scene's own random stream (the same for every trajectory and every rerun)."""
     from .sim import open_scene
 
     desc = materialize(entry, cfg)
@@ -178,7 +180,6 @@ def _frames(ctx: SceneContext, cfg: DatagenConfig, traj, keys: np.ndarray, rng: 
     K = intrinsics(cfg)
     r = cfg.render
     sim = ctx.sim
-
     max_depth = cfg.perturb.max_depth_m
 
     def render(T):
@@ -186,7 +187,7 @@ def _frames(ctx: SceneContext, cfg: DatagenConfig, traj, keys: np.ndarray, rng: 
         # beyond max_depth_m (through a window, down a long hall) is stored as invalid
         return rgb, np.where(depth <= max_depth, depth, 0.0).astype(np.float32)
 
-    for n, k in enumerate(keys):
+    for k in keys:
         planned = traj.cam2world[k]
         pk = perturb_and_render(planned, rng, cfg.perturb, ctx.clearance, render)
         report(("advance", ctx.entry.key, 1))
