@@ -70,6 +70,7 @@ def test_quiet_disables_progress_and_info(caplog):
     try:
         assert logging.getLogger().level == logging.WARNING
         assert logs.progress(range(3)).disable
+        assert logs.progress(range(3), disable=False).disable  # --quiet wins over a caller's choice
     finally:
         logs.setup_logging(quiet=False)
     assert logging.getLogger().level == logging.INFO

@@ -46,4 +46,5 @@ def progress(iterable: Iterable[T] | None = None, desc: str | None = None, total
     """tqdm with the project's defaults; disabled under --quiet."""
     kwargs.setdefault("dynamic_ncols", True)
     kwargs.setdefault("leave", False)
-    return tqdm(iterable, desc=desc, total=total, disable=_QUIET or kwargs.pop("disable", False), **kwargs)
+    disable = bool(kwargs.pop("disable", False)) or _QUIET
+    return tqdm(iterable, desc=desc, total=total, disable=disable, **kwargs)
