@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m training.demo out=$(DEMO_OUT)
+	$(PY) -m training.demo --config configs/demo.yaml out=$(DEMO_OUT)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
