@@ -308,14 +308,18 @@ def main(argv=None) -> int:
     for c in checks:
         print(f"{'PASS' if c['ok'] else 'FAIL'}: {c['scene']} {c['resolution']} x{c['ratio']:.2f} (need x{c['required']:.0f})")
 
+    results["machine"]["load_average_at_end"] = list(os.getloadavg())
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out / "render.json", results)
     lines = ["# Builtin backend render speed (RGB + z-depth)", "",
              f"{args.processes} processes x 1 thread, {args.frames} frames each, on {os.cpu_count()} CPUs; "
              "reference: habitat-sim 0.2.2 on llvmpipe, same machine (128k reference for the procedural "
              "scene, 2M reference for the dense meshes).", "",
-             f"Load average at start: {', '.join(f'{x:.2f}' for x in results['machine']['load_average_at_start'])} (best of {args.trials} trials; "
-             "cpu_fps = frames per CPU-second per process, summed).", "",
+             f"Load average (1, 5, 15 min) at start: {', '.join(f'{x:.2f}' for x in results['machine']['load_average_at_start'])}, "
+             f"at end: {', '.join(f'{x:.2f}' for x in results['machine']['load_average_at_end'])}; a load above 2 means other "
+             "jobs shared the two cores and wall-clock fps understate the renderer. Best of "
+             f"{args.trials} trials; cpu_fps = frames per CPU-second of each process, summed (the rate with a core "
+             "per process).", "",
              "| scene | triangles | resolution | fps | fps (1 process) | cpu_fps | habitat ref | ratio |",
              "|---|---|---|---|---|---|---|---|"]
     for e in results["scenes"]:
