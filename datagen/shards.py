@@ -23,7 +23,7 @@ import tarfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Sequence
+from typing import Any, Iterable, Iterator
 
 import cv2
 import numpy as np
@@ -84,21 +84,11 @@ def _to_jsonable(value: Any) -> Any:
     return value
 
 
-def encode_frame(frame: Frame, rgb_format: str = "jpg", depth_format: str = "png", jpeg_quality: int = 95) -> dict[str, bytes]:
-    """Frame -> {member extension: bytes} (without the key)."""
-    rgb = np.asarray(frame.rgb)
-    depth = np.asarray(frame.depth_m, dtype=np.float32)
+def encode_rgb(rgb: np.ndarray, rgb_format: str = "jpg", jpeg_quality: int = 95) -> tuple[str, bytes]:
+    """uint8 (H, W, 3) RGB -> (member extension, bytes)."""
+    rgb = np.asarray(rgb)
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ShardFormatError(f"rgb must be uint8 (H, W, 3), got {rgb.dtype} {rgb.shape}")
-    if depth.shape != rgb.shape[:2]:
-        raise ShardFormatError(f"depth shape {depth.shape} does not match rgb {rgb.shape[:2]}")
-    K = np.asarray(frame.K, dtype=np.float64)
-    T = np.asarray(frame.cam2world, dtype=np.float64)
-    if K.shape != (3, 3) or T.shape != (4, 4):
-        raise ShardFormatError(f"K must be 3x3 and cam2world 4x4, got {K.shape} and {T.shape}")
-    if not (np.isfinite(K).all() and np.isfinite(T).all()):
-        raise ShardFormatError("K or cam2world holds non-finite values")
-    out: dict[str, bytes] = {}
     bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
     if rgb_format == "jpg":
         ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
@@ -108,35 +98,57 @@ def encode_frame(frame: Frame, rgb_format: str = "jpg", depth_format: str = "png
         raise ShardFormatError(f"rgb_format must be 'jpg' or 'png', got '{rgb_format}'")
     if not ok:
         raise ShardFormatError("opencv failed to encode rgb")
-    out[f"rgb.{rgb_format}"] = buf.tobytes()
+    return f"rgb.{rgb_format}", buf.tobytes()
+
+
+def encode_depth(depth_m: np.ndarray, depth_format: str = "png") -> tuple[str, bytes]:
+    """float z-depth in metres (0 / non-finite = invalid) -> (member extension, bytes).
+    `png` stores uint16 millimetres (depth beyond 65.535 m becomes invalid, not clipped);
+    `npy` stores float32 metres exactly."""
+    depth = np.asarray(depth_m, dtype=np.float32)
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
     if depth_format == "png":
         mm = np.round(depth * 1000.0)
-        mm[mm > 65535] = 0  # beyond the uint16 range: invalid rather than clipped to a wrong value
+        mm[mm > 65535] = 0
         ok, buf = cv2.imencode(".png", mm.astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 1])
         if not ok:
             raise ShardFormatError("opencv failed to encode depth")
-        out["depth.png"] = buf.tobytes()
-    elif depth_format == "npy":
+        return "depth.png", buf.tobytes()
+    if depth_format == "npy":
         bio = io.BytesIO()
         np.save(bio, depth, allow_pickle=False)
-        out["depth.npy"] = bio.getvalue()
-    else:
-        raise ShardFormatError(f"depth_format must be 'png' or 'npy', got '{depth_format}'")
-    info = {
-        "K": K.tolist(),
-        "cam2world": T.tolist(),
-        "width": int(rgb.shape[1]),
-        "height": int(rgb.shape[0]),
-        "timestamp": float(frame.timestamp),
-        "is_keyframe": bool(frame.is_keyframe),
-    }
-    for k, v in frame.meta.items():
+        return "depth.npy", bio.getvalue()
+    raise ShardFormatError(f"depth_format must be 'png' or 'npy', got '{depth_format}'")
+
+
+def encode_info(K: np.ndarray, cam2world: np.ndarray, width: int, height: int, timestamp: float = 0.0,
+                is_keyframe: bool = True, meta: dict | None = None) -> bytes:
+    """The per-frame `json` member."""
+    K = np.asarray(K, dtype=np.float64)
+    T = np.asarray(cam2world, dtype=np.float64)
+    if K.shape != (3, 3) or T.shape != (4, 4):
+        raise ShardFormatError(f"K must be 3x3 and cam2world 4x4, got {K.shape} and {T.shape}")
+    if not (np.isfinite(K).all() and np.isfinite(T).all()):
+        raise ShardFormatError("K or cam2world holds non-finite values")
+    info = {"K": K.tolist(), "cam2world": T.tolist(), "width": int(width), "height": int(height),
+            "timestamp": float(timestamp), "is_keyframe": bool(is_keyframe)}
+    for k, v in (meta or {}).items():
         if k in info:
             raise ShardFormatError(f"frame meta key '{k}' collides with a reserved field")
         info[k] = _to_jsonable(v)
-    out["json"] = json.dumps(info).encode()
-    return out
+    return json.dumps(info).encode()
+
+
+def encode_frame(frame: Frame, rgb_format: str = "jpg", depth_format: str = "png", jpeg_quality: int = 95) -> dict[str, bytes]:
+    """Frame -> {member extension: bytes} (without the key)."""
+    rgb_ext, rgb_bytes = encode_rgb(frame.rgb, rgb_format, jpeg_quality)
+    depth = np.asarray(frame.depth_m)
+    if depth.shape != frame.rgb.shape[:2]:
+        raise ShardFormatError(f"depth shape {depth.shape} does not match rgb {frame.rgb.shape[:2]}")
+    depth_ext, depth_bytes = encode_depth(depth, depth_format)
+    info = encode_info(frame.K, frame.cam2world, frame.rgb.shape[1], frame.rgb.shape[0], frame.timestamp,
+                       frame.is_keyframe, frame.meta)
+    return {rgb_ext: rgb_bytes, depth_ext: depth_bytes, "json": info}
 
 
 @dataclass
@@ -194,10 +206,12 @@ def decode_sample(sample: dict[str, Any]) -> DecodedFrame:
     return DecodedFrame(seq, idx, rgb, depth, K, T, info)
 
 
-def write_shard(path: str | os.PathLike, sequences: Iterable[tuple[str, Iterable[Frame]]], rgb_format: str = "jpg",
-                depth_format: str = "png", jpeg_quality: int = 95) -> list[dict]:
-    """Write whole sequences into one tar shard, atomically. Returns per-sequence summaries
-    ({"id", "num_frames"}). Member mtimes are fixed so the same frames give identical bytes."""
+def write_shard(path: str | os.PathLike, sequences: Iterable[tuple[str, Iterable[Frame | dict[str, bytes]]]],
+                rgb_format: str = "jpg", depth_format: str = "png", jpeg_quality: int = 95) -> list[dict]:
+    """Write whole sequences into one tar shard, atomically. A frame is a `Frame` (encoded here)
+    or an already-encoded {member extension: bytes} dict (converters passing source JPEGs
+    through). Returns per-sequence summaries ({"id", "num_frames"}). Member mtimes are fixed so
+    the same frames give identical bytes."""
     summaries = []
     with atomic_path(path) as tmp:
         with tarfile.open(tmp, "w", format=tarfile.USTAR_FORMAT) as tar:
@@ -205,7 +219,8 @@ def write_shard(path: str | os.PathLike, sequences: Iterable[tuple[str, Iterable
                 n = 0
                 for i, frame in enumerate(frames):
                     key = sample_key(sequence_id, i)
-                    for ext, data in encode_frame(frame, rgb_format, depth_format, jpeg_quality).items():
+                    members = frame if isinstance(frame, dict) else encode_frame(frame, rgb_format, depth_format, jpeg_quality)
+                    for ext, data in members.items():
                         ti = tarfile.TarInfo(f"{key}.{ext}")
                         ti.size = len(data)
                         ti.mtime = 0

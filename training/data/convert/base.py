@@ -45,25 +45,23 @@ from __future__ import annotations
 
 import concurrent.futures
 import hashlib
-import io
 import json
 import logging
 import os
 import re
-import tarfile
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Iterator
 
 import numpy as np
 
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # must precede the cv2 import
 import cv2  # noqa: E402
 
-from datagen.shards import FORMAT_VERSION, SHARD_DIR, sample_key, shard_name, write_manifest  # noqa: E402
+from datagen.shards import FORMAT_VERSION, SHARD_DIR, encode_depth, encode_info, shard_name, write_manifest, write_shard  # noqa: E402
 from slamformer.core.geometry import make_pose, scale_intrinsics  # noqa: E402
-from slamformer.core.io import atomic_path, atomic_write_json  # noqa: E402
+from slamformer.core.io import atomic_write_json  # noqa: E402
 from slamformer.core.logs import progress  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -343,46 +341,17 @@ class EncodedFrame:
 def encode_members(rgb_ext: str, rgb_bytes: bytes, depth_m: np.ndarray, depth_mm: np.ndarray | None,
                    K: np.ndarray, cam2world: np.ndarray, width: int, height: int, timestamp: float,
                    meta: dict, depth_png: bytes | None = None) -> dict[str, bytes]:
-    """Members of one sample with pre-encoded rgb (and optionally the depth PNG's bytes when
-    they already hold exactly `depth_mm`), in `datagen.shards.encode_frame`'s schema (same
-    member names and json fields). Belongs in datagen.shards once it accepts encoded bytes."""
-    out = {rgb_ext: rgb_bytes}
+    """Members of one sample with pre-encoded rgb, in the shard schema (`datagen.shards`). The
+    depth PNG's source bytes pass through when they already hold exactly `depth_mm`; otherwise
+    millimetre depth is written as PNG and other float depth as exact npy."""
     if depth_png is not None:
-        out["depth.png"] = depth_png
+        depth_ext, depth_bytes = "depth.png", depth_png
     elif depth_mm is not None:
-        ok, buf = cv2.imencode(".png", depth_mm.astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        if not ok:
-            raise RuntimeError("opencv failed to encode depth")
-        out["depth.png"] = buf.tobytes()
+        depth_ext, depth_bytes = encode_depth(depth_mm.astype(np.float32) / 1000.0, "png")
     else:
-        bio = io.BytesIO()
-        np.save(bio, np.ascontiguousarray(depth_m, dtype=np.float32), allow_pickle=False)
-        out["depth.npy"] = bio.getvalue()
-    info = {"K": np.asarray(K, dtype=np.float64).tolist(), "cam2world": np.asarray(cam2world, dtype=np.float64).tolist(),
-            "width": int(width), "height": int(height), "timestamp": float(timestamp), "is_keyframe": True}
-    info.update(meta)
-    out["json"] = json.dumps(info).encode()
-    return out
-
-
-def write_member_shard(path: Path, sequences: Iterable[tuple[str, Iterable[dict[str, bytes]]]]) -> list[dict]:
-    """Like `datagen.shards.write_shard` for already-encoded samples: whole sequences into one
-    tar, atomically, fixed mtimes. Returns [{"id", "num_frames"}]; sequences with no frame
-    leave no member."""
-    summaries = []
-    with atomic_path(path) as tmp:
-        with tarfile.open(tmp, "w", format=tarfile.USTAR_FORMAT) as tar:
-            for sequence_id, frames in sequences:
-                n = 0
-                for i, members in enumerate(frames):
-                    key = sample_key(sequence_id, i)
-                    for ext, data in members.items():
-                        ti = tarfile.TarInfo(f"{key}.{ext}")
-                        ti.size, ti.mtime, ti.mode = len(data), 0, 0o444
-                        tar.addfile(ti, io.BytesIO(data))
-                    n += 1
-                summaries.append({"id": sequence_id, "num_frames": n})
-    return summaries
+        depth_ext, depth_bytes = encode_depth(depth_m, "npy")
+    return {rgb_ext: rgb_bytes, depth_ext: depth_bytes,
+            "json": encode_info(K, cam2world, width, height, timestamp, True, meta)}
 
 
 # ---------------------------------------------------------------- the converter interface
@@ -582,7 +551,7 @@ def convert_shard(converter: Converter, out: Path, shard: str, specs: list[Seque
             runs.append(run)
             yield spec.sequence_id, run
 
-    write_member_shard(out / SHARD_DIR / shard, sequences())
+    write_shard(out / SHARD_DIR / shard, sequences())
     entries, bad_total = [], Counter()
     for run in runs:
         bad_total.update(run.bad)
