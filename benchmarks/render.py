@@ -26,7 +26,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # spinning BLAS threads stea
 
 import argparse
 import dataclasses
-import json
 import logging
 import multiprocessing as mp
 import platform

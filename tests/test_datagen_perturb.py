@@ -4,7 +4,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from datagen.config import PerturbConfig
-from datagen.perturb import (apply_perturbation, perturb_and_render, perturbation_between, rotation_delta,
+from datagen.perturb import (apply_perturbation, perturb_and_render, perturbation_between,
                              sample_perturbation)
 from datagen.trajectory import look_rotation
 

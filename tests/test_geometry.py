@@ -68,7 +68,6 @@ def test_unproject_known_pixel():
 
 
 def test_quaternions_both_orders_against_scipy():
-    rng = np.random.default_rng(4)
     rot = Rotation.random(50, random_state=5)
     xyzw = rot.as_quat()  # scipy is scalar-last
     wxyz = xyzw[:, [3, 0, 1, 2]]

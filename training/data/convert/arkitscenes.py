@@ -61,6 +61,27 @@ def load_scene_metadata(path: Path) -> dict:
     return meta
 
 
+def list_metadata_scenes(base: Path, label: str, prefix: str) -> tuple[list[SequenceSpec], list[dict]]:
+    """Scenes of an `all_metadata.npz` scene list (ARKitScenes, ScanNet++): one sequence per
+    scene folder holding `new_scene_metadata.npz`; folders without it are skipped with reason."""
+    meta_path = base / "all_metadata.npz"
+    if not meta_path.is_file():
+        raise ConvertError(f"{meta_path}: missing (the {label} scene list)")
+    try:
+        scenes = load_npz(meta_path, allow_pickle=True)["scenes"]
+    except (BadScene, KeyError) as exc:
+        raise ConvertError(f"{meta_path}: no readable 'scenes': {exc}") from None
+    specs, skipped = [], []
+    for scene in sorted({strip_ext(s) for s in scenes}, key=natural_key):
+        d = base / scene
+        sid = sanitize_id(f"{prefix}-{scene}")
+        if not (d / "new_scene_metadata.npz").is_file():
+            skipped.append({"scene_id": scene, "sequence_id": sid, "reason": f"{d / 'new_scene_metadata.npz'}: missing"})
+            continue
+        specs.append(SequenceSpec(sid, scene, dir_size(d), {"dir": str(d)}))
+    return specs, skipped
+
+
 class ARKitScenesConverter(Converter):
     name = "arkitscenes"
     metric = True
@@ -70,23 +91,7 @@ class ARKitScenesConverter(Converter):
         return self.root / SPLIT_DIRS.get(self.split, self.split)
 
     def list_sequences(self):
-        base = self._base()
-        meta_path = base / "all_metadata.npz"
-        if not meta_path.is_file():
-            raise ConvertError(f"{meta_path}: missing (the ARKitScenes scene list)")
-        try:
-            scenes = load_npz(meta_path, allow_pickle=True)["scenes"]
-        except (BadScene, KeyError) as exc:
-            raise ConvertError(f"{meta_path}: no readable 'scenes': {exc}") from None
-        specs, skipped = [], []
-        for scene in sorted({strip_ext(s) for s in scenes}, key=natural_key):
-            d = base / scene
-            sid = sanitize_id(f"{self.name}-{scene}")
-            if not (d / "new_scene_metadata.npz").is_file():
-                skipped.append({"scene_id": scene, "sequence_id": sid, "reason": f"{d / 'new_scene_metadata.npz'}: missing"})
-                continue
-            specs.append(SequenceSpec(sid, scene, dir_size(d), {"dir": str(d)}))
-        return specs, skipped
+        return list_metadata_scenes(self._base(), "ARKitScenes", self.name)
 
     def _frame(self, d: Path, stem: str, K, K_size, T) -> FrameRef:
         return FrameRef(stem, d / self.rgb_dir / f"{stem}.jpg", d / self.depth_dir / f"{stem}.png", K=K, K_size=K_size,

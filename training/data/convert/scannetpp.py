@@ -20,9 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .arkitscenes import collection_to_overlap, load_scene_metadata
-from .base import (BadScene, Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, dir_size, intrinsics_from_array,
-                   load_npz, natural_key, sanitize_id)
+from .arkitscenes import collection_to_overlap, list_metadata_scenes, load_scene_metadata
+from .base import BadScene, Converter, FrameRef, SequenceData, SequenceSpec, intrinsics_from_array, natural_key
 from .scannet import strip_ext
 
 
@@ -35,22 +34,7 @@ class ScanNetPPConverter(Converter):
     metric = True
 
     def list_sequences(self):
-        meta_path = self.root / "all_metadata.npz"
-        if not meta_path.is_file():
-            raise ConvertError(f"{meta_path}: missing (the ScanNet++ scene list)")
-        try:
-            scenes = load_npz(meta_path, allow_pickle=True)["scenes"]
-        except (BadScene, KeyError) as exc:
-            raise ConvertError(f"{meta_path}: no readable 'scenes': {exc}") from None
-        specs, skipped = [], []
-        for scene in sorted({strip_ext(s) for s in scenes}, key=natural_key):
-            d = self.root / scene
-            sid = sanitize_id(f"scannetpp-{scene}")
-            if not (d / "new_scene_metadata.npz").is_file():
-                skipped.append({"scene_id": scene, "sequence_id": sid, "reason": f"{d / 'new_scene_metadata.npz'}: missing"})
-                continue
-            specs.append(SequenceSpec(sid, scene, dir_size(d), {"dir": str(d)}))
-        return specs, skipped
+        return list_metadata_scenes(self.root, "ScanNet++", self.name)
 
     def open_sequence(self, spec: SequenceSpec) -> SequenceData:
         d = Path(spec.args["dir"])
