@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--config", default="configs/demo.yaml")
     parser.add_argument("overrides", nargs="*", help="key=value overrides of DemoConfig")
     add_logging_args(parser)
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # flags may sit between the overrides
     setup_logging(args.quiet, args.verbose)
     try:
         cfg = load_config(DemoConfig, args.config, args.overrides)
