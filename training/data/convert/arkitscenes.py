@@ -22,8 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .base import (BadScene, Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, dir_size, intrinsics_from_array,
-                   load_npz, natural_key, sanitize_id)
-from .scannet import strip_ext
+                   load_npz, natural_key, sanitize_id, strip_ext)
 
 SPLIT_DIRS = {"train": "Training", "test": "Test", "val": "Validation"}
 

@@ -60,7 +60,7 @@ os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # must precede the cv2 i
 import cv2  # noqa: E402
 
 from datagen.shards import FORMAT_VERSION, SHARD_DIR, encode_depth, encode_info, shard_name, write_manifest, write_shard  # noqa: E402
-from slamformer.core.geometry import make_pose, scale_intrinsics  # noqa: E402
+from slamformer.core.geometry import make_intrinsics, make_pose, scale_intrinsics  # noqa: E402
 from slamformer.core.io import atomic_write_json  # noqa: E402
 from slamformer.core.logs import progress  # noqa: E402
 
@@ -155,6 +155,33 @@ def sanitize_id(text: str) -> str:
     return out or "x"
 
 
+def as_text(value) -> str:
+    """A name from a metadata array entry (str, numpy str or bytes)."""
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def strip_ext(name) -> str:
+    """A frame name without its image or camera file extension (metadata lists name either form)."""
+    name = as_text(name)
+    for ext in (".jpg", ".jpeg", ".png", ".npz"):
+        if name.lower().endswith(ext):
+            return name[: -len(ext)]
+    return name
+
+
+def subdirs(path: Path) -> list[Path]:
+    """The folders directly inside `path`, in natural name order."""
+    return sorted((d for d in Path(path).iterdir() if d.is_dir()), key=lambda d: natural_key(d.name))
+
+
+def jpg_stems(folder: Path) -> list[str]:
+    """Stems of the `.jpg` files in `folder`, in natural order; BadScene when there are none."""
+    stems = sorted((p.stem for p in Path(folder).glob("*.jpg")), key=natural_key)
+    if not stems:
+        raise BadScene(f"{folder}: no .jpg images")
+    return stems
+
+
 def dir_size(path: Path, recursive: bool = True) -> int:
     """Total bytes of the files under `path` (the shard-planning size estimate)."""
     total = 0
@@ -192,11 +219,10 @@ def intrinsics_from_array(a: np.ndarray) -> tuple[np.ndarray, tuple[int, int] | 
         return a[:3, :3].copy(), None
     flat = a.reshape(-1)
     if flat.size == 4:
-        fx, fy, cx, cy = flat
-        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), None
+        return make_intrinsics(*flat), None
     if flat.size == 6:
         w, h, fx, fy, cx, cy = flat
-        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), (int(round(w)), int(round(h)))
+        return make_intrinsics(fx, fy, cx, cy), (int(round(w)), int(round(h)))
     raise ValueError(f"intrinsics of shape {a.shape} are none of 3x3, 4x4, [fx fy cx cy], [w h fx fy cx cy]")
 
 

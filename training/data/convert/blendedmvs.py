@@ -19,15 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import (BadScene, Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, dir_size, natural_key,
-                   sanitize_id)
+from .base import (BadScene, Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, as_text, dir_size, jpg_stems,
+                   natural_key, sanitize_id)
 
 log = logging.getLogger(__name__)
 OVERLAP_FILE = "new_overlap.h5"
-
-
-def _text(v) -> str:
-    return v.decode() if isinstance(v, bytes) else str(v)
 
 
 def read_overlap(path: Path, scene: str) -> tuple[list[str], np.ndarray, np.ndarray] | None:
@@ -39,7 +35,7 @@ def read_overlap(path: Path, scene: str) -> tuple[list[str], np.ndarray, np.ndar
             if scene not in f:
                 return None
             g = f[scene]
-            names = [_text(b) for b in g["basenames"][:]]
+            names = [as_text(b) for b in g["basenames"][:]]
             indices = np.asarray(g["indices"][:]).reshape(2, -1).astype(np.int64)
             values = np.asarray(g["values"][:], dtype=np.float64).reshape(-1)
     except (OSError, KeyError) as exc:
@@ -76,9 +72,7 @@ class BlendedMVSConverter(Converter):
 
     def open_sequence(self, spec: SequenceSpec) -> SequenceData:
         d = Path(spec.args["dir"])
-        stems = sorted((p.stem for p in d.glob("*.jpg")), key=natural_key)
-        if not stems:
-            raise BadScene(f"{d}: no .jpg images")
+        stems = jpg_stems(d)
         frames = [FrameRef(b, d / f"{b}.jpg", d / f"{b}.exr", cam_npz=d / f"{b}.npz") for b in stems]
         overlap = None
         ov = read_overlap(self.root / OVERLAP_FILE, spec.scene_id) if spec.args.get("in_h5") else None

@@ -30,8 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
+from slamformer.core.geometry import make_intrinsics
+
 from .base import (MISSING_FILE, MISSING_POSE, BAD_INTRINSICS, BadScene, Converter, ConvertError, FrameRef,
-                   SequenceData, SequenceSpec, dir_size, natural_key, sanitize_id)
+                   SequenceData, SequenceSpec, dir_size, natural_key, sanitize_id, subdirs)
 
 RGB_EXTS = (".jpg", ".jpeg", ".png")
 DEPTH_EXTS = (".png", ".npy")
@@ -71,7 +73,7 @@ def read_intrinsics(path: Path) -> tuple[np.ndarray | None, dict[str, np.ndarray
             fx, fy, cx, cy = (float(v) for v in vals)
         except ValueError:
             raise BadScene(f"{path}: line {n}: expected 'fx fy cx cy', got {' '.join(vals)}") from None
-        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+        return make_intrinsics(fx, fy, cx, cy)
     if len(rows) == 1 and len(rows[0]) == 4:
         return K_of(rows[0], 1), {}
     per = {}
@@ -102,7 +104,7 @@ class FolderConverter(Converter):
         if _is_sequence(self.root):
             dirs = [self.root]
         else:
-            dirs = sorted((d for d in self.root.iterdir() if d.is_dir() and _is_sequence(d)), key=lambda d: natural_key(d.name))
+            dirs = [d for d in subdirs(self.root) if _is_sequence(d)]
         if not dirs:
             raise ConvertError(f"{self.root}: no rgb/ folder here or in any sub-folder (see training/data/convert/folder.py)")
         specs, skipped = [], []

@@ -12,8 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .base import (BadScene, Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, dir_size, natural_key,
-                   sanitize_id)
+from .base import BadScene, Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, dir_size, sanitize_id, subdirs
 
 
 class HM3DAuthorsConverter(Converter):
@@ -21,7 +20,7 @@ class HM3DAuthorsConverter(Converter):
     metric = False
 
     def list_sequences(self):
-        dirs = sorted((d for d in self.root.iterdir() if d.is_dir()), key=lambda d: natural_key(d.name))
+        dirs = subdirs(self.root)
         if not dirs:
             raise ConvertError(f"{self.root}: no scene folders")
         specs, skipped = [], []

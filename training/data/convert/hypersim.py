@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .base import (BadScene, Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, dir_size, natural_key,
-                   sanitize_id)
+                   sanitize_id, subdirs)
 
 RGB_SUFFIX = "rgb.png"
 
@@ -23,9 +23,8 @@ class HyperSimConverter(Converter):
 
     def list_sequences(self):
         specs, skipped = [], []
-        scenes = sorted((d for d in self.root.iterdir() if d.is_dir()), key=lambda d: natural_key(d.name))
-        for scene in scenes:
-            subs = sorted((d for d in scene.iterdir() if d.is_dir()), key=lambda d: natural_key(d.name))
+        for scene in subdirs(self.root):
+            subs = subdirs(scene)
             if not subs:
                 skipped.append({"scene_id": scene.name, "sequence_id": sanitize_id(f"hypersim-{scene.name}"),
                                 "reason": f"{scene}: no subscene folders"})

@@ -17,16 +17,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .base import (BadScene, Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, dir_size, load_npz,
-                   natural_key, sanitize_id)
-from .scannet import strip_ext
+from .base import (BadScene, Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, as_text, dir_size, jpg_stems,
+                   load_npz, natural_key, sanitize_id, strip_ext)
 
 HELD_OUT = ("0015", "0022")
 SETS_FILE = "megadepth_sets_64.npz"
-
-
-def _text(v) -> str:
-    return v.decode() if isinstance(v, bytes) else str(v)
 
 
 class MegaDepthConverter(Converter):
@@ -41,12 +36,12 @@ class MegaDepthConverter(Converter):
         path = self.root / SETS_FILE
         try:
             data = load_npz(path, allow_pickle=True)
-            scenes, images, sets = [_text(s) for s in data["scenes"]], data["images"], data["sets"]
+            scenes, images, sets = [as_text(s) for s in data["scenes"]], data["images"], data["sets"]
         except (BadScene, KeyError) as exc:
             raise ConvertError(f"{path}: needs 'scenes', 'images' and 'sets': {exc}") from None
         by_scene: dict[int, list[list[str]]] = {}
         for row in sets:
-            by_scene.setdefault(int(row[0]), []).append([strip_ext(_text(images[int(i)])) for i in row[1:]])
+            by_scene.setdefault(int(row[0]), []).append([strip_ext(images[int(i)]) for i in row[1:]])
         want_held_out = self.split in ("val", "test")
         specs, skipped = [], []
         order = sorted(range(len(scenes)), key=lambda i: natural_key(scenes[i]))
@@ -71,9 +66,7 @@ class MegaDepthConverter(Converter):
 
     def open_sequence(self, spec: SequenceSpec) -> SequenceData:
         d = Path(spec.args["dir"])
-        stems = sorted((p.stem for p in d.glob("*.jpg")), key=natural_key)
-        if not stems:
-            raise BadScene(f"{d}: no .jpg images")
+        stems = jpg_stems(d)
         pos = {s: p for p, s in enumerate(stems)}
         sets = [[pos[n] for n in names if n in pos] for names in spec.args["sets"]]
         frames = [FrameRef(b, d / f"{b}.jpg", d / f"{b}.exr", cam_npz=d / f"{b}.npz") for b in stems]

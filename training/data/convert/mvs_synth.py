@@ -14,8 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import (BadScene, Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, dir_size, natural_key,
-                   sanitize_id)
+from .base import Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, dir_size, jpg_stems, sanitize_id, subdirs
 
 MAX_DEPTH = 1000.0
 PERCENTILE = 98.0
@@ -39,7 +38,7 @@ class MVSSynthConverter(Converter):
         return mvs_synth_valid_depth(depth_m)
 
     def list_sequences(self):
-        scenes = sorted((d for d in self.root.iterdir() if d.is_dir()), key=lambda d: natural_key(d.name))
+        scenes = subdirs(self.root)
         if not scenes:
             raise ConvertError(f"{self.root}: no scene folders")
         specs, skipped = [], []
@@ -54,8 +53,6 @@ class MVSSynthConverter(Converter):
 
     def open_sequence(self, spec: SequenceSpec) -> SequenceData:
         d = Path(spec.args["dir"])
-        stems = sorted((p.stem for p in (d / "rgb").glob("*.jpg")), key=natural_key)
-        if not stems:
-            raise BadScene(f"{d / 'rgb'}: no .jpg images")
+        stems = jpg_stems(d / "rgb")
         return SequenceData([FrameRef(b, d / "rgb" / f"{b}.jpg", d / "depth" / f"{b}.npy", cam_npz=d / "cam" / f"{b}.npz")
                              for b in stems])

@@ -13,17 +13,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from .base import (BadScene, Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, dir_size, load_npz,
-                   natural_key, sanitize_id)
+                   natural_key, sanitize_id, strip_ext, subdirs)
 
 SPLIT_DIRS = {"train": "scans_train", "test": "scans_test", "val": "scans_test"}
-
-
-def strip_ext(name) -> str:
-    name = name.decode() if isinstance(name, bytes) else str(name)
-    for ext in (".jpg", ".jpeg", ".png", ".npz"):
-        if name.lower().endswith(ext):
-            return name[: -len(ext)]
-    return name
 
 
 class ScanNetConverter(Converter):
@@ -35,7 +27,7 @@ class ScanNetConverter(Converter):
         if not base.is_dir():
             raise ConvertError(f"{base}: missing (ScanNet split folder for --split {self.split})")
         specs, skipped = [], []
-        for d in sorted((d for d in base.iterdir() if d.is_dir()), key=lambda d: natural_key(d.name)):
+        for d in subdirs(base):
             sid = sanitize_id(f"scannet-{d.name}")
             if not (d / "new_scene_metadata.npz").is_file():
                 skipped.append({"scene_id": d.name, "sequence_id": sid, "reason": f"{d / 'new_scene_metadata.npz'}: missing"})

@@ -21,8 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .arkitscenes import collection_to_overlap, list_metadata_scenes, load_scene_metadata
-from .base import BadScene, Converter, FrameRef, SequenceData, SequenceSpec, intrinsics_from_array, natural_key
-from .scannet import strip_ext
+from .base import BadScene, Converter, FrameRef, SequenceData, SequenceSpec, intrinsics_from_array, natural_key, strip_ext
 
 
 def camera_group(stem: str) -> str:

@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from slamformer.core.geometry import make_pose, quat_xyzw_to_matrix
+from slamformer.core.geometry import make_intrinsics, make_pose, quat_xyzw_to_matrix
 
 from .base import (MISSING_FILE, MISSING_POSE, BadScene, Converter, ConvertError, FrameRef, SequenceData,
-                   SequenceSpec, dir_size, natural_key, sanitize_id)
+                   SequenceSpec, dir_size, sanitize_id, subdirs)
 
 TUM_INTRINSICS = {
     "freiburg1": (517.3, 516.5, 318.6, 255.3),
@@ -95,13 +95,13 @@ class TUMConverter(Converter):
             if vals is None:
                 return None
             fx, fy, cx, cy = vals
-        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+        return make_intrinsics(fx, fy, cx, cy)
 
     def list_sequences(self):
         if (self.root / "rgb.txt").is_file():
             dirs = [self.root]
         else:
-            dirs = sorted((d for d in self.root.iterdir() if d.is_dir() and (d / "rgb.txt").is_file()), key=lambda d: natural_key(d.name))
+            dirs = [d for d in subdirs(self.root) if (d / "rgb.txt").is_file()]
         if not dirs:
             raise ConvertError(f"{self.root}: no rgb.txt here or in any sub-folder (not a TUM RGB-D sequence)")
         self._intrinsics("")  # validate --intrinsics early
