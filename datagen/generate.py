@@ -39,7 +39,6 @@ from typing import Callable, Iterator, Optional
 import numpy as np
 
 from slamformer.core.config import ConfigError, config_hash, config_to_dict, save_config
-from slamformer.core.geometry import make_intrinsics
 from slamformer.core.io import atomic_path, atomic_write_json
 from slamformer.core.logs import progress
 
@@ -48,6 +47,7 @@ from .clearance import ClearanceChecker
 from .config import DatagenConfig, check_config
 from .perturb import perturb_and_render
 from .shards import SHARD_DIR, Frame, read_manifest, shard_name, write_manifest, write_shard
+from .sim.camera import centered_pinhole
 from .sources import SceneEntry, list_scenes, materialize
 from .startgoal import NoValidPair, floor_index, region_candidates, sample_start_goal, scene_floor_levels
 from .trajectory import plan_camera_trajectory, select_keyframes
@@ -109,8 +109,7 @@ def rng_for(seed: int, scene_key: str, trajectory: int, purpose: int) -> np.rand
 
 def intrinsics(cfg: DatagenConfig) -> np.ndarray:
     r = cfg.render
-    f = (r.width / 2.0) / np.tan(np.radians(r.hfov_deg) / 2.0)
-    return make_intrinsics(f, f, (r.width - 1) / 2.0, (r.height - 1) / 2.0)
+    return centered_pinhole(r.width, r.height, r.hfov_deg)
 
 
 def hashed_config(cfg: DatagenConfig) -> dict:

@@ -1,5 +1,5 @@
 """Camera checks shared by the simulator backends, and the mapping of an OpenCV pinhole onto
-habitat-sim's centred, square-pixel camera. Pure numpy; imports no backend.
+habitat-sim's centred, square-pixel camera. Pure numpy (and slamformer.core); imports no backend.
 """
 from __future__ import annotations
 
@@ -7,6 +7,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from slamformer.core.geometry import make_intrinsics
 
 
 def check_intrinsics(K: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -81,7 +83,14 @@ def centered_crop_for(K: np.ndarray, width: int, height: int, max_side: int = 81
     return CenteredCrop(render_w, render_h, hfov, x0, y0, int(width), int(height))
 
 
+def centered_pinhole(width: int, height: int, hfov_deg: float) -> np.ndarray:
+    """K of a centred, square-pixel pinhole with horizontal field of view `hfov_deg`:
+    fx = fy = (W / 2) / tan(hfov / 2), principal point ((W - 1) / 2, (H - 1) / 2) (pixel
+    centres at integer coordinates)."""
+    f = (width / 2.0) / np.tan(np.radians(hfov_deg) / 2.0)
+    return make_intrinsics(f, f, (width - 1) / 2.0, (height - 1) / 2.0)
+
+
 def centered_intrinsics(crop: CenteredCrop) -> np.ndarray:
     """K of the centred render described by `crop` (focal from hfov, principal point at the centre)."""
-    f = crop.render_width / (2.0 * math.tan(math.radians(crop.hfov_deg) / 2.0))
-    return np.array([[f, 0, (crop.render_width - 1) / 2.0], [0, f, (crop.render_height - 1) / 2.0], [0, 0, 1.0]])
+    return centered_pinhole(crop.render_width, crop.render_height, crop.hfov_deg)
