@@ -128,8 +128,9 @@ def read_record(out: Path, job: SequenceJob) -> Optional[dict]:
         return None
 
 
-def is_finished(out: Path, job: SequenceJob, chash: str) -> bool:
-    rec = read_record(out, job)
+def is_finished(out: Path, job: SequenceJob, chash: str, rec: Optional[dict]) -> bool:
+    """Whether `rec` (the job's record as read by read_record, None when absent) makes the job
+    final under config hash `chash`."""
     if rec is None or rec.get("config_hash") != chash:
         return False
     if rec.get("status") == "done":
@@ -362,11 +363,9 @@ def _init_worker(q) -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except Exception:
         pass
-    import logging as _logging
-
     # workers only warn; their progress goes to the parent through the queue
-    _logging.basicConfig(level=_logging.WARNING, format="%(asctime)s %(levelname).1s %(name)s: %(message)s",
-                         datefmt="%H:%M:%S", force=True)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname).1s %(name)s: %(message)s",
+                        datefmt="%H:%M:%S", force=True)
 
 
 def _worker_run_scene(entry, jobs, cfg, chash):
@@ -445,7 +444,7 @@ def generate(cfg: DatagenConfig, workers: int = 1, shard_index: int = 0, num_sha
         rec = read_record(out, job)
         if retry_skipped and rec is not None and rec.get("status") == "skipped":
             rec = None
-        if rec is not None and is_finished(out, job, chash):
+        if is_finished(out, job, chash, rec):
             continue
         pending.setdefault(job.scene.index, []).append(job)
     n_pending = sum(len(v) for v in pending.values())
