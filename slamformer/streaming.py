@@ -75,6 +75,15 @@ def _as_frames(images: torch.Tensor) -> torch.Tensor:
     return images[:, None] if images.dim() == 4 else images
 
 
+def _decode_cached(model: SLAMFormer, tokens: torch.Tensor, image_size, past: list | None) -> tuple[dict, list]:
+    """Cached decoder pass and heads on tokens (B, n, P, C): (outputs incl. map_tokens, the
+    n frames' [(k, v)] per global block)."""
+    map_tokens, kv = model.decoder.forward_cached(tokens, model.rope_tables(image_size, tokens.device), past)
+    out = model.predict(map_tokens, image_size)
+    out["map_tokens"] = map_tokens
+    return out, kv
+
+
 class Frontend:
     """Incremental tracking and mapping against a KV cache. Holds only the model."""
 
@@ -89,9 +98,7 @@ class Frontend:
         m = self.model
         image_size = tuple(images.shape[-2:])
         tokens = m.embed_images(images)
-        map_tokens, kv = m.decoder.forward_cached(tokens, m.rope_tables(image_size, tokens.device), None)
-        out = m.predict(map_tokens, image_size)
-        out["map_tokens"] = map_tokens
+        out, kv = _decode_cached(m, tokens, image_size, None)
         return out, KVCache.from_kv(kv, images.shape[1], tokens.shape[2], image_size)
 
     def step(self, images: torch.Tensor, cache: KVCache) -> tuple[dict, KVCache]:
@@ -102,12 +109,8 @@ class Frontend:
         image_size = tuple(images.shape[-2:])
         if image_size != cache.image_size:
             raise ValueError(f"image size {image_size} differs from the cache's {cache.image_size}")
-        m = self.model
-        tokens = m.embed_images(images)
-        rope = m.rope_tables(image_size, tokens.device)
-        map_tokens, kv = m.decoder.forward_cached(tokens, rope, cache.as_past())
-        out = m.predict(map_tokens, image_size)
-        out["map_tokens"] = map_tokens
+        tokens = self.model.embed_images(images)
+        out, kv = _decode_cached(self.model, tokens, image_size, cache.as_past())
         return out, cache.append(kv, 1, tokens.shape[2])
 
 
@@ -123,8 +126,5 @@ class Backend:
         m = self.model
         m._check_image_size(*image_size)
         m._check_map_tokens(map_tokens, image_size, 1)
-        tokens = map_tokens[..., : m.config.dim]
-        refined, kv = m.decoder.forward_cached(tokens, m.rope_tables(image_size, tokens.device), None)
-        out = m.predict(refined, image_size)
-        out["map_tokens"] = refined
+        out, kv = _decode_cached(m, map_tokens[..., : m.config.dim], image_size, None)
         return out, KVCache.from_kv(kv, map_tokens.shape[1], map_tokens.shape[2], image_size)
