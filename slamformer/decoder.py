@@ -41,18 +41,18 @@ class Decoder(nn.ModuleList):
             return torch.utils.checkpoint.checkpoint(blk, *args, use_reentrant=False)
         return blk(*args)
 
+    def pairs(self):
+        """(frame block, global block) pairs, in order."""
+        blocks = list(self)  # (slicing a ModuleList would construct another Decoder)
+        return zip(blocks[0::2], blocks[1::2])
+
     def forward(self, tokens: torch.Tensor, rope, mask: FrameMask | None) -> torch.Tensor:
         """tokens (B, N, P, C) -> map tokens (B, N, P, 2C)."""
         B, N, P, C = tokens.shape
         x = tokens
-        frame_out = x
-        for i, blk in enumerate(self):
-            if i % 2 == 0:
-                x = self._run(blk, x.reshape(B * N, P, C), rope)
-            else:
-                x = self._run(blk, x.reshape(B, N * P, C), rope, mask)
-            if i == len(self) - 2:
-                frame_out = x
+        for frame_blk, global_blk in self.pairs():
+            frame_out = self._run(frame_blk, x.reshape(B * N, P, C), rope)
+            x = self._run(global_blk, frame_out.reshape(B, N * P, C), rope, mask)
         return torch.cat([frame_out.reshape(B, N, P, C), x.reshape(B, N, P, C)], dim=-1)
 
     def forward_cached(self, tokens: torch.Tensor, rope, past: list | None):
@@ -61,15 +61,10 @@ class Decoder(nn.ModuleList):
         Returns (map tokens (B, n, P, 2C), [(k_new, v_new)] per global block)."""
         B, n, P, C = tokens.shape
         x = tokens
-        frame_out = x
         new_kv = []
-        for i, blk in enumerate(self):
-            if i % 2 == 0:
-                x = blk(x.reshape(B * n, P, C), rope)
-            else:
-                past_k, past_v = past[i // 2] if past is not None else (None, None)
-                x, k, v = blk.forward_cached(x.reshape(B, n * P, C), rope, past_k, past_v)
-                new_kv.append((k, v))
-            if i == len(self) - 2:
-                frame_out = x
+        for j, (frame_blk, global_blk) in enumerate(self.pairs()):
+            frame_out = frame_blk(x.reshape(B * n, P, C), rope)
+            past_k, past_v = past[j] if past is not None else (None, None)
+            x, k, v = global_blk.forward_cached(frame_out.reshape(B, n * P, C), rope, past_k, past_v)
+            new_kv.append((k, v))
         return torch.cat([frame_out.reshape(B, n, P, C), x.reshape(B, n, P, C)], dim=-1), new_kv
