@@ -63,13 +63,19 @@ def _worker_init(_: int) -> None:
     cv2.setNumThreads(1)
 
 
-def _before_fork(num_workers: int) -> None:
-    """OpenCV's thread pool does not survive fork(): a worker forked from a process whose pool
+def _worker_kwargs(num_workers: int, prefetch_factor: int) -> dict[str, Any]:
+    """DataLoader arguments for worker processes ({} without workers), called just before the
+    workers fork.
+
+    OpenCV's thread pool does not survive fork(): a worker forked from a process whose pool
     has run hangs in its first OpenCV call (seen with cv2 5.1). Dropping the parent to one
     OpenCV thread before the workers start avoids that; the main process of a trainer does no
     OpenCV work worth threads."""
-    if num_workers > 0 and cv2.getNumThreads() != 1:
+    if num_workers <= 0:
+        return {}
+    if cv2.getNumThreads() != 1:
         cv2.setNumThreads(1)
+    return {"worker_init_fn": _worker_init, "prefetch_factor": prefetch_factor}
 
 
 def _check_views(cfg: DataConfig) -> int:
@@ -125,12 +131,9 @@ class TrainLoader:
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         start = self.batches_consumed
-        kwargs: dict[str, Any] = {}
-        if self.num_workers > 0:
-            kwargs = {"worker_init_fn": _worker_init, "prefetch_factor": self.prefetch_factor}
-            _before_fork(self.num_workers)
         dl = DataLoader(self.dataset, batch_size=None, sampler=range(start, len(self.dataset)),
-                        num_workers=self.num_workers, pin_memory=self.pin_memory, **kwargs)
+                        num_workers=self.num_workers, pin_memory=self.pin_memory,
+                        **_worker_kwargs(self.num_workers, self.prefetch_factor))
         for batch in dl:
             self.batches_consumed += 1
             yield batch
@@ -291,6 +294,5 @@ def build_stream_loader(cfg: DataConfig, *, rank: int = 0, world_size: int = 1, 
         raise ValueError(f"epoch of {total} samples holds no full global batch of {batch_size} x {world_size}")
     ds = _StreamDataset(cfg, rank=rank, world_size=world_size, epoch=epoch, batch_size=batch_size, seed=seed,
                         batches_per_rank=n)
-    kwargs: dict[str, Any] = {"worker_init_fn": _worker_init, "prefetch_factor": cfg.prefetch_factor} if num_workers else {}
-    _before_fork(num_workers)
-    return DataLoader(ds, batch_size=None, num_workers=num_workers, pin_memory=cfg.pin_memory, **kwargs)
+    return DataLoader(ds, batch_size=None, num_workers=num_workers, pin_memory=cfg.pin_memory,
+                      **_worker_kwargs(num_workers, cfg.prefetch_factor))
