@@ -45,8 +45,9 @@ class Draw:
 class BatchPlan:
     """One rank's batch: its position, its resolution (W, H) and its draws."""
 
-    batch_index: int  # within this rank's epoch
-    global_index: int  # the training step it belongs to (shared by all ranks)
+    # The training step it belongs to: every rank has the same number of batches, so this is
+    # also the batch's position in each rank's epoch.
+    global_index: int
     size: tuple[int, int]
     draws: tuple[Draw, ...]
 
@@ -104,5 +105,5 @@ def rank_batches(plan: list[Draw], buckets: BucketConfig, batch_size: int, rank:
     out = []
     for g in range(num_batches(len(plan), batch_size, world_size)):
         lo = g * gb + rank * batch_size
-        out.append(BatchPlan(g, g, batch_resolution(buckets, seed, epoch, g), tuple(plan[lo:lo + batch_size])))
+        out.append(BatchPlan(g, batch_resolution(buckets, seed, epoch, g), tuple(plan[lo:lo + batch_size])))
     return out
