@@ -137,37 +137,37 @@ def draw_scene_map(dataset: Path, scene_id: str, seqs: list[dict], frames_by_seq
             # keep what is between knee and head height: walls and furniture, not floor/ceiling
             band = (world[:, 1] > floor_y + 0.3) & (world[:, 1] < floor_y + 1.9)
             pts_by_floor[fr.info.get("floor_index", 0)].append(world[band])
+    # per sequence, read once: its planned trajectory and the floor index of each keyframe
+    trajs = {s["id"]: _load_trajectory(dataset, s) for s in seqs}
+    floor_of = {s["id"]: np.array([fr.info.get("floor_index", 0) for fr in frames_by_seq[s["id"]]]) for s in seqs}
     for ax, f in zip(axes[0], floors):
         pts = np.concatenate(pts_by_floor[f]) if pts_by_floor[f] else np.zeros((0, 3))
         if len(pts):
             ax.scatter(pts[:, 0], pts[:, 2], s=0.3, c="0.35", alpha=0.5, linewidths=0, rasterized=True)
         for s, col in zip(seqs, colours):
-            traj = _load_trajectory(dataset, s)
-            frs = [fr for fr in frames_by_seq[s["id"]] if fr.info.get("floor_index", 0) == f]
+            traj, fl = trajs[s["id"]], floor_of[s["id"]]
+            frs = [fr for fr, fi in zip(frames_by_seq[s["id"]], fl) if fi == f]
             if not frs:
                 continue
             if traj is not None:
                 eye = traj["planned_cam2world"][:, :3, 3]
-                fl = np.array([fr.info.get("floor_index", 0) for fr in frames_by_seq[s["id"]]])
                 # dense poses on this floor: those nearest (in path order) to keyframes of it
-                if len(fl) and "keyframe_indices" in traj and len(traj["keyframe_indices"]) == len(fl):
+                if "keyframe_indices" in traj and len(traj["keyframe_indices"]) == len(fl):
                     dense_floor = fl[np.clip(np.searchsorted(traj["keyframe_indices"], np.arange(len(eye))), 0, len(fl) - 1)]
                     eye = np.where((dense_floor == f)[:, None], eye, np.nan)
                 ax.plot(eye[:, 0], eye[:, 2], "-", color=col, lw=1.2, label=f"{s['id']} planned")
-            if frs:
-                kp = np.array([fr.cam2world[:3, 3] for fr in frs])
-                fwd = np.array([fr.cam2world[:3, 2] for fr in frs])
-                ax.scatter(kp[:, 0], kp[:, 2], s=6, color=col, edgecolors="k", linewidths=0.2, zorder=3,
-                           label=f"keyframes ({len(frs)})")
-                step = max(1, len(frs) // 25)
-                ax.quiver(kp[::step, 0], kp[::step, 2], fwd[::step, 0], fwd[::step, 2], color=col, angles="xy",
-                          scale_units="xy", scale=2.5, width=0.003, zorder=4)
+            kp = np.array([fr.cam2world[:3, 3] for fr in frs])
+            fwd = np.array([fr.cam2world[:3, 2] for fr in frs])
+            ax.scatter(kp[:, 0], kp[:, 2], s=6, color=col, edgecolors="k", linewidths=0.2, zorder=3,
+                       label=f"keyframes ({len(frs)})")
+            step = max(1, len(frs) // 25)
+            ax.quiver(kp[::step, 0], kp[::step, 2], fwd[::step, 0], fwd[::step, 2], color=col, angles="xy",
+                      scale_units="xy", scale=2.5, width=0.003, zorder=4)
             if s.get("start") is not None and traj is not None:
                 st, gl = np.asarray(s["start"]), np.asarray(s["goal"])
-                fl = [fr.info.get("floor_index", 0) for fr in frames_by_seq[s["id"]]]
-                if fl and fl[0] == f:
+                if fl[0] == f:
                     ax.plot(st[0], st[2], "*", ms=14, color="limegreen", mec="k", zorder=5, label="start")
-                if fl and fl[-1] == f:
+                if fl[-1] == f:
                     ax.plot(gl[0], gl[2], "X", ms=11, color="red", mec="k", zorder=5, label="goal")
         ax.set_aspect("equal")
         ax.set_xlabel("world x (m)")
@@ -217,9 +217,9 @@ def inspect_dataset(dataset_dir, out_dir=None, max_sequences: int = 0) -> Path:
     by_scene = defaultdict(list)
     for s in seqs:
         by_scene[s["scene_id"]].append(s)
+    cam_h = float(((manifest.get("config") or {}).get("trajectory") or {}).get("camera_height_m", 1.4))
     for scene_id, scene_seqs in by_scene.items():
         frames = {s["id"]: _read_sequence(dataset, s) for s in scene_seqs}
-        cam_h = float(((manifest.get("config") or {}).get("trajectory") or {}).get("camera_height_m", 1.4))
         draw_scene_map(dataset, scene_id, scene_seqs, frames, out / f"map_{scene_id}.png", cam_h)
         for s in scene_seqs:
             draw_contact_sheet(s, frames[s["id"]], out / f"contact_{s['id']}.png")
