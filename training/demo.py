@@ -92,8 +92,9 @@ def model_stage(cfg: DemoConfig, dataset: Path) -> dict:
         stream_poses = torch.cat(poses, dim=1)
         back_out, cache = backend(out1["map_tokens"], (H, W))
         timings["streaming_s"] = time.perf_counter() - t0
+        full_ref = model(mode="full", map_tokens=out1["map_tokens"], image_size=(H, W))
     frontend_vs_causal = (stream_poses - out1["camera_poses"]).abs().max().item()
-    backend_vs_full = (back_out["points"] - model(mode="full", map_tokens=out1["map_tokens"], image_size=(H, W))["points"]).abs().max().item()
+    backend_vs_full = (back_out["points"] - full_ref["points"]).abs().max().item()
     if frontend_vs_causal > 1e-4 or backend_vs_full > 1e-4:
         raise SystemExit(f"demo: streaming disagrees with the batched passes (poses {frontend_vs_causal:.2e}, "
                          f"points {backend_vs_full:.2e})")
@@ -138,7 +139,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"  dataset   {dataset}: {manifest['totals']['sequences']} sequences, {manifest['totals']['frames']} keyframes, "
           f"{manifest['totals']['shards']} shards, {len(manifest.get('skipped', []))} scenes skipped; validate passed")
     print(f"  pictures  {len(pngs)} PNGs under {dataset / 'inspect'} (maps of trajectories, RGB/depth contact sheets)")
-    print("  model     tiny SLAM-Former ran causal -> mixed -> full on a reader batch, and the streaming "
+    print(f"  model     {cfg.model_size} SLAM-Former ran causal -> mixed -> full on a reader batch, and the streaming "
           "frontend/backend matched the batched passes")
     print(f"  config    {out / 'demo_config.yaml'}")
 
