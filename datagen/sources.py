@@ -48,8 +48,6 @@ def list_scenes(cfg: DatagenConfig) -> list[SceneEntry]:
         # the builtin renderer reads textured .glb; habitat can also use .basis.glb
         found = sorted(discover(sc.root, sc.split, semantic_only=sc.semantic_only,
                                 require_glb=cfg.sim.backend == "builtin"), key=lambda d: d.scene_id)
-        if sc.semantic_only:
-            found = [d for d in found if d.semantic_txt_path is not None]
         entries = [SceneEntry(i, d.scene_id, description=d) for i, d in enumerate(found)]
     else:
         raise ValueError(f"config key 'scenes.source': unknown source '{sc.source}'")

@@ -109,6 +109,27 @@ def test_region_lookup_on_discovered_scene(tree):
         RegionLookup.from_scene({s.scene_id: s for s in discover(tree["root"], "minival")}["plainScene1"])
 
 
+
+@pytest.mark.parametrize("semantic_only,backend", [(True, "builtin"), (False, "builtin"), (False, "habitat")])
+def test_run_scene_list_from_hm3d(tree, semantic_only, backend):
+    """The generator's scene list: annotated scenes only when asked, .glb only for the builtin
+    renderer, sorted by scene id, indexed in that order."""
+    from datagen.config import DatagenConfig
+    from datagen.sources import list_scenes
+
+    cfg = DatagenConfig(out="/tmp/unused")
+    cfg.scenes.source, cfg.scenes.root, cfg.scenes.split = "hm3d", str(tree["root"]), "minival"
+    cfg.scenes.semantic_only, cfg.sim.backend = semantic_only, backend
+    entries = list_scenes(cfg)
+    good = {tree["good1"].name.split("-", 1)[1], tree["good2"].name.split("-", 1)[1]}
+    expected = set(good) if semantic_only else good | {"plainScene1", "halfSemanti"}
+    if backend == "habitat" and not semantic_only:
+        expected.add("basisOnly01")
+    assert [e.key for e in entries] == sorted(expected)
+    assert [e.index for e in entries] == list(range(len(expected)))
+    assert all(e.description.scene_id == e.key for e in entries)
+    assert all(e.description.semantic_txt_path is not None for e in entries) or not semantic_only
+
 def test_textured_semantic_mesh(tmp_path):
     """A semantic GLB coloured through a texture (as some HM3D releases): colours read at UVs."""
     tex = np.full((2, 2, 3), 77, np.uint8)  # unannotated grey elsewhere
