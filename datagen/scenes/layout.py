@@ -143,6 +143,14 @@ class Layout:
     def room(self, region_id: int) -> Room:
         return self.rooms[region_id]
 
+    def doors_by_room(self) -> dict[int, list[Door]]:
+        """region id -> the doors in that room's walls (each door is listed for both its rooms)."""
+        doors_of = {r.region_id: [] for r in self.rooms}
+        for d in self.doors:
+            doors_of[d.a].append(d)
+            doors_of[d.b].append(d)
+        return doors_of
+
 
 class _Builder:
     def __init__(self, rng: np.random.Generator):
@@ -290,7 +298,7 @@ def plan_layout(preset: str, seed: int, rng: np.random.Generator, params: dict) 
         stairs_spec.append((f, f % 2 == 0))
     main_rooms = {}
     n_rooms_total = params["rooms"]
-    per_floor = _distribute(rng, n_rooms_total, n_floors, params["style"])
+    per_floor = _distribute(n_rooms_total, n_floors)
     for f in range(n_floors):
         style = params["style"]
         if style == "mixed":
@@ -322,7 +330,9 @@ def plan_layout(preset: str, seed: int, rng: np.random.Generator, params: dict) 
     return Layout(preset, seed, floor_h, ceil_h, n_floors, b.rooms, b.doors, stairs)
 
 
-def _distribute(rng, total, n_floors, style):
+def _distribute(total, n_floors):
+    """Rooms per floor: `total` split as evenly as possible, lower floors first (at least 2 each
+    when there are several floors)."""
     if n_floors == 1:
         return [int(total)]
     total = max(int(total), 2 * n_floors)  # every floor gets at least two rooms
@@ -459,10 +469,7 @@ def _furniture_boxes(cat, x0, z0, x1, z1, y, height, facing):
 def place_furniture(layout: Layout, rng: np.random.Generator) -> None:
     """Fill rooms with furniture; each piece is kept only if the room's free space stays one
     connected component touching every doorway (tested on a 5 cm grid)."""
-    doors_of = {r.region_id: [] for r in layout.rooms}
-    for d in layout.doors:
-        doors_of[d.a].append(d)
-        doors_of[d.b].append(d)
+    doors_of = layout.doors_by_room()
     for room in layout.rooms:
         cats = _ROOM_FURNITURE.get(room.type)
         if not cats:

@@ -38,10 +38,9 @@ def render_plan(layout: Layout, rooms_doc: dict | None = None) -> Image.Image:
     for r in layout.rooms:
         o = r.outer
         draw.rectangle([px(r.floor, o[0], o[1]), px(r.floor, o[2], o[3])], fill=(60, 60, 60))
-        for fr in [r.rect]:
-            draw.rectangle([px(r.floor, fr[0], fr[1]), px(r.floor, fr[2], fr[3])], fill=_room_colour(r.type, r.region_id))
+        x0, z0, x1, z1 = r.rect
+        draw.rectangle([px(r.floor, x0, z0), px(r.floor, x1, z1)], fill=_room_colour(r.type, r.region_id))
         if r.type == "landing":  # the void over the flight below
-            x0, z0, x1, z1 = r.rect
             lx0, lz0, lx1, lz1 = r.floor_rects[0]
             void = (x0, z0, x1, lz0) if lz0 > z0 + 1e-6 else (x0, lz1, x1, z1)
             draw.rectangle([px(r.floor, void[0], void[1]), px(r.floor, void[2], void[3])], fill=(30, 30, 30))

@@ -129,10 +129,7 @@ def _mesh_layout(layout: Layout, rng: np.random.Generator):
         objects.append(o)
         return o
 
-    doors_of = {r.region_id: [] for r in layout.rooms}
-    for d in layout.doors:
-        doors_of[d.a].append(d)
-        doors_of[d.b].append(d)
+    doors_of = layout.doors_by_room()
     ceiling_mat = {}
     for f in range(layout.num_floors):
         ceiling_mat[f] = f"ceiling{f}"
@@ -192,12 +189,9 @@ def _mesh_layout(layout: Layout, rng: np.random.Generator):
             if k < s.n_steps - 1:  # the last step's top is the upper landing's floor
                 zn = float(zr[k + 1])
                 st.quad([(x0, yb, z), (x1, yb, z), (x1, yb, zn), (x0, yb, zn)], (0, 1, 0))
-    pool: dict[str, int] = {}
     for fu in layout.furniture:
-        variants = 2
-        key = f"{fu.material}{int(rng.integers(0, variants))}"
+        key = f"{fu.material}{int(rng.integers(0, 2))}"  # two texture variants per furniture material
         materials.setdefault(f"furn_{key}", fu.material)
-        pool[key] = 1
         o = new(fu.category, fu.region_id, f"furn_{key}")
         y_floor = layout.room(fu.region_id).y_floor
         for b in fu.boxes:
