@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from slamformer.layers import Block
+from slamformer.layers import Block, maybe_checkpoint
 from slamformer.masks import FrameMask
 
 
@@ -36,11 +36,6 @@ class Decoder(nn.ModuleList):
     def num_global_blocks(self) -> int:
         return len(self) // 2
 
-    def _run(self, blk, *args):
-        if self.grad_checkpointing and torch.is_grad_enabled():
-            return torch.utils.checkpoint.checkpoint(blk, *args, use_reentrant=False)
-        return blk(*args)
-
     def pairs(self):
         """(frame block, global block) pairs, in order."""
         blocks = list(self)  # (slicing a ModuleList would construct another Decoder)
@@ -51,8 +46,8 @@ class Decoder(nn.ModuleList):
         B, N, P, C = tokens.shape
         x = tokens
         for frame_blk, global_blk in self.pairs():
-            frame_out = self._run(frame_blk, x.reshape(B * N, P, C), rope)
-            x = self._run(global_blk, frame_out.reshape(B, N * P, C), rope, mask)
+            frame_out = maybe_checkpoint(frame_blk, x.reshape(B * N, P, C), rope, enabled=self.grad_checkpointing)
+            x = maybe_checkpoint(global_blk, frame_out.reshape(B, N * P, C), rope, mask, enabled=self.grad_checkpointing)
         return torch.cat([frame_out.reshape(B, N, P, C), x.reshape(B, N, P, C)], dim=-1)
 
     def forward_cached(self, tokens: torch.Tensor, rope, past: list | None):

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from slamformer.layers import Block, PatchEmbed
+from slamformer.layers import Block, PatchEmbed, maybe_checkpoint
 
 
 class DinoVisionTransformer(nn.Module):
@@ -61,9 +61,6 @@ class DinoVisionTransformer(nn.Module):
         x = x + self.position_embedding(H // self.patch_size, W // self.patch_size, x.dtype)
         x = torch.cat([x[:, :1], self.register_tokens.expand(B, -1, -1).to(x.dtype), x[:, 1:]], dim=1)
         for blk in self.blocks:
-            if self.grad_checkpointing and torch.is_grad_enabled():
-                x = torch.utils.checkpoint.checkpoint(blk, x, use_reentrant=False)
-            else:
-                x = blk(x)
+            x = maybe_checkpoint(blk, x, enabled=self.grad_checkpointing)
         x = self.norm(x)
         return x[:, 1 + self.num_register_tokens:]

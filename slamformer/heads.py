@@ -16,18 +16,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from slamformer.layers import Block
+from slamformer.layers import Block, maybe_checkpoint
 
 
 def no_autocast(device: torch.device):
     """Disable autocast on `device` (meta tensors, used for shape checks, have no autocast)."""
     return torch.autocast(device_type="cpu" if device.type == "meta" else device.type, enabled=False)
-
-
-def _maybe_checkpoint(fn, *args, enabled: bool):
-    if enabled and torch.is_grad_enabled():
-        return torch.utils.checkpoint.checkpoint(fn, *args, use_reentrant=False)
-    return fn(*args)
 
 
 class TransformerDecoder(nn.Module):
@@ -43,7 +37,7 @@ class TransformerDecoder(nn.Module):
         """x (frames, P, in_dim) -> (frames, P, out_dim); attention within each frame."""
         x = self.projects(x)
         for blk in self.blocks:
-            x = _maybe_checkpoint(blk, x, rope, enabled=self.grad_checkpointing)
+            x = maybe_checkpoint(blk, x, rope, enabled=self.grad_checkpointing)
         return self.linear_out(x)
 
 
@@ -124,10 +118,10 @@ class ConvPointHead(nn.Module):
         H, W = grid_h * self.patch_size, grid_w * self.patch_size
         x = tokens.transpose(1, 2).reshape(tokens.shape[0], -1, grid_h, grid_w)
         for block in self.upsample_blocks:
-            x = _maybe_checkpoint(block, self._with_uv(x, W / H), enabled=self.grad_checkpointing)
+            x = maybe_checkpoint(block, self._with_uv(x, W / H), enabled=self.grad_checkpointing)
         x = F.interpolate(x, (H, W), mode="bilinear", align_corners=False)
         x = self._with_uv(x, W / H)
-        return tuple(_maybe_checkpoint(b, x, enabled=self.grad_checkpointing) for b in self.output_block)
+        return tuple(maybe_checkpoint(b, x, enabled=self.grad_checkpointing) for b in self.output_block)
 
 
 class ResMlpBlock(nn.Module):

@@ -14,6 +14,14 @@ from slamformer.layers.layer_scale import LayerScale
 from slamformer.layers.mlp import Mlp
 
 
+def maybe_checkpoint(fn, *args, enabled: bool):
+    """fn(*args), recomputed in backward instead of storing activations when `enabled` and
+    gradients are on (the grad-checkpointing switch of the encoder, decoder and heads)."""
+    if enabled and torch.is_grad_enabled():
+        return torch.utils.checkpoint.checkpoint(fn, *args, use_reentrant=False)
+    return fn(*args)
+
+
 class Block(nn.Module):
     def __init__(self, dim: int, num_heads: int, mlp_ratio: float = 4.0, qkv_bias: bool = True,
                  qk_norm: bool = False, init_values: float | None = None, norm_eps: float = 1e-6) -> None:
