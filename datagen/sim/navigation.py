@@ -61,6 +61,9 @@ _OPPOSITE = np.array([1, 0, 3, 2, 7, 6, 5, 4])
 _DIR_OF_STEP = np.full(9, -1, dtype=np.int64)
 for _d, (_dx, _dz) in enumerate(_DIRS):
     _DIR_OF_STEP[(_dx + 1) * 3 + (_dz + 1)] = _d
+# diagonal direction d (4..7) -> the orthogonal directions of its x step and its z step
+_DIAG_ORTHO = {_d: (int(_DIR_OF_STEP[(_DIRS[_d, 0] + 1) * 3 + 1]), int(_DIR_OF_STEP[3 + _DIRS[_d, 1] + 1]))
+               for _d in range(4, 8)}
 _SSSP_CACHE = 8  # single-source results kept (trajectories query many goals from one start)
 _FLOOR_BIN = 0.1  # metres: height histogram bin for finding floors
 _MIN_FLOOR_AREA = 1.0  # m^2: a floor level is at least this large (or the largest flat area)
@@ -143,9 +146,7 @@ def _links(grid: GridSpec, col, y, ceiling, max_climb: float, agent_height: floa
         back = np.where(j >= 0, nb[np.clip(j, 0, S - 1), _OPPOSITE[d]], -1)
         nb[:, d] = np.where(back == idx_all, j, -1)
     for d in range(4, 8):
-        dx, dz = _DIRS[d]
-        ex = int(_DIR_OF_STEP[(dx + 1) * 3 + 1])
-        ez = int(_DIR_OF_STEP[3 + (dz + 1)])
+        ex, ez = _DIAG_ORTHO[d]
         b, c = nb[:, ex], nb[:, ez]
         via_b = np.where(b >= 0, nb[np.clip(b, 0, S - 1), ez], -1)
         via_c = np.where(c >= 0, nb[np.clip(c, 0, S - 1), ex], -1)
@@ -183,8 +184,7 @@ def _restricted_links(nb: np.ndarray, keep: np.ndarray, surfaces: Surfaces, nav:
     sub = nb[sel].astype(np.int64)
     out = np.where(sub >= 0, renumber[np.clip(sub, 0, None)], -1)
     for d in range(4, 8):
-        dx, dz = _DIRS[d]
-        ex, ez = int(_DIR_OF_STEP[(dx + 1) * 3 + 1]), int(_DIR_OF_STEP[3 + (dz + 1)])
+        ex, ez = _DIAG_ORTHO[d]
         out[:, d] = np.where((out[:, ex] >= 0) & (out[:, ez] >= 0), out[:, d], -1)
     return out.astype(np.int32)
 
@@ -441,8 +441,11 @@ class NavGrid:
         """Index into `floor_heights` of the floor level at or below point (within a climb)."""
         if self.num_floors == 0:
             return -1
-        y = float(np.asarray(point, np.float64)[1])
-        return int(max(0, np.searchsorted(self.floor_heights, y + self.nav.agent_max_climb, side="right") - 1))
+        return int(self._floor_of_heights(float(np.asarray(point, np.float64)[1])))
+
+    def _floor_of_heights(self, y):
+        """floor_index for heights y (vectorised); needs num_floors > 0."""
+        return np.maximum(np.searchsorted(self.floor_heights, y + self.nav.agent_max_climb, side="right") - 1, 0)
 
     def stats(self) -> dict:
         return {
@@ -621,8 +624,7 @@ class NavGrid:
         s = self.surfaces
         sel = np.ones(len(s.col), dtype=bool)
         if floor_index is not None and self.num_floors:
-            lv = np.clip(np.searchsorted(self.floor_heights, s.y + self.nav.agent_max_climb, side="right") - 1, 0, None)
-            sel = lv == floor_index
+            sel = self._floor_of_heights(s.y) == floor_index
         ix, iz = np.divmod(s.col, self.grid.nz)
         walk = sel & ~self.nav_mask
         img[iz[walk], ix[walk]] = 128
