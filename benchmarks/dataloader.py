@@ -102,10 +102,8 @@ def gpu_frames_per_s(size: tuple[int, int]) -> dict:
     count = {n: sum(p.numel() for p in c.parameters()) for n, c in m.named_children()}
     enc = count.get("encoder", 0)
     trained = sum(v for k, v in count.items() if k != "encoder")
-    tokens = m.tokens_per_frame((size[1], size[0])) if hasattr(m, "tokens_per_frame") else (size[0] // 14) * (size[1] // 14)
-    cfg = m.config if hasattr(m, "config") else None
-    dim = getattr(cfg, "dim", 1024)
-    depth = getattr(cfg, "depth", 36)
+    tokens = m.tokens_per_frame((size[1], size[0]))
+    dim, depth = m.config.dim, m.config.depth
     linear = tokens * 2 * (enc + 3 * trained * 2.5)
     # global attention: half the decoder layers, QK^T and AV (4 L^2 d per layer, forward) over
     # all N frames' tokens, x3 for fwd+bwd, in 2.5 mode-equivalents; per frame: / N.
