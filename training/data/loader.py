@@ -27,7 +27,7 @@ from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_in
 
 from datagen.shards import read_manifest, shard_paths
 
-from .augment import allocate_views, augment_views, choose_resolution
+from .augment import VIEW_ARRAYS, allocate_views, augment_views, choose_resolution
 from .config import DataConfig, SourceConfig, check_data_config
 from .mixing import BatchPlan, epoch_plan, num_batches, rank_batches
 from .reader import (SequenceRecord, ShardReader, decode_view_sets, group_sequences, index_shards, index_source,
@@ -35,7 +35,7 @@ from .reader import (SequenceRecord, ShardReader, decode_view_sets, group_sequen
 
 log = logging.getLogger(__name__)
 
-ARRAY_KEYS = ("images", "depth", "valid", "K", "cam2world", "local_points", "world_points")
+ARRAY_KEYS = tuple(VIEW_ARRAYS)  # the per-view arrays of a batch, as `augment` allocates them
 
 
 def collate(arrays: dict[str, np.ndarray], meta: list[dict], global_index: int) -> dict[str, Any]:
