@@ -152,30 +152,28 @@ def _insert_look_arounds(eye, floor, s, yaw, pitch, roll, cfg: TrajectoryConfig,
     if not positions:
         return eye, floor, s, yaw, pitch, roll, np.zeros(len(eye), bool)
     stops = np.searchsorted(s, positions)
-    pieces = {k: [] for k in ("eye", "floor", "s", "yaw", "pitch", "roll", "look")}
+    track = {"eye": eye, "floor": floor, "s": s, "yaw": yaw, "pitch": pitch, "roll": roll}
+    pieces = {k: [] for k in (*track, "look")}
     prev = 0
     for i in stops:
         i = int(min(i, len(s) - 1))
-        for k, a in (("eye", eye), ("floor", floor), ("s", s), ("yaw", yaw), ("pitch", pitch), ("roll", roll)):
+        for k, a in track.items():
             pieces[k].append(a[prev:i + 1])
         pieces["look"].append(np.zeros(i + 1 - prev, bool))
         amp = np.radians(cfg.look_around_yaw_deg) * rng.uniform(0.5, 1.0) * rng.choice([-1.0, 1.0])
         m = max(2, int(np.ceil(abs(np.degrees(amp)) / cfg.look_around_step_deg)))
         sweep = amp * np.concatenate([np.arange(1, m + 1), np.arange(m - 1, 0, -1)]) / m
-        k = len(sweep)
-        pieces["eye"].append(np.repeat(eye[i:i + 1], k, axis=0))
-        pieces["floor"].append(np.repeat(floor[i:i + 1], k, axis=0))
-        pieces["s"].append(np.full(k, s[i]))
+        # the camera stands still at pose i (position, floor point, arc length, pitch) and turns
+        for k in ("eye", "floor", "s", "pitch"):
+            pieces[k].append(np.repeat(track[k][i:i + 1], len(sweep), axis=0))
         pieces["yaw"].append(yaw[i] + sweep)
-        pieces["pitch"].append(np.full(k, pitch[i]))
-        pieces["roll"].append(np.zeros(k))
-        pieces["look"].append(np.ones(k, bool))
+        pieces["roll"].append(np.zeros(len(sweep)))
+        pieces["look"].append(np.ones(len(sweep), bool))
         prev = i + 1
-    for k, a in (("eye", eye), ("floor", floor), ("s", s), ("yaw", yaw), ("pitch", pitch), ("roll", roll)):
+    for k, a in track.items():
         pieces[k].append(a[prev:])
     pieces["look"].append(np.zeros(len(s) - prev, bool))
-    out = {k: np.concatenate(v, axis=0) for k, v in pieces.items()}
-    return out["eye"], out["floor"], out["s"], out["yaw"], out["pitch"], out["roll"], out["look"]
+    return tuple(np.concatenate(pieces[k], axis=0) for k in (*track, "look"))
 
 
 def select_keyframes(cam2world: np.ndarray, translation_m: float, rotation_deg: float) -> np.ndarray:
