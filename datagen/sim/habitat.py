@@ -66,6 +66,11 @@ def _write_y_up_dataset_config(directory: Path) -> Path:
     return path
 
 
+def _sensor_geometry(crop: CenteredCrop) -> tuple:
+    """What the sensors are configured with: a change of it needs a reconfigure."""
+    return crop.render_width, crop.render_height, round(crop.hfov_deg, 9)
+
+
 class HabitatSimulator(Simulator):
     """habitat-sim behind the Simulator interface.
 
@@ -232,8 +237,7 @@ class HabitatSimulator(Simulator):
             cam2world = check_pose(cam2world)
         except ValueError as exc:
             raise SimulatorError(f"render: {exc}") from exc
-        key = (crop.render_width, crop.render_height, round(crop.hfov_deg, 9))
-        if self._crop is None or key != (self._crop.render_width, self._crop.render_height, round(self._crop.hfov_deg, 9)):
+        if self._crop is None or _sensor_geometry(crop) != _sensor_geometry(self._crop):
             # Sensors are fixed at configuration time; a new camera geometry needs a reconfigure.
             self._sim.reconfigure(self._make_config(crop))
             self._ensure_navmesh()
