@@ -31,7 +31,7 @@ from .augment import VIEW_ARRAYS, allocate_views, augment_views, choose_resoluti
 from .config import DataConfig, SourceConfig, check_data_config
 from .mixing import BatchPlan, epoch_plan, num_batches, rank_batches
 from .reader import (SequenceRecord, ShardReader, decode_view_sets, group_sequences, index_shards, index_source,
-                     manifest_metric, sample_view_sets)
+                     resolve_metric, sample_view_sets)
 
 log = logging.getLogger(__name__)
 
@@ -197,16 +197,6 @@ def source_urls(src: SourceConfig) -> list[str]:
     return urls
 
 
-def _source_metric(src: SourceConfig) -> bool:
-    if src.metric is not None:
-        return bool(src.metric)
-    for folder in src.paths:
-        m = manifest_metric(read_manifest(folder))
-        if m is not None:
-            return m
-    return True
-
-
 class _StreamDataset(IterableDataset):
     """Each worker streams its share of every source's shards, mixes the sources by weight and
     emits whole batches at one resolution each."""
@@ -216,7 +206,8 @@ class _StreamDataset(IterableDataset):
         self.cfg, self.rank, self.world_size, self.epoch = cfg, rank, world_size, epoch
         self.batch_size, self.seed, self.batches_per_rank = batch_size, seed, batches_per_rank
         self.urls = [source_urls(s) for s in cfg.sources]
-        self.metric = [_source_metric(s) for s in cfg.sources]
+        # Lazily: a source whose config sets `metric` reads no manifest.
+        self.metric = [resolve_metric(s.metric, (read_manifest(f) for f in s.paths)) for s in cfg.sources]
         total = sum(s.samples_per_epoch for s in cfg.sources)
         w = np.array([s.samples_per_epoch if total else s.weight for s in cfg.sources], dtype=np.float64)
         if (w < 0).any() or w.sum() <= 0:

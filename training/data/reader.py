@@ -56,6 +56,18 @@ def manifest_metric(manifest: dict) -> bool | None:
     return None
 
 
+def resolve_metric(override: bool | None, manifests: Iterable[dict]) -> bool:
+    """A source's metric flag: the config's `metric` when set, else the first flag the
+    manifests carry, else True (our generated data is metric unless marked)."""
+    if override is not None:
+        return bool(override)
+    for manifest in manifests:
+        flag = manifest_metric(manifest)
+        if flag is not None:
+            return flag
+    return True
+
+
 def index_source(cfg: SourceConfig) -> list[SequenceRecord]:
     """All usable sequences of a source's dataset folders, in manifest order.
 
@@ -68,8 +80,7 @@ def index_source(cfg: SourceConfig) -> list[SequenceRecord]:
     for folder in cfg.paths:
         folder = Path(folder)
         manifest = read_manifest(folder)
-        metric = cfg.metric if cfg.metric is not None else manifest_metric(manifest)
-        metric = True if metric is None else metric  # our generated data is metric unless marked
+        metric = resolve_metric(cfg.metric, [manifest])
         for seq in manifest["sequences"]:
             shard = folder / SHARD_DIR / seq["shard"]
             if not shard.is_file():
@@ -78,7 +89,7 @@ def index_source(cfg: SourceConfig) -> list[SequenceRecord]:
             if n < cfg.num_views:
                 short += 1
                 continue
-            records.append(SequenceRecord(cfg.name, str(seq["id"]), str(shard), n, bool(metric)))
+            records.append(SequenceRecord(cfg.name, str(seq["id"]), str(shard), n, metric))
     if short:
         log.warning("source '%s': %d sequence(s) shorter than num_views=%d left out", cfg.name, short, cfg.num_views)
     if not records:
