@@ -12,7 +12,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
-import json
 import platform
 import sys
 import tempfile
@@ -27,6 +26,7 @@ sys.path.insert(0, str(REPO))
 from datagen.scenes.layout import PRESETS  # noqa: E402
 from datagen.scenes.procedural import generate  # noqa: E402
 from datagen.scenes.semantic import RegionLookup  # noqa: E402
+from slamformer.core.io import atomic_write_json, atomic_write_text  # noqa: E402
 
 
 def main() -> None:
@@ -63,14 +63,14 @@ def main() -> None:
            "texture_size": args.texture_size, "presets": rows}
     res = REPO / "benchmarks" / "results"
     res.mkdir(parents=True, exist_ok=True)
-    (res / "scenes.json").write_text(json.dumps(out, indent=1) + "\n")
+    atomic_write_json(res / "scenes.json", out, indent=1)
     cols = ["gen_s", "triangles", "glb_mb", "semantic_glb_mb", "regions", "floors", "route_estimate_m",
             "lookup_load_s", "lookup_query_us"]
     lines = [f"# Procedural scenes ({args.seeds} seeds per preset, {args.texture_size} px textures, {platform.machine()}, "
              f"{os.cpu_count()} CPUs)", "", "| preset | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for preset, r in rows.items():
         lines.append(f"| {preset} | " + " | ".join(f"{r[c]['min']:g}-{r[c]['max']:g}" for c in cols) + " |")
-    (res / "scenes.md").write_text("\n".join(lines) + "\n")
+    atomic_write_text(res / "scenes.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
