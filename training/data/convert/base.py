@@ -623,14 +623,11 @@ def convert(converter: Converter, out: str | os.PathLike, workers: int = 1, shar
     out.mkdir(parents=True, exist_ok=True)
     specs, skipped = converter.list_sequences()
     ids = [s.sequence_id for s in specs]
-    dupes = sorted({i for i in ids if ids.count(i) > 1})
+    dupes = sorted(i for i, n in Counter(ids).items() if n > 1)
     if dupes:
         raise ConvertError(f"{converter.root}: sequence ids collide after sanitising: {dupes[:5]}")
     if limit_scenes is not None and limit_scenes >= 0:
-        scenes: list[str] = []
-        for s in specs:
-            if s.scene_id not in scenes:
-                scenes.append(s.scene_id)
+        scenes = list(dict.fromkeys(s.scene_id for s in specs))  # first-seen order
         keep = set(scenes[:limit_scenes])
         specs = [s for s in specs if s.scene_id in keep]
     options = dict(resolved_options or {})
