@@ -70,11 +70,8 @@ def sample_main_island(sim, n: int, rng: np.random.Generator) -> np.ndarray:
     say which that is (the builtin NavGrid numbers islands by area); otherwise anywhere.
     Furniture tops and other small islands cannot reach anything, so they waste queries."""
     navgrid = getattr(sim, "navgrid", None)
-    if navgrid is not None and getattr(navgrid, "num_islands", 0) > 0:
-        try:
-            return navgrid.sample_navigable(n, rng, island_index=0)
-        except TypeError:
-            pass
+    if navgrid is not None and navgrid.num_islands > 0:
+        return navgrid.sample_navigable(n, rng, island_index=0)
     return sim.sample_navigable(n, rng)
 
 
