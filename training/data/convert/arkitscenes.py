@@ -47,6 +47,23 @@ def collection_to_overlap(collection, order: dict[int, int]) -> list[tuple[int, 
     return sorted(out)
 
 
+def metadata_overlap(meta: dict, order_src: list[int]) -> list[tuple[int, int, float]] | None:
+    """The scene's `image_collection` as overlap in stored positions (frames stored in
+    `order_src` order), or None when the metadata has no collection."""
+    coll = meta.get("image_collection")
+    if coll is None:
+        return None
+    return collection_to_overlap(coll, {src: p for p, src in enumerate(order_src)})
+
+
+def metadata_intrinsics(meta: dict, i: int, path: Path) -> tuple[np.ndarray, tuple[int, int] | None]:
+    """(K, K_size) of source frame i of a scene metadata file; BadScene naming `path`."""
+    try:
+        return intrinsics_from_array(meta["intrinsics"][i])
+    except ValueError as exc:
+        raise BadScene(f"{path}: {exc}") from None
+
+
 def load_scene_metadata(path: Path) -> dict:
     meta = load_npz(path, allow_pickle=True)
     missing = [k for k in ("images", "intrinsics", "trajectories") if k not in meta]
@@ -93,23 +110,16 @@ class ARKitScenesConverter(Converter):
         return list_metadata_scenes(self._base(), "ARKitScenes", self.name)
 
     def _frame(self, d: Path, stem: str, K, K_size, T) -> FrameRef:
+        timed, t, _ = _time_key(stem)
         return FrameRef(stem, d / self.rgb_dir / f"{stem}.jpg", d / self.depth_dir / f"{stem}.png", K=K, K_size=K_size,
-                        cam2world=T, timestamp=_time_key(stem)[1] if _time_key(stem)[0] == 0 else None,
-                        camera_file=d / "new_scene_metadata.npz")
+                        cam2world=T, timestamp=t if timed == 0 else None, camera_file=d / "new_scene_metadata.npz")
 
     def open_sequence(self, spec: SequenceSpec) -> SequenceData:
         d = Path(spec.args["dir"])
-        meta = load_scene_metadata(d / "new_scene_metadata.npz")
+        meta_path = d / "new_scene_metadata.npz"
+        meta = load_scene_metadata(meta_path)
         stems = [strip_ext(n) for n in meta["images"]]
         order_src = sorted(range(len(stems)), key=lambda i: _time_key(stems[i]))
-        frames = []
-        for i in order_src:
-            try:
-                K, K_size = intrinsics_from_array(meta["intrinsics"][i])
-            except ValueError as exc:
-                raise BadScene(f"{d / 'new_scene_metadata.npz'}: {exc}") from None
-            frames.append(self._frame(d, stems[i], K, K_size, np.asarray(meta["trajectories"][i], np.float64)))
-        pos = {src: p for p, src in enumerate(order_src)}
-        coll = meta.get("image_collection")
-        overlap = collection_to_overlap(coll, pos) if coll is not None else None
-        return SequenceData(frames, overlap=overlap)
+        frames = [self._frame(d, stems[i], *metadata_intrinsics(meta, i, meta_path),
+                              np.asarray(meta["trajectories"][i], np.float64)) for i in order_src]
+        return SequenceData(frames, overlap=metadata_overlap(meta, order_src))

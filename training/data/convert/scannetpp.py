@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .arkitscenes import collection_to_overlap, list_metadata_scenes, load_scene_metadata
-from .base import BadScene, Converter, FrameRef, SequenceData, SequenceSpec, intrinsics_from_array, natural_key, strip_ext
+from .arkitscenes import list_metadata_scenes, load_scene_metadata, metadata_intrinsics, metadata_overlap
+from .base import Converter, FrameRef, SequenceData, SequenceSpec, natural_key, strip_ext
 
 
 def camera_group(stem: str) -> str:
@@ -37,20 +37,15 @@ class ScanNetPPConverter(Converter):
 
     def open_sequence(self, spec: SequenceSpec) -> SequenceData:
         d = Path(spec.args["dir"])
-        meta = load_scene_metadata(d / "new_scene_metadata.npz")
+        meta_path = d / "new_scene_metadata.npz"
+        meta = load_scene_metadata(meta_path)
         stems = [strip_ext(n) for n in meta["images"]]
         order_src = sorted(range(len(stems)), key=lambda i: natural_key(stems[i]))
         frames, groups = [], {}
         for p, i in enumerate(order_src):
-            try:
-                K, K_size = intrinsics_from_array(meta["intrinsics"][i])
-            except ValueError as exc:
-                raise BadScene(f"{d / 'new_scene_metadata.npz'}: {exc}") from None
+            K, K_size = metadata_intrinsics(meta, i, meta_path)
             frames.append(FrameRef(stems[i], d / "images" / f"{stems[i]}.jpg", d / "depth" / f"{stems[i]}.png", K=K,
                                    K_size=K_size, cam2world=np.asarray(meta["trajectories"][i], np.float64),
-                                   camera_file=d / "new_scene_metadata.npz"))
+                                   camera_file=meta_path))
             groups.setdefault(camera_group(stems[i]), []).append(p)
-        pos = {src: p for p, src in enumerate(order_src)}
-        coll = meta.get("image_collection")
-        overlap = collection_to_overlap(coll, pos) if coll is not None else None
-        return SequenceData(frames, overlap=overlap, frame_groups=groups)
+        return SequenceData(frames, overlap=metadata_overlap(meta, order_src), frame_groups=groups)
