@@ -138,7 +138,8 @@ def load_scene_folder(folder, split: Optional[str] = None) -> tuple[SceneDescrip
     elif sem_txt.is_file() or sem_glb.is_file():
         present, absent = (sem_txt, sem_glb) if sem_txt.is_file() else (sem_glb, sem_txt)
         warnings.append((str(absent), f"missing while {present.name} exists; semantics ignored"))
-    if navmesh.is_file() and navmesh.stat().st_size == 0:
+    has_navmesh = navmesh.is_file() and navmesh.stat().st_size > 0
+    if navmesh.is_file() and not has_navmesh:
         warnings.append((str(navmesh), "empty navmesh ignored"))
     has_sem = objects is not None
     split_dir = folder.parent
@@ -167,7 +168,7 @@ def load_scene_folder(folder, split: Optional[str] = None) -> tuple[SceneDescrip
     scene = SceneDescription(
         scene_id=sid, mesh_path=glb if glb.is_file() else basis,
         semantic_txt_path=sem_txt if has_sem else None, semantic_mesh_path=sem_glb if has_sem else None,
-        navmesh_path=navmesh if navmesh.is_file() and navmesh.stat().st_size > 0 else None, scene_dataset_config=config, category=category,
+        navmesh_path=navmesh if has_navmesh else None, scene_dataset_config=config, category=category,
         metadata=meta)
     return scene, warnings
 
