@@ -110,9 +110,9 @@ class ARKitScenesConverter(Converter):
         return list_metadata_scenes(self._base(), "ARKitScenes", self.name)
 
     def _frame(self, d: Path, stem: str, K, K_size, T) -> FrameRef:
-        timed, t, _ = _time_key(stem)
+        untimed, t, _ = _time_key(stem)  # (0, seconds, stem) or (1, natural key, stem)
         return FrameRef(stem, d / self.rgb_dir / f"{stem}.jpg", d / self.depth_dir / f"{stem}.png", K=K, K_size=K_size,
-                        cam2world=T, timestamp=t if timed == 0 else None, camera_file=d / "new_scene_metadata.npz")
+                        cam2world=T, timestamp=None if untimed else t, camera_file=d / "new_scene_metadata.npz")
 
     def open_sequence(self, spec: SequenceSpec) -> SequenceData:
         d = Path(spec.args["dir"])
