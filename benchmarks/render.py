@@ -1,7 +1,7 @@
 """Builtin-backend RGB + z-depth rendering speed (frames per second) on CPU.
 
-Scenes: a procedural multi-room scene (datagen.scenes.procedural when present, else a textured
-multi-room scene built here) and dense textured meshes of ~1 M and ~2 M triangles (tessellated
+Scenes: a procedural multi-room scene (datagen.scenes.procedural), a 128k-triangle textured
+multi-room scene built here, and dense textured meshes of ~1 M and ~2 M triangles (tessellated
 rooms with many textured parts, like HM3D's glb release). Resolutions 224x224 and 518x392,
 random camera poses inside the rooms, an off-centre principal point with fx != fy.
 
@@ -145,15 +145,6 @@ def _look(eye, fwd):
     return T
 
 
-def procedural_scene(out_dir: Path):
-    """(SceneDescription, name) from datagen.scenes.procedural, or None where it is absent."""
-    try:
-        from datagen.scenes.procedural import generate
-    except ImportError:
-        return None
-    return generate(0, out_dir), "procedural"
-
-
 def scene_poses(sim, n: int, seed: int) -> list[np.ndarray]:
     """Poses for a scene we did not build: navigable points + 1.5 m, else points in the bounds."""
     rng = np.random.default_rng(seed)
@@ -245,6 +236,7 @@ def main(argv=None) -> int:
     setup_logging(args.quiet, args.verbose)
 
     from datagen.scenes.base import SceneDescription
+    from datagen.scenes.procedural import generate
     from datagen.sim import open_scene
 
     results = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
@@ -253,16 +245,9 @@ def main(argv=None) -> int:
                "reference_fps_habitat_0.2.2_llvmpipe": REFERENCE_FPS, "scenes": []}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        scenes = []
-        proc = procedural_scene(tmp / "procedural")
-        if proc is not None:
-            desc, name = proc
-            with open_scene(desc) as sim:
-                n_faces = sim.mesh.num_faces
-                poses = scene_poses(sim, 20, seed=1)
-            scenes.append((name, desc.mesh_path, n_faces, poses, "128k"))
-        else:
-            log.warning("datagen.scenes.procedural is absent: only the built multi-room scenes are measured")
+        # (name, mesh, triangles, poses, reference); None: taken from the opened scene (the
+        # procedural scene's poses come from its navigation, so it is loaded once for both)
+        scenes = [("procedural", generate(0, tmp / "procedural").mesh_path, None, None, "128k")]
         # The habitat reference's small scene had 128k triangles: measure one of that size too.
         path = tmp / "multiroom-128k.glb"
         n_faces = build_dense_scene(path, 128_000, seed=1)
@@ -278,6 +263,8 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             with open_scene(SceneDescription(name, path)) as sim:
                 load_s = time.perf_counter() - t0
+                n_faces = sim.mesh.num_faces if n_faces is None else n_faces
+                poses = scene_poses(sim, 20, seed=1) if poses is None else poses
                 npz = tmp / f"{name}.npz"
                 np.savez(npz, **dataclasses.asdict(sim.mesh))  # workers skip the GLB decode
             entry = {"scene": name, "triangles": n_faces, "load_s": round(load_s, 2), "reference": ref_key, "results": {}}
