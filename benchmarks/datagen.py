@@ -26,6 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from datagen.shards import read_manifest  # noqa: E402
 from slamformer.core.io import atomic_write_json, atomic_write_text  # noqa: E402
 
 CONFIG = ROOT / "configs" / "datagen" / "procedural.yaml"
@@ -40,7 +41,7 @@ def _run(out: Path, cache: Path, width: int, height: int, workers: int) -> tuple
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wall = time.perf_counter() - t0
-    return wall, json.loads((out / "manifest.json").read_text())
+    return wall, read_manifest(out)
 
 
 def main() -> int:
