@@ -1,7 +1,8 @@
 """Multi-head self-attention with optional per-head q/k LayerNorm and 2D RoPE.
 
-`project_qkv` and `attend` are separate so the streaming path can insert cached keys/values
-between them: keys are cached after q/k-norm and RoPE, exactly what attention consumes.
+`forward_cached` is the streaming form: the new tokens' queries attend to cached keys/values
+plus their own, and their own are returned for the cache, after q/k-norm and RoPE (exactly
+what attention consumes).
 The masked variants (dense reference, FlexAttention, frame-block SDPA) live in
 `slamformer.masks`; this module only calls `FrameMask.attend`.
 """
@@ -54,3 +55,11 @@ class Attention(nn.Module):
         q, k, v = self.project_qkv(x, rope)
         o = scaled_dot_product_attention(q, k, v) if mask is None else mask.attend(q, k, v)
         return self.output(o)
+
+    def forward_cached(self, x: torch.Tensor, rope, past_k: torch.Tensor | None, past_v: torch.Tensor | None):
+        """x (B, L_new, C); past_k/v (B, heads, L_past, head_dim) or None -> (out (B, L_new, C),
+        k_new, v_new): x's own keys and values, to be appended to the cache by the caller."""
+        q, k, v = self.project_qkv(x, rope)
+        keys = k if past_k is None else torch.cat([past_k.to(k.dtype), k], dim=2)
+        values = v if past_v is None else torch.cat([past_v.to(v.dtype), v], dim=2)
+        return self.output(scaled_dot_product_attention(q, keys, values)), k, v

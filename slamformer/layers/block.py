@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from slamformer.layers.attention import Attention, scaled_dot_product_attention
+from slamformer.layers.attention import Attention
 from slamformer.layers.layer_scale import LayerScale
 from slamformer.layers.mlp import Mlp
 
@@ -44,10 +44,7 @@ class Block(nn.Module):
         Returns (x_out, k_new, v_new) where k_new/v_new are this call's own keys and values
         (after q/k-norm and RoPE), to be appended to the cache by the caller.
         """
-        q, k, v = self.attn.project_qkv(self.norm1(x), rope)
-        keys = k if past_k is None else torch.cat([past_k.to(k.dtype), k], dim=2)
-        values = v if past_v is None else torch.cat([past_v.to(v.dtype), v], dim=2)
-        o = scaled_dot_product_attention(q, keys, values)
-        x = x + self.ls1(self.attn.output(o))
+        o, k, v = self.attn.forward_cached(self.norm1(x), rope, past_k, past_v)
+        x = x + self.ls1(o)
         x = x + self.ls2(self.mlp(self.norm2(x)))
         return x, k, v
