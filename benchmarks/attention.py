@@ -88,8 +88,8 @@ class Case:
         self.rope = self.model.rope_tables((H, W), self.dev)
 
     def resolve(self, impl: str) -> str:
-        from slamformer.masks import default_impl
-        return default_impl(self.dev) if impl == "auto" else impl
+        from slamformer.masks import resolve_impl
+        return resolve_impl(impl, self.dev)
 
     def run(self, impl: str) -> None:
         import torch

@@ -135,3 +135,8 @@ class FrameMask:
 def default_impl(device: torch.device | str) -> str:
     """FlexAttention where it is compiled and fused (CUDA), frame-block SDPA elsewhere."""
     return "flex" if torch.device(device).type == "cuda" else "blocks"
+
+
+def resolve_impl(impl: str, device: torch.device | str) -> str:
+    """The executor a configured `impl` means on `device` ("auto": `default_impl`)."""
+    return default_impl(device) if impl == "auto" else impl

@@ -24,7 +24,7 @@ from slamformer.decoder import Decoder
 from slamformer.encoder import DinoVisionTransformer
 from slamformer.heads import CameraHead, ConvPointHead, LinearPts3d, TransformerDecoder, no_autocast
 from slamformer.layers import RotaryEmbedding2D, patch_positions
-from slamformer.masks import MODES, FrameMask, default_impl
+from slamformer.masks import MODES, FrameMask, resolve_impl
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -187,10 +187,6 @@ class SLAMFormer(nn.Module):
                       + camera_poses[:, :, None, None, :3, 3])
         return {"local_points": local_points, "conf": conf, "camera_poses": camera_poses, "points": points}
 
-    def _attn_impl(self, device, override: str | None) -> str:
-        impl = override or self.config.attn_impl
-        return default_impl(device) if impl == "auto" else impl
-
     # ------------------------------------------------------------------ forward
     def forward(self, images: torch.Tensor | None = None, mode: str = "causal",
                 map_tokens: torch.Tensor | None = None, image_size: tuple[int, int] | None = None,
@@ -229,7 +225,7 @@ class SLAMFormer(nn.Module):
             self._check_map_tokens(map_tokens, image_size, N)
             tokens = map_tokens[..., :C]
         P = tokens.shape[2]
-        mask = FrameMask(mode, N, P, split, self._attn_impl(tokens.device, attn_impl))
+        mask = FrameMask(mode, N, P, split, resolve_impl(attn_impl or self.config.attn_impl, tokens.device))
         rope = self.rope_tables(image_size, tokens.device)
         out_tokens = self.decoder(tokens, rope, mask)
         out = self.predict(out_tokens, image_size)
