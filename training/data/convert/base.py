@@ -52,7 +52,7 @@ import re
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -406,6 +406,20 @@ class Converter:
     def open_sequence(self, spec: SequenceSpec) -> SequenceData:
         """Frames of one sequence in stored order; raises BadScene when it cannot be read."""
         raise NotImplementedError
+
+    def folder_sequences(self, dirs: Iterable[Path], problem: Callable[[Path], str | None]
+                         ) -> tuple[list[SequenceSpec], list[dict]]:
+        """`list_sequences` for layouts with one sequence per folder: id `<name>-<folder>`, scene
+        id the folder name, args {"dir"}; a folder for which `problem` gives a reason is skipped."""
+        specs, skipped = [], []
+        for d in dirs:
+            sid = sanitize_id(f"{self.name}-{d.name}")
+            reason = problem(d)
+            if reason:
+                skipped.append({"scene_id": d.name, "sequence_id": sid, "reason": reason})
+            else:
+                specs.append(SequenceSpec(sid, d.name, dir_size(d), {"dir": str(d)}))
+        return specs, skipped
 
     def filter_depth(self, depth_m: np.ndarray) -> np.ndarray:
         """Layout-specific invalidation (MVS-Synth's far-depth cut); 0 = invalid."""

@@ -33,7 +33,7 @@ import numpy as np
 from slamformer.core.geometry import make_intrinsics
 
 from .base import (MISSING_FILE, MISSING_POSE, BAD_INTRINSICS, BadScene, Converter, ConvertError, FrameRef,
-                   SequenceData, SequenceSpec, dir_size, natural_key, sanitize_id, subdirs)
+                   SequenceData, SequenceSpec, natural_key, subdirs)
 
 RGB_EXTS = (".jpg", ".jpeg", ".png")
 DEPTH_EXTS = (".png", ".npy")
@@ -107,15 +107,12 @@ class FolderConverter(Converter):
             dirs = [d for d in subdirs(self.root) if _is_sequence(d)]
         if not dirs:
             raise ConvertError(f"{self.root}: no rgb/ folder here or in any sub-folder (see training/data/convert/folder.py)")
-        specs, skipped = [], []
-        for d in dirs:
+
+        def problem(d: Path) -> str | None:
             missing = [f for f in ("poses.txt", "intrinsics.txt") if not (d / f).is_file()]
-            if missing:
-                skipped.append({"scene_id": d.name, "sequence_id": sanitize_id(f"folder-{d.name}"),
-                                "reason": f"{d}: missing {', '.join(missing)}"})
-                continue
-            specs.append(SequenceSpec(sanitize_id(f"folder-{d.name}"), d.name, dir_size(d), {"dir": str(d)}))
-        return specs, skipped
+            return f"{d}: missing {', '.join(missing)}" if missing else None
+
+        return self.folder_sequences(dirs, problem)
 
     def open_sequence(self, spec: SequenceSpec) -> SequenceData:
         d = Path(spec.args["dir"])

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .base import BadScene, Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, dir_size, sanitize_id, subdirs
+from .base import BadScene, Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, subdirs
 
 
 class HM3DAuthorsConverter(Converter):
@@ -23,14 +23,8 @@ class HM3DAuthorsConverter(Converter):
         dirs = subdirs(self.root)
         if not dirs:
             raise ConvertError(f"{self.root}: no scene folders")
-        specs, skipped = [], []
-        for d in dirs:
-            sid = sanitize_id(f"hm3d_authors-{d.name}")
-            if not any(p.stem.isdigit() for p in d.glob("*.npz")):
-                skipped.append({"scene_id": d.name, "sequence_id": sid, "reason": f"{d}: no <id>.npz camera files"})
-                continue
-            specs.append(SequenceSpec(sid, d.name, dir_size(d), {"dir": str(d)}))
-        return specs, skipped
+        return self.folder_sequences(dirs, lambda d: None if any(p.stem.isdigit() for p in d.glob("*.npz"))
+                                     else f"{d}: no <id>.npz camera files")
 
     def open_sequence(self, spec: SequenceSpec) -> SequenceData:
         d = Path(spec.args["dir"])

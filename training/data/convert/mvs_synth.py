@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, dir_size, jpg_stems, sanitize_id, subdirs
+from .base import Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, jpg_stems, subdirs
 
 MAX_DEPTH = 1000.0
 PERCENTILE = 98.0
@@ -41,15 +41,12 @@ class MVSSynthConverter(Converter):
         scenes = subdirs(self.root)
         if not scenes:
             raise ConvertError(f"{self.root}: no scene folders")
-        specs, skipped = [], []
-        for d in scenes:
-            sid = sanitize_id(f"mvs_synth-{d.name}")
+
+        def problem(d: Path) -> str | None:
             missing = [s for s in ("rgb", "depth", "cam") if not (d / s).is_dir()]
-            if missing:
-                skipped.append({"scene_id": d.name, "sequence_id": sid, "reason": f"{d}: missing {', '.join(missing)}/"})
-                continue
-            specs.append(SequenceSpec(sid, d.name, dir_size(d), {"dir": str(d)}))
-        return specs, skipped
+            return f"{d}: missing {', '.join(missing)}/" if missing else None
+
+        return self.folder_sequences(scenes, problem)
 
     def open_sequence(self, spec: SequenceSpec) -> SequenceData:
         d = Path(spec.args["dir"])

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .base import (BadScene, Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, dir_size, load_npz,
-                   natural_key, sanitize_id, strip_ext, subdirs)
+from .base import (BadScene, Converter, ConvertError, FrameRef, SequenceData, SequenceSpec, load_npz,
+                   natural_key, strip_ext, subdirs)
 
 SPLIT_DIRS = {"train": "scans_train", "test": "scans_test", "val": "scans_test"}
 
@@ -26,14 +26,8 @@ class ScanNetConverter(Converter):
         base = self.root / SPLIT_DIRS.get(self.split, self.split)
         if not base.is_dir():
             raise ConvertError(f"{base}: missing (ScanNet split folder for --split {self.split})")
-        specs, skipped = [], []
-        for d in subdirs(base):
-            sid = sanitize_id(f"scannet-{d.name}")
-            if not (d / "new_scene_metadata.npz").is_file():
-                skipped.append({"scene_id": d.name, "sequence_id": sid, "reason": f"{d / 'new_scene_metadata.npz'}: missing"})
-                continue
-            specs.append(SequenceSpec(sid, d.name, dir_size(d), {"dir": str(d)}))
-        return specs, skipped
+        return self.folder_sequences(subdirs(base), lambda d: None if (d / "new_scene_metadata.npz").is_file()
+                                     else f"{d / 'new_scene_metadata.npz'}: missing")
 
     def open_sequence(self, spec: SequenceSpec) -> SequenceData:
         d = Path(spec.args["dir"])

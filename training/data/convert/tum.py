@@ -31,7 +31,7 @@ import numpy as np
 from slamformer.core.geometry import make_intrinsics, make_pose, quat_xyzw_to_matrix
 
 from .base import (MISSING_FILE, MISSING_POSE, BadScene, Converter, ConvertError, FrameRef, SequenceData,
-                   SequenceSpec, dir_size, sanitize_id, subdirs)
+                   SequenceSpec, subdirs)
 
 TUM_INTRINSICS = {
     "freiburg1": (517.3, 516.5, 318.6, 255.3),
@@ -105,18 +105,16 @@ class TUMConverter(Converter):
         if not dirs:
             raise ConvertError(f"{self.root}: no rgb.txt here or in any sub-folder (not a TUM RGB-D sequence)")
         self._intrinsics("")  # validate --intrinsics early
-        specs, skipped = [], []
-        for d in dirs:
-            sid = sanitize_id(f"tum-{d.name}")
+
+        def problem(d: Path) -> str | None:
             missing = [f for f in ("depth.txt", "groundtruth.txt") if not (d / f).is_file()]
             if missing:
-                skipped.append({"scene_id": d.name, "sequence_id": sid, "reason": f"{d}: missing {', '.join(missing)}"})
-            elif self._intrinsics(d.name) is None:
-                skipped.append({"scene_id": d.name, "sequence_id": sid,
-                                "reason": f"{d}: no freiburg1/2/3 in the name: pass --intrinsics 'fx fy cx cy'"})
-            else:
-                specs.append(SequenceSpec(sid, d.name, dir_size(d), {"dir": str(d)}))
-        return specs, skipped
+                return f"{d}: missing {', '.join(missing)}"
+            if self._intrinsics(d.name) is None:
+                return f"{d}: no freiburg1/2/3 in the name: pass --intrinsics 'fx fy cx cy'"
+            return None
+
+        return self.folder_sequences(dirs, problem)
 
     def open_sequence(self, spec: SequenceSpec) -> SequenceData:
         d = Path(spec.args["dir"])
