@@ -39,11 +39,11 @@ class RenderMesh:
 
     vertices (V, 3) float32 world frame; faces (F, 3) int32; vertex_colors (V, 3) uint8;
     face_colors (F, 3) uint8;
-    face_material (F,) int32 into the material arrays: material_kind (M,) int32,
-    material_texture (M,) int32 texture index (-1 for none), material_factor (M, 3) float32 in
-    [0, 1]; face_attr (F, 8) float32: the three corners' UVs (u0 v0 u1 v1 u2 v2, zeros where
-    untextured), the level-0 texel density in texels per metre, the material id; packed into one
-    32-byte record because the shading kernel's cost is its random reads per hit triangle;
+    materials: material_kind (M,) int32, material_texture (M,) int32 texture index (-1 for none),
+    material_factor (M, 3) float32 in [0, 1]; face_attr (F, 8) float32: the three corners' UVs
+    (u0 v0 u1 v1 u2 v2, zeros where untextured), the level-0 texel density in texels per metre,
+    the material id (`face_material`); packed into one 32-byte record because the shading
+    kernel's cost is its random reads per hit triangle;
     textures with mip levels: tex_data flat uint8 RGB, tex_offset (T, L) int64 into it,
     tex_width / tex_height (T, L) int32 per level, tex_levels (T,) int32 level counts.
     """
@@ -52,7 +52,6 @@ class RenderMesh:
     faces: np.ndarray
     vertex_colors: np.ndarray
     face_colors: np.ndarray
-    face_material: np.ndarray
     material_kind: np.ndarray
     material_texture: np.ndarray
     material_factor: np.ndarray
@@ -66,6 +65,11 @@ class RenderMesh:
     @property
     def num_faces(self) -> int:
         return int(self.faces.shape[0])
+
+    @property
+    def face_material(self) -> np.ndarray:
+        """(F,) int32 material id of each face (stored in face_attr[:, 7])."""
+        return self.face_attr[:, 7].astype(np.int32)
 
     def to_trimesh(self):
         """The geometry alone as a trimesh.Trimesh (world frame), e.g. for navigation."""
@@ -164,7 +168,7 @@ def from_trimesh_scene(scene) -> RenderMesh:
 
     if isinstance(scene, trimesh.Trimesh):
         scene = trimesh.Scene(scene)
-    verts, faces, attrs, vcols, fcols, fmats = [], [], [], [], [], []
+    verts, faces, attrs, vcols, fcols = [], [], [], [], []
     kinds, tex_ids, factors = [], [], []
     textures: list[np.ndarray] = []
     tex_index_of: dict[int, int] = {}  # id(PIL image) -> texture index; parts often share one
@@ -202,7 +206,6 @@ def from_trimesh_scene(scene) -> RenderMesh:
         attrs.append(attr)
         vcols.append(vc if vc is not None else np.zeros((len(v), 3), np.uint8))
         fcols.append(fc if fc is not None else np.broadcast_to(factor, (len(f), 3)).astype(np.uint8))
-        fmats.append(np.full(len(f), mat_id, np.int32))
         n_vert += len(v)
     if not faces:
         raise ValueError("scene has no triangles")
@@ -225,7 +228,6 @@ def from_trimesh_scene(scene) -> RenderMesh:
         faces=np.ascontiguousarray(np.concatenate(faces)),
         vertex_colors=np.ascontiguousarray(np.concatenate(vcols)),
         face_colors=np.ascontiguousarray(np.concatenate(fcols)),
-        face_material=np.ascontiguousarray(np.concatenate(fmats)),
         material_kind=np.asarray(kinds, np.int32),
         material_texture=np.asarray(tex_ids, np.int32),
         material_factor=np.ascontiguousarray(np.stack(factors).astype(np.float32)),
