@@ -143,3 +143,18 @@ def test_stream_loader_over_folders_takes_the_manifest_metric_flag(dataset):
                      buckets=BucketConfig(resolutions=[[16, 16]], weights=[1.0], zoom_px=0))
     (batch,) = list(build_stream_loader(cfg, batch_size=2))
     assert batch["metric"].tolist() == [False, False]  # the fixture's manifest says source.metric = false
+
+
+def test_stream_loader_mixes_fixed_and_weighted_sources(tmp_path):
+    # One source with a fixed count and one with a weight share of data.samples_per_epoch: both
+    # must be streamed, and the epoch counts both (as the random-access plan does).
+    a = make_dataset(tmp_path / "a", {f"a-{i}": 5 for i in range(2)}, seqs_per_shard=1, H=16, W=16)
+    b = make_dataset(tmp_path / "b", {f"b-{i}": 5 for i in range(2)}, seqs_per_shard=1, H=16, W=16)
+    cfg = DataConfig(
+        sources=[SourceConfig(name="fixed", urls=[f"pipe:cat {p}" for p in shard_paths(a)], samples_per_epoch=8, num_views=3),
+                 SourceConfig(name="weighted", urls=[f"pipe:cat {p}" for p in shard_paths(b)], weight=1.0, num_views=3)],
+        samples_per_epoch=8, buckets=BucketConfig(resolutions=[[16, 16]], weights=[1.0], zoom_px=0))
+    batches = list(build_stream_loader(cfg, batch_size=2, num_workers=0, seed=5))
+    assert len(batches) == (8 + 8) // 2
+    sources = [s for bt in batches for s in bt["source"]]
+    assert sources.count("weighted") >= 2 and sources.count("fixed") >= 2

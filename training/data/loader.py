@@ -29,7 +29,7 @@ from datagen.shards import read_manifest, shard_paths
 
 from .augment import VIEW_ARRAYS, allocate_views, augment_views, choose_resolution
 from .config import DataConfig, SourceConfig, check_data_config
-from .mixing import BatchPlan, epoch_plan, num_batches, rank_batches
+from .mixing import BatchPlan, epoch_plan, expected_source_counts, num_batches, rank_batches
 from .reader import (SequenceRecord, ShardReader, decode_view_sets, group_sequences, index_shards, index_source,
                      resolve_metric, sample_view_sets)
 
@@ -208,11 +208,9 @@ class _StreamDataset(IterableDataset):
         self.urls = [source_urls(s) for s in cfg.sources]
         # Lazily: a source whose config sets `metric` reads no manifest.
         self.metric = [resolve_metric(s.metric, (read_manifest(f) for f in s.paths)) for s in cfg.sources]
-        total = sum(s.samples_per_epoch for s in cfg.sources)
-        w = np.array([s.samples_per_epoch if total else s.weight for s in cfg.sources], dtype=np.float64)
-        if (w < 0).any() or w.sum() <= 0:
-            raise ValueError("streamed sources need positive samples_per_epoch (all) or weights")
-        self.probs = w / w.sum()
+        # Fixed-count and weighted sources mix as in the random-access plan.
+        expected = expected_source_counts(cfg)
+        self.probs = expected / expected.sum()
 
     def _source_stream(self, si: int, worker: int, num_workers: int) -> Iterator[dict]:
         src = self.cfg.sources[si]
@@ -276,10 +274,10 @@ class _StreamDataset(IterableDataset):
 def build_stream_loader(cfg: DataConfig, *, rank: int = 0, world_size: int = 1, epoch: int = 0, batch_size: int = 1,
                         num_workers: int = 0, seed: int = 0) -> DataLoader:
     """A streaming loader over `urls` (and/or folders). The epoch length is
-    sum(samples_per_epoch) (or data.samples_per_epoch with weights) // (batch_size x world_size)
+    (the sources' samples_per_epoch + data.samples_per_epoch for weighted ones) // (batch_size x world_size)
     batches per rank; shards are split by (rank, worker) after a per-epoch shuffle."""
     _check_views(cfg)
-    total = sum(s.samples_per_epoch for s in cfg.sources) or cfg.samples_per_epoch
+    total = int(round(expected_source_counts(cfg).sum()))
     n = num_batches(total, batch_size, world_size)
     if n < 1:
         raise ValueError(f"epoch of {total} samples holds no full global batch of {batch_size} x {world_size}")

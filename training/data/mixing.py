@@ -52,11 +52,11 @@ class BatchPlan:
     draws: tuple[Draw, ...]
 
 
-def source_counts(cfg: DataConfig, rng: np.random.Generator) -> list[int]:
-    """Draws per source for one epoch."""
-    fixed = [s.samples_per_epoch > 0 for s in cfg.sources]
-    weighted = [i for i, s in enumerate(cfg.sources) if not fixed[i]]
-    counts = [s.samples_per_epoch if fixed[i] else 0 for i, s in enumerate(cfg.sources)]
+def expected_source_counts(cfg: DataConfig) -> np.ndarray:
+    """Expected draws per source in one epoch: a source's `samples_per_epoch` where set, and
+    `data.samples_per_epoch` shared by weight among the others."""
+    expected = np.array([max(s.samples_per_epoch, 0) for s in cfg.sources], dtype=np.float64)
+    weighted = [i for i, s in enumerate(cfg.sources) if s.samples_per_epoch <= 0]
     if weighted:
         w = np.array([cfg.sources[i].weight for i in weighted], dtype=np.float64)
         if cfg.samples_per_epoch <= 0:
@@ -64,7 +64,19 @@ def source_counts(cfg: DataConfig, rng: np.random.Generator) -> list[int]:
                              "data.samples_per_epoch is 0: set it (the number of weighted draws per epoch)")
         if (w < 0).any() or w.sum() <= 0:
             raise ValueError(f"sources {[cfg.sources[i].name for i in weighted]}: weights must be >= 0 with a positive sum")
-        for i, c in zip(weighted, rng.multinomial(cfg.samples_per_epoch, w / w.sum())):
+        expected[weighted] = cfg.samples_per_epoch * w / w.sum()
+    return expected
+
+
+def source_counts(cfg: DataConfig, rng: np.random.Generator) -> list[int]:
+    """Draws per source for one epoch: fixed counts as given, the weighted share drawn
+    multinomially around its expectation."""
+    expected = expected_source_counts(cfg)
+    counts = [int(s.samples_per_epoch) if s.samples_per_epoch > 0 else 0 for s in cfg.sources]
+    weighted = [i for i, s in enumerate(cfg.sources) if s.samples_per_epoch <= 0]
+    if weighted:
+        share = expected[weighted]
+        for i, c in zip(weighted, rng.multinomial(cfg.samples_per_epoch, share / share.sum())):
             counts[i] = int(c)
     return counts
 
