@@ -55,9 +55,22 @@ class ClearanceChecker:
         mesh = getattr(sim, "mesh", None)
         if mesh is not None and hasattr(mesh, "vertices") and hasattr(mesh, "faces"):
             return cls(mesh.vertices, mesh.faces)
-        from .sim.render_mesh import load_render_mesh
+        return cls.for_mesh_file(sim.scene.mesh_path)
 
-        mesh = load_render_mesh(sim.scene.mesh_path)
+    @classmethod
+    def for_mesh_file(cls, path) -> "ClearanceChecker":
+        """From a scene file's geometry alone (backends without an in-memory mesh, e.g. habitat).
+        Materials are skipped: decoding textures is wasted work here, and HM3D's `.basis.glb`
+        textures cannot be decoded outside habitat at all."""
+        import trimesh
+
+        try:
+            scene = trimesh.load(str(path), force="scene", skip_materials=True)
+        except Exception as exc:
+            raise ValueError(f"{path}: cannot read the scene geometry for clearance checks: {exc}") from exc
+        mesh = scene.to_mesh()
+        if len(mesh.faces) == 0:
+            raise ValueError(f"{path}: no triangles")
         return cls(mesh.vertices, mesh.faces)
 
     def clearance(self, point: np.ndarray) -> float:
