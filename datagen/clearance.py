@@ -68,7 +68,7 @@ class ClearanceChecker:
             scene = trimesh.load(str(path), force="scene", skip_materials=True)
         except Exception as exc:
             raise ValueError(f"{path}: cannot read the scene geometry for clearance checks: {exc}") from exc
-        mesh = scene.to_mesh()
+        mesh = trimesh.util.concatenate(scene.dump())  # world-frame geometry of every node
         if len(mesh.faces) == 0:
             raise ValueError(f"{path}: no triangles")
         return cls(mesh.vertices, mesh.faces)
