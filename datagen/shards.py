@@ -72,6 +72,15 @@ def split_key(key: str) -> tuple[str, int]:
     return seq, int(frame)
 
 
+def split_member(name: str) -> tuple[str, str]:
+    """Tar member name -> (sample key, member extension), as webdataset splits it: the
+    extension starts at the first dot after the last slash (`seq/000003.rgb.jpg` ->
+    (`seq/000003`, `rgb.jpg`))."""
+    head, slash, base = name.rpartition("/")
+    stem, _, ext = base.partition(".")
+    return head + slash + stem, ext
+
+
 def _to_jsonable(value: Any) -> Any:
     if isinstance(value, np.ndarray):
         return value.tolist()
@@ -241,9 +250,7 @@ def iter_shard(path: str | os.PathLike) -> Iterator[dict[str, Any]]:
             for member in tar:
                 if not member.isfile():
                     continue
-                base = member.name.rsplit("/", 1)
-                stem, _, ext = base[-1].partition(".")
-                key = (base[0] + "/" if len(base) > 1 else "") + stem
+                key, ext = split_member(member.name)
                 if current is None or current["__key__"] != key:
                     if current is not None:
                         yield current

@@ -25,7 +25,7 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 import webdataset as wds
 
-from datagen.shards import SHARD_DIR, DecodedFrame, ShardFormatError, decode_sample, read_manifest, sample_key, split_key
+from datagen.shards import SHARD_DIR, DecodedFrame, ShardFormatError, decode_sample, read_manifest, sample_key, split_key, split_member
 from slamformer.core.logs import progress
 
 from .config import SourceConfig
@@ -116,9 +116,8 @@ def index_tar(path: str | Path) -> dict[str, SequenceMembers]:
             for m in tar:
                 if not m.isfile():
                     continue
-                head, _, base = m.name.rpartition("/")
-                stem, _, ext = base.partition(".")
-                seq, idx = split_key(f"{head}/{stem}")
+                key, ext = split_member(m.name)
+                seq, idx = split_key(key)
                 frames.setdefault(seq, {}).setdefault(idx, {})[ext] = (m.offset_data, m.size)
     except (tarfile.TarError, OSError) as exc:
         raise ShardFormatError(f"{path}: not a readable tar shard: {exc}") from None
