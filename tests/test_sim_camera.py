@@ -9,7 +9,7 @@ import pytest
 
 from datagen.scenes.base import SceneDescription
 from datagen.sim import SimulatorError, open_scene
-from datagen.sim.camera import centered_crop_for, centered_intrinsics
+from datagen.sim.camera import cam2world_from_habitat, centered_crop_for, centered_intrinsics, habitat_agent_pose
 from slamformer.core.geometry import crop_intrinsics, make_intrinsics
 
 
@@ -47,6 +47,41 @@ def test_centered_crop_is_minimal_when_centred():
 def test_centered_crop_refuses_what_it_cannot_honour(K, match):
     with pytest.raises(ValueError, match=match):
         centered_crop_for(K, 64, 48)
+
+
+def _random_poses(n: int, seed: int) -> list[np.ndarray]:
+    """Non-identity rigid OpenCV cam2world poses (scipy draws the rotations)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    poses = []
+    for R in Rotation.random(n, random_state=seed).as_matrix():
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, rng.uniform(-5, 5, 3)
+        poses.append(T)
+    return poses
+
+
+@pytest.mark.parametrize("cam2world", _random_poses(8, seed=3))
+def test_habitat_agent_pose_puts_the_opengl_camera_on_the_opencv_axes(cam2world):
+    """habitat's camera looks along its -z with +y up: in the world, its -z must be the OpenCV
+    +z (forward) column, its -y the OpenCV +y (down) column, its x the same x; the position is
+    the camera centre. The quaternion is read back with scipy (x, y, z, w order)."""
+    from scipy.spatial.transform import Rotation
+
+    position, quat_xyzw = habitat_agent_pose(cam2world)
+    R_habitat = Rotation.from_quat(quat_xyzw).as_matrix()
+    np.testing.assert_allclose(position, cam2world[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(R_habitat @ [0, 0, -1], cam2world[:3, 2], atol=1e-9)
+    np.testing.assert_allclose(R_habitat @ [0, -1, 0], cam2world[:3, 1], atol=1e-9)
+    np.testing.assert_allclose(R_habitat @ [1, 0, 0], cam2world[:3, 0], atol=1e-9)
+    assert np.linalg.norm(quat_xyzw) == pytest.approx(1.0)
+    np.testing.assert_allclose(cam2world_from_habitat(position, quat_xyzw), cam2world, atol=1e-9)
+
+
+def test_habitat_agent_pose_refuses_a_non_rigid_pose():
+    with pytest.raises(ValueError, match="rigid"):
+        habitat_agent_pose(np.diag([1.0, 1.0, -1.0, 1.0]))
 
 
 def test_habitat_module_imports_without_habitat_sim():

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slamformer.core.geometry import make_intrinsics
+from slamformer.core.geometry import GL_TO_CV, make_intrinsics, matrix_to_quat_xyzw, quat_xyzw_to_matrix
 
 
 def check_intrinsics(K: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -31,6 +31,27 @@ def check_pose(cam2world: np.ndarray) -> np.ndarray:
     R = T[:3, :3]
     if not np.allclose(R.T @ R, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
         raise ValueError("cam2world is not a rigid transform (rotation must be orthonormal, det +1, last row 0 0 0 1)")
+    return T
+
+
+def habitat_agent_pose(cam2world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV camera-to-world (x right, y down, z forward) -> the habitat agent state that puts a
+    sensor at the agent's origin there: (position (3,), rotation quaternion (x, y, z, w)).
+
+    habitat's camera is OpenGL-like (y up, z back), so its axes in the world are the OpenCV
+    columns with y and z negated: R_habitat = R_cv @ diag(1, -1, -1) (a change of the camera's
+    own axes, hence on the right). The position is the camera centre, unchanged."""
+    T = check_pose(cam2world)
+    R_gl = T[:3, :3] @ GL_TO_CV[:3, :3]
+    return T[:3, 3].copy(), matrix_to_quat_xyzw(R_gl)
+
+
+def cam2world_from_habitat(position: np.ndarray, rotation_xyzw: np.ndarray) -> np.ndarray:
+    """Inverse of `habitat_agent_pose`: habitat agent position and xyzw quaternion -> OpenCV
+    camera-to-world 4x4 float64."""
+    T = np.eye(4)
+    T[:3, :3] = quat_xyzw_to_matrix(np.asarray(rotation_xyzw, dtype=np.float64)) @ GL_TO_CV[:3, :3]
+    T[:3, 3] = np.asarray(position, dtype=np.float64).reshape(3)
     return T
 
 

@@ -29,11 +29,9 @@ from typing import Optional
 
 import numpy as np
 
-from slamformer.core.geometry import GL_TO_CV, matrix_to_quat_xyzw
-
 from ..scenes.base import SceneDescription
 from .base import NavSettings, Simulator, SimulatorError
-from .camera import CenteredCrop, centered_crop_for, check_pose
+from .camera import CenteredCrop, centered_crop_for, check_pose, habitat_agent_pose
 
 log = logging.getLogger(__name__)
 
@@ -242,11 +240,11 @@ class HabitatSimulator(Simulator):
             self._sim.reconfigure(self._make_config(crop))
             self._ensure_navmesh()
         self._crop = crop
-        cam2world_gl = cam2world @ GL_TO_CV
+        position, rotation_xyzw = habitat_agent_pose(cam2world)
         state = self._hs.AgentState()
-        state.position = cam2world_gl[:3, 3].astype(np.float32)
+        state.position = position.astype(np.float32)
         # a list of [x, y, z, w] coefficients is what every habitat version converts itself
-        state.rotation = matrix_to_quat_xyzw(cam2world_gl[:3, :3]).tolist()
+        state.rotation = rotation_xyzw.tolist()
         self._sim.get_agent(0).set_state(state, reset_sensors=True)
         obs = self._sim.get_sensor_observations()
         rgb = np.asarray(obs[_COLOR_UUID])[..., :3]
