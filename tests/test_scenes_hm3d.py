@@ -2,16 +2,17 @@
 scenes that must be reported naming the bad file."""
 import io
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
 from PIL import Image
 
-from datagen.scenes.hm3d import (CONFIG_ANNOTATED, CONFIG_BASIS, HM3DError, check_glb, discover,
-                                 parse_semantic_txt, scan_split, write_scene_folder)
+from datagen.scenes.hm3d import (CONFIG_ANNOTATED, CONFIG_BASIS, HM3DError, check_glb, discover, scan_split,
+                                 write_scene_folder)
 from datagen.scenes.procedural import generate
-from datagen.scenes.semantic import RegionLookup, SemanticError
+from datagen.scenes.semantic import RegionLookup, SemanticError, parse_semantic_txt
 
 
 @pytest.fixture(scope="module")
@@ -176,3 +177,19 @@ def test_check_glb_rejects_non_glb(tmp_path):
         check_glb(p)
     with pytest.raises(SemanticError, match="not found"):
         parse_semantic_txt(tmp_path / "missing.semantic.txt")
+
+
+def test_semantic_format_does_not_import_the_hm3d_reader():
+    """The semantic format (parser + region lookup) stands alone; the HM3D reader builds on it."""
+    import ast
+    import subprocess
+    import sys
+
+    import datagen.scenes.semantic as semantic
+
+    tree = ast.parse(Path(semantic.__file__).read_text())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module} | \
+        {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    assert not any(m.split(".")[-1] == "hm3d" for m in imported), imported
+    code = "import sys, datagen.scenes.semantic; sys.exit('datagen.scenes.hm3d' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0

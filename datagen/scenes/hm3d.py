@@ -11,11 +11,11 @@ their semantic annotations.
 file, warnings); `discover` returns the scenes and logs the rest. `mesh_path` is the `.glb` when
 present (the builtin backend needs it), else the `.basis.glb` (habitat only); both are recorded
 in `metadata`. `write_scene_folder` puts a procedural scene into this layout (for tests and for
-running procedural scenes through the same path). Imports the stdlib and `.semantic`; never torch.
+running procedural scenes through the same path). Imports the stdlib and `.semantic` (which owns
+the semantic format, `.semantic.txt` parser included, and never imports this module); never torch.
 """
 from __future__ import annotations
 
-import csv
 import hashlib
 import json
 import logging
@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Optional
 
 from .base import SceneDescription
-from .semantic import RegionLookup, SemanticError, SemanticObject  # noqa: F401  (RegionLookup re-exported)
+from .semantic import RegionLookup, SemanticError, SemanticObject, parse_semantic_txt  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -54,42 +54,6 @@ class ScanReport:
         sem = sum(1 for s in self.scenes if s.semantic_txt_path is not None)
         return (f"HM3D {self.split} at {self.root}: {len(self.scenes)} scenes ({sem} annotated), "
                 f"{len(self.skipped)} skipped, {len(self.warnings)} warnings")
-
-
-def parse_semantic_txt(path) -> list[SemanticObject]:
-    """Objects of an HM3D `.semantic.txt`: a header line, then `id,HEXCOLOR,"category",region_id`.
-    Raises SemanticError naming the file and line for anything malformed."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SemanticError(f"{path}: semantic annotation file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise SemanticError(f"{path}: cannot read: {e}") from e
-    lines = text.splitlines()
-    if not lines:
-        raise SemanticError(f"{path}: empty file (expected a header line and object lines)")
-    objects, ids = [], set()
-    for lineno, row in enumerate(csv.reader(lines[1:]), start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
-        if len(row) != 4:
-            raise SemanticError(f"{path}:{lineno}: expected 4 fields id,HEXCOLOR,\"category\",region_id, got {len(row)}")
-        sid, hexcol, category, sreg = (c.strip() for c in row)
-        try:
-            obj_id, region = int(sid), int(sreg)
-        except ValueError:
-            raise SemanticError(f"{path}:{lineno}: object id and region id must be integers, got {sid!r}, {sreg!r}") from None
-        if not re.fullmatch(r"[0-9A-Fa-f]{6}", hexcol):
-            raise SemanticError(f"{path}:{lineno}: colour must be 6 hex digits, got {hexcol!r}")
-        if obj_id in ids:
-            raise SemanticError(f"{path}:{lineno}: duplicate object id {obj_id}")
-        ids.add(obj_id)
-        colour = tuple(int(hexcol[i:i + 2], 16) for i in (0, 2, 4))
-        objects.append(SemanticObject(obj_id, colour, category, region))
-    if not objects:
-        raise SemanticError(f"{path}: no objects after the header")
-    return objects
 
 
 def check_glb(path) -> None:

@@ -1,4 +1,4 @@
-"""Region (room) lookup from HM3D-style semantic annotations.
+"""HM3D-style semantic annotations: the `.semantic.txt` parser and region (room) lookup.
 
 HM3D has no room polygons: each annotated object in `<scene>.semantic.glb` has a unique colour,
 and `<scene>.semantic.txt` maps colour -> (object id, category, region id). `RegionLookup`
@@ -11,11 +11,14 @@ infers the room of a world point from the objects around it:
 Face colours are read from vertex colours (per-face / per-vertex, what the procedural generator
 writes) or, for textured semantic meshes (as in some HM3D releases), by sampling the texture
 at each face's centroid UV (nearest texel, UVs wrapped; only the base colour texture). Faces whose colour is not in the txt
-are unannotated and ignored. Imports numpy, scipy, trimesh (embreex when installed); never torch.
+are unannotated and ignored. Imports numpy, scipy, trimesh (embreex when installed); never torch,
+and never a scene reader (datagen.scenes.hm3d imports this module, not the other way round).
 """
 from __future__ import annotations
 
+import csv
 import logging
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +42,42 @@ class SemanticObject:
     color: tuple
     category: str
     region_id: int
+
+
+def parse_semantic_txt(path) -> list[SemanticObject]:
+    """Objects of an HM3D `.semantic.txt`: a header line, then `id,HEXCOLOR,"category",region_id`.
+    Raises SemanticError naming the file and line for anything malformed."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SemanticError(f"{path}: semantic annotation file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise SemanticError(f"{path}: cannot read: {e}") from e
+    lines = text.splitlines()
+    if not lines:
+        raise SemanticError(f"{path}: empty file (expected a header line and object lines)")
+    objects, ids = [], set()
+    for lineno, row in enumerate(csv.reader(lines[1:]), start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != 4:
+            raise SemanticError(f"{path}:{lineno}: expected 4 fields id,HEXCOLOR,\"category\",region_id, got {len(row)}")
+        sid, hexcol, category, sreg = (c.strip() for c in row)
+        try:
+            obj_id, region = int(sid), int(sreg)
+        except ValueError:
+            raise SemanticError(f"{path}:{lineno}: object id and region id must be integers, got {sid!r}, {sreg!r}") from None
+        if not re.fullmatch(r"[0-9A-Fa-f]{6}", hexcol):
+            raise SemanticError(f"{path}:{lineno}: colour must be 6 hex digits, got {hexcol!r}")
+        if obj_id in ids:
+            raise SemanticError(f"{path}:{lineno}: duplicate object id {obj_id}")
+        ids.add(obj_id)
+        colour = tuple(int(hexcol[i:i + 2], 16) for i in (0, 2, 4))
+        objects.append(SemanticObject(obj_id, colour, category, region))
+    if not objects:
+        raise SemanticError(f"{path}: no objects after the header")
+    return objects
 
 
 def _face_colours(mesh: trimesh.Trimesh, path) -> np.ndarray:
@@ -95,7 +134,6 @@ class RegionLookup:
 
     @classmethod
     def from_files(cls, semantic_mesh_path, semantic_txt_path, **kw) -> "RegionLookup":
-        from .hm3d import parse_semantic_txt  # one parser for every reader
         objects = parse_semantic_txt(semantic_txt_path)
         path = Path(semantic_mesh_path)
         if not path.is_file():
