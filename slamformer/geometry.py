@@ -113,7 +113,12 @@ def matrix_to_quat_wxyz(R: torch.Tensor) -> torch.Tensor:
     m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
     # |q_i| from the diagonal; pick the largest for numerical stability.
     four_sq = torch.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
-    abs_q = 0.5 * torch.sqrt(four_sq.clamp_min(0))
+    # sqrt with a zero gradient where its argument is <= 0: the unselected candidates of an
+    # identity rotation sit exactly at 0, where sqrt's infinite slope would turn the zero
+    # upstream gradient into NaN (the camera loss differentiates through this).
+    positive = four_sq > 0
+    abs_q = 0.5 * torch.where(positive, torch.sqrt(torch.where(positive, four_sq, torch.ones_like(four_sq))),
+                              torch.zeros_like(four_sq))
     d21, d02, d10 = m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]
     s01, s02, s12 = m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1]
     cands = torch.stack(
