@@ -176,9 +176,20 @@ def _insert_look_arounds(eye, floor, s, yaw, pitch, roll, cfg: TrajectoryConfig,
     return tuple(np.concatenate(pieces[k], axis=0) for k in (*track, "look"))
 
 
+# Keyframe thresholds are compared after rounding both sides to this many decimals (nanometres,
+# nano-degrees): a 10 degree turn computes as 9.999999999999975 degrees through arccos, and a
+# pose exactly at the threshold must count as having reached it.
+_THRESHOLD_DECIMALS = 9
+
+
+def _reached(value: float, threshold: float) -> bool:
+    return round(float(value), _THRESHOLD_DECIMALS) >= round(float(threshold), _THRESHOLD_DECIMALS)
+
+
 def select_keyframes(cam2world: np.ndarray, translation_m: float, rotation_deg: float) -> np.ndarray:
     """Indices of keyframes: the first pose, then each pose that moved >= translation_m or
-    turned >= rotation_deg relative to the previous keyframe, and the last pose."""
+    turned >= rotation_deg relative to the previous keyframe (within 1e-9, see _reached), and
+    the last pose."""
     cam2world = np.asarray(cam2world, dtype=np.float64)
     n = len(cam2world)
     if n == 0:
@@ -188,7 +199,7 @@ def select_keyframes(cam2world: np.ndarray, translation_m: float, rotation_deg: 
         last = cam2world[keys[-1]]
         moved = np.linalg.norm(cam2world[i, :3, 3] - last[:3, 3])
         turned = rotation_angle_deg(last[:3, :3].T @ cam2world[i, :3, :3])
-        if moved >= translation_m or turned >= rotation_deg:
+        if _reached(moved, translation_m) or _reached(turned, rotation_deg):
             keys.append(i)
     if keys[-1] != n - 1:
         keys.append(n - 1)

@@ -116,7 +116,33 @@ def test_select_keyframes_thresholds():
         for i in range(a + 1, b):  # ...and is the first pose that did
             d, r = moved(a, i)
             assert d < tau and r < rot
-    # a pure in-place rotation also produces keyframes
+
+
+def test_select_keyframes_exact_indices_at_the_threshold():
+    """A pose exactly at a threshold is a keyframe (>=, not >), even when the distance or angle
+    computes a hair below it in floating point."""
+    tau, rot = 0.1, 10.0
+    # straight walk, 1/3 of tau per pose: every third pose is tau from the previous keyframe
+    walk = np.tile(np.eye(4), (31, 1, 1))
+    walk[:, 2, 3] = np.arange(31) * (tau / 3)
+    steps = np.linalg.norm(np.diff(walk[::3, :3, 3], axis=0), axis=1)
+    assert (steps < tau).any()  # the float distances straddle tau: the test needs the tolerance
+    assert select_keyframes(walk, tau, rot).tolist() == list(range(0, 31, 3))
+    # a pure in-place rotation, 1 degree per pose: keyframes every 10 degrees
     spin = np.tile(np.eye(4), (91, 1, 1))
     spin[:, :3, :3] = look_rotation(np.radians(np.arange(91)), 0.0, 0.0)
-    assert len(select_keyframes(spin, tau, rot)) == 10  # 0, 10, ..., 90
+    assert rotation_angle_deg(spin[0, :3, :3].T @ spin[10, :3, :3]) < rot  # 9.999999999999975
+    assert select_keyframes(spin, tau, rot).tolist() == list(range(0, 91, 10))
+    # either threshold alone makes a keyframe: walking 1/4 tau and turning 2.5 degrees per pose
+    # reaches both at the fourth pose; walking 1/5 tau and turning 5 degrees, rotation first
+    both = np.tile(np.eye(4), (13, 1, 1))
+    both[:, :3, :3] = look_rotation(np.radians(2.5 * np.arange(13)), 0.0, 0.0)
+    both[:, 2, 3] = np.arange(13) * (tau / 4)
+    assert select_keyframes(both, tau, rot).tolist() == [0, 4, 8, 12]
+    turn = both.copy()
+    turn[:, :3, :3] = look_rotation(np.radians(5.0 * np.arange(13)), 0.0, 0.0)
+    turn[:, 2, 3] = np.arange(13) * (tau / 5)
+    assert select_keyframes(turn, tau, rot).tolist() == [0, 2, 4, 6, 8, 10, 12]
+    # the last pose is always kept, a single pose is one keyframe
+    assert select_keyframes(walk[:5], tau, rot).tolist() == [0, 3, 4]
+    assert select_keyframes(walk[:1], tau, rot).tolist() == [0]

@@ -131,8 +131,10 @@ def test_causal_outputs_ignore_the_future(model):
     assert (a["map_tokens"][:, 0] - c["map_tokens"][:, 0]).abs().max() > 1e-3
 
 
-def test_mixed_uses_only_first_half_of_map_tokens_and_second_half_of_images(model):
-    N, m = 6, 3
+# The split m is written out, not computed as N // 2, so that an off-by-one in the model's split
+# (e.g. (N + 1) // 2) fails here: odd N is where N // 2 and (N + 1) // 2 differ.
+@pytest.mark.parametrize("N, m", [(6, 3), (5, 2), (7, 3)])
+def test_mixed_uses_only_first_half_of_map_tokens_and_second_half_of_images(model, N, m):
     x = images(N)
     with torch.no_grad():
         T = model(x, mode="causal")["map_tokens"]
@@ -152,6 +154,15 @@ def test_mixed_uses_only_first_half_of_map_tokens_and_second_half_of_images(mode
     with torch.no_grad():
         other = model(x3, mode="mixed", map_tokens=T)
     assert_outputs_close({k: v[:, :m] for k, v in other.items()}, {k: v[:, :m] for k, v in ref.items()})
+
+
+@pytest.mark.parametrize("N, m", [(4, 2), (5, 2), (7, 3)])
+def test_full_mode_input_splits_at_the_mixed_split(N, m):
+    """Mode 3's input is mode 1's map tokens for the frames mode 2 took as map tokens, [0, m),
+    and mode 2's for the rest (m written out, see above)."""
+    causal, mixed = torch.zeros(1, N, 2, 4), torch.ones(1, N, 2, 4)
+    from_mixed = full_mode_input(causal, mixed)[0, :, 0, 0]
+    assert from_mixed.tolist() == [0.0] * m + [1.0] * (N - m)
 
 
 def test_full_mode_needs_no_images_and_is_frame_permutation_equivariant(model):
