@@ -38,6 +38,11 @@ class SourceConfig:
     samples_per_epoch: int = 0
     weight: float = 0.0
     metric: Optional[bool] = None  # None: from the manifest (`source.metric`), else True
+    # Which sequences of the folders to use: fnmatch patterns on the sequence id (e.g. hold out
+    # whole sequences for validation: `exclude_sequences: ["*_001"]` here, `sequences: ["*_001"]`
+    # in the validation source). Empty `sequences` = all.
+    sequences: List[str] = field(default_factory=list)
+    exclude_sequences: List[str] = field(default_factory=list)
     num_views: int = 12
     max_interval: int = 8  # largest stride between consecutive ordered views, in frames
     unordered_prob: float = 0.0  # chance a sample is an unordered subset instead of a subsequence

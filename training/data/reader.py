@@ -15,6 +15,7 @@ Imports no model code.
 """
 from __future__ import annotations
 
+import fnmatch
 import logging
 import os
 import tarfile
@@ -68,6 +69,13 @@ def resolve_metric(override: bool | None, manifests: Iterable[dict]) -> bool:
     return True
 
 
+def sequence_selected(sequence_id: str, include: list[str], exclude: list[str]) -> bool:
+    """A source's sequence filter: fnmatch patterns, `include` empty = every sequence."""
+    if include and not any(fnmatch.fnmatchcase(sequence_id, p) for p in include):
+        return False
+    return not any(fnmatch.fnmatchcase(sequence_id, p) for p in exclude)
+
+
 def index_source(cfg: SourceConfig) -> list[SequenceRecord]:
     """All usable sequences of a source's dataset folders, in manifest order.
 
@@ -82,6 +90,8 @@ def index_source(cfg: SourceConfig) -> list[SequenceRecord]:
         manifest = read_manifest(folder)
         metric = resolve_metric(cfg.metric, [manifest])
         for seq in manifest["sequences"]:
+            if not sequence_selected(str(seq["id"]), cfg.sequences, cfg.exclude_sequences):
+                continue
             shard = folder / SHARD_DIR / seq["shard"]
             if not shard.is_file():
                 raise ShardFormatError(f"{folder / 'manifest.json'}: sequence '{seq['id']}' lists shard {shard}, which does not exist")
@@ -93,7 +103,10 @@ def index_source(cfg: SourceConfig) -> list[SequenceRecord]:
     if short:
         log.warning("source '%s': %d sequence(s) shorter than num_views=%d left out", cfg.name, short, cfg.num_views)
     if not records:
-        raise ValueError(f"source '{cfg.name}': no sequence with at least {cfg.num_views} frames in {list(cfg.paths)}")
+        selection = (f" matching {list(cfg.sequences)}" if cfg.sequences else "") + \
+            (f" not matching {list(cfg.exclude_sequences)}" if cfg.exclude_sequences else "")
+        raise ValueError(f"source '{cfg.name}': no sequence{selection} with at least {cfg.num_views} frames "
+                         f"in {list(cfg.paths)}")
     return records
 
 
