@@ -1,0 +1,97 @@
+"""`python -m slamformer.slam --checkpoint CKPT --input PATH --out DIR [key=value ...]`
+
+Runs streaming SLAM on an image folder, a video file or `-` (standard input, see
+`slamformer.slam.inputs`) and writes trajectory.txt, points.ply, keyframes.npz and
+summary.json into DIR (`slamformer.slam.outputs`). Config: configs/slam/default.yaml plus
+overrides (`slamformer.slam.config`). Exit codes: 0 done, 2 bad input / config / checkpoint,
+130 interrupted; nothing is written unless the run completes.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import resource
+import sys
+import time
+from pathlib import Path
+
+from slamformer.core.config import ConfigError, config_to_dict, load_config, save_config
+from slamformer.core.logs import add_logging_args, progress, setup_logging
+
+log = logging.getLogger("slamformer.slam")
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "slam" / "default.yaml"
+EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130
+
+
+def load_model(checkpoint: str, model_size: str = ""):
+    """load_pretrained(checkpoint) (strict; the size from the file, or `model_size`)."""
+    from slamformer.checkpoint import load_pretrained
+    kwargs = {"size": model_size} if model_size else {}
+    model, _ = load_pretrained(checkpoint, **kwargs)  # logs what it loaded and renamed
+    return model
+
+
+def run(model, frames, cfg, out_dir: Path, input_name: str = "") -> dict:
+    """Feed `frames` ((rgb, timestamp, name) tuples) through a SLAM run and write its outputs."""
+    from slamformer.slam import SLAM, InputError
+    from slamformer.slam.outputs import write_outputs
+
+    slam = SLAM(model, cfg)
+    t0 = time.perf_counter()
+    bar = progress(desc="slam", unit="frame")
+    taken = 0
+    for rgb, ts, name in frames:
+        info = slam.add_frame(rgb, ts, name)
+        bar.update(1)
+        if info is not None:
+            taken += 1
+            bar.set_postfix(fps=f"{taken / (time.perf_counter() - t0):.1f}", keyframes=info.keyframe_count, refresh=False)
+        if cfg.max_frames and taken >= cfg.max_frames:
+            break
+    bar.close()
+    if slam.num_frames < 2:
+        raise InputError(f"{input_name or 'input'}: {slam.num_frames} frame(s); SLAM needs at least 2")
+    result = slam.finish()
+    wall = time.perf_counter() - t0
+    extra = {"input": input_name, "wall_seconds": wall, "fps_wall": slam.num_frames / wall,
+             "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}
+    summary = write_outputs(out_dir, result, cfg, config_to_dict(cfg), extra)
+    save_config(cfg, out_dir / "config.yaml")
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m slamformer.slam", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", required=True, help="SLAM-Former checkpoint (published .pth or our model.safetensors)")
+    parser.add_argument("--input", required=True, help="image folder, video file, or - for standard input")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--config", default=str(DEFAULT_CONFIG), help="YAML config (default: configs/slam/default.yaml)")
+    parser.add_argument("overrides", nargs="*", help="key.sub=value overrides, e.g. pruning.schedule=sqrt")
+    add_logging_args(parser)
+    args = parser.parse_args(argv)
+    setup_logging(args.quiet, args.verbose)
+
+    from slamformer.checkpoint import CheckpointError
+    from slamformer.slam import InputError
+    from slamformer.slam.config import SLAMConfig, validate
+    from slamformer.slam.inputs import open_input
+    try:
+        cfg = validate(load_config(SLAMConfig, args.config, args.overrides))
+        frames = open_input(args.input)
+        model = load_model(args.checkpoint, cfg.model_size)
+        summary = run(model, frames, cfg, Path(args.out), args.input)
+    except (ConfigError, CheckpointError, InputError) as e:
+        log.error("%s", e)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        log.error("interrupted; nothing written")
+        return EXIT_INTERRUPTED
+    log.info("%d frames, %d keyframes, %d backend passes, %.2f FPS -> %s", summary["frames"], summary["keyframes"],
+             summary["backend_passes"], summary["fps"] or 0.0, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
