@@ -1,16 +1,21 @@
 """Import published SLAM-Former / Pi3 checkpoints (and our own) into `SLAMFormer`, strictly.
 
 Containers: torch files (`.pth`, `.pt`, `checkpoint-10.pth.model`; `{"model": sd}` or a bare
-state dict) read with `torch.load(weights_only=True)`, and `.safetensors` (Pi3). Loading never
-executes code from the file: pickles carrying arbitrary objects are refused. Every key rename
-lives in `checkpoint_filter_fn`. The head variant (linear point head v1 / conv point head
-V1.1) is detected from the keys. Anything missing, unexpected or of the wrong shape raises
+state dict) read with `torch.load(weights_only=True)`, and `.safetensors` (Pi3, and our own
+`save_model` output, which records the model config in the file's metadata). A trainer
+checkpoint folder (`accelerator.save_state`) loads through the `model.safetensors` inside it.
+Loading never executes code from the file: pickles carrying arbitrary objects are refused.
+Every key rename lives in `checkpoint_filter_fn`. The head variant (linear point head v1 /
+conv point head V1.1) is detected from the keys, the size (tiny / small / large) from the
+metadata or else the tensor shapes. Anything missing, unexpected or of the wrong shape raises
 `CheckpointError` naming the file; there is no partial load.
 Imports torch and safetensors; never `datagen` or `training`.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +29,11 @@ CONV_HEAD_KEY = "point_head.upsample_blocks.0.0.0.weight"
 LINEAR_HEAD_KEY = "point_head.proj.weight"
 # Prefixes added by wrappers around the saved model: DDP (`module.`), torch.compile (`_orig_mod.`).
 STRIP_PREFIXES = ("module.", "_orig_mod.")
+# The trainer's three-mode wrapper (`training.step.ThreeModeStep`) holds the network as `.model`:
+# its accelerate checkpoints prefix every key with this; stripped only when every key has it.
+WRAPPER_PREFIX = "model."
+METADATA_FORMAT = "slamformer-pipeline"
+
 # Keys of stock DINOv2 weights that this network does not have.
 DROP_KEYS = ("encoder.mask_token",)
 
@@ -37,6 +47,7 @@ class LoadReport:
     path: str
     container: str = ""
     head_variant: str = ""
+    size: str = ""
     renamed: list[tuple[str, str]] = field(default_factory=list)
     dropped: list[str] = field(default_factory=list)
     missing: list[str] = field(default_factory=list)
@@ -48,7 +59,7 @@ class LoadReport:
             items = list(items)
             return ", ".join(map(str, items[:n])) + (f" ... (+{len(items) - n})" if len(items) > n else "")
         renamed_prefixes = sorted({old[: len(old) - len(new)] for old, new in self.renamed})
-        parts = [f"{self.path}: {self.container}, {self.head_variant} point head",
+        parts = [f"{self.path}: {self.container}, {self.size or 'custom-size'} model, {self.head_variant} point head",
                  f"renamed {len(self.renamed)} (stripped {renamed_prefixes or 'nothing'})",
                  f"dropped {len(self.dropped)}" + (f" ({few(self.dropped)})" if self.dropped else ""),
                  f"missing {len(self.missing)}" + (f" ({few(self.missing)})" if self.missing else ""),
@@ -71,11 +82,37 @@ def _sniff_container(path: Path) -> str:
     raise CheckpointError(f"{path}: not a torch (zip/pickle) or safetensors file")
 
 
-def read_state_dict(path: str | Path) -> tuple[dict[str, torch.Tensor], str]:
-    """Read a state dict without executing code from the file. Returns (state_dict, container)."""
+def resolve_checkpoint_path(path: str | Path) -> Path:
+    """The weights file for `path`: the file itself, or the `model.safetensors` of a trainer
+    checkpoint folder; a clear error for anything else."""
     path = Path(path)
+    if path.is_dir():
+        inner = path / "model.safetensors"
+        if inner.is_file():
+            return inner
+        raise CheckpointError(f"{path}: is a directory, not a checkpoint file (and holds no model.safetensors); "
+                              "give the .pth / .safetensors file")
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
+    return path
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    """The string metadata of a safetensors file ({} for torch files or files without any)."""
+    path = resolve_checkpoint_path(path)
+    if _sniff_container(path) != "safetensors":
+        return {}
+    from safetensors import safe_open
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return dict(f.metadata() or {})
+    except Exception as e:
+        raise CheckpointError(f"{path}: unreadable safetensors file ({type(e).__name__}: {e})") from e
+
+
+def read_state_dict(path: str | Path) -> tuple[dict[str, torch.Tensor], str]:
+    """Read a state dict without executing code from the file. Returns (state_dict, container)."""
+    path = resolve_checkpoint_path(path)
     container = _sniff_container(path)
     if container == "safetensors":
         from safetensors.torch import load_file
@@ -118,13 +155,15 @@ def checkpoint_filter_fn(state_dict: dict, model: nn.Module | None = None,
                          report: LoadReport | None = None) -> dict[str, torch.Tensor]:
     """Every key rename from published checkpoints to this model, in one place.
 
-    - strip wrapper prefixes (`module.` from DDP, `_orig_mod.` from torch.compile), repeatedly;
+    - strip the trainer wrapper's `model.` (when every key has it), then wrapper prefixes
+      (`module.` from DDP, `_orig_mod.` from torch.compile), repeatedly;
     - drop `encoder.mask_token` (stock DINOv2; deleted in the published network).
     The published SLAM-Former v1 / V1.1 and Pi3 layouts need nothing else. `model` is
     accepted for timm-style symmetry (renames that depend on the target model go here)."""
     out = {}
+    wrapped = bool(state_dict) and all(k.startswith(WRAPPER_PREFIX) for k in state_dict)
     for key, value in state_dict.items():
-        new = key
+        new = key[len(WRAPPER_PREFIX):] if wrapped else key
         while new.startswith(STRIP_PREFIXES):
             new = new.split(".", 1)[1]
         if new in DROP_KEYS:
@@ -147,13 +186,80 @@ def _compare(state_dict: dict, model: nn.Module, report: LoadReport) -> None:
                          if k in state_dict and tuple(state_dict[k].shape) != expected[k]]
 
 
-def load_pretrained(path: str | Path, model: nn.Module | None = None, size: str = "large",
+def _expected_shapes(size: str, conv: bool) -> dict[str, tuple]:
+    from slamformer.model import SLAMFormer, SLAMFormerConfig
+
+    key = (size, conv)
+    if key not in _SHAPES:
+        with torch.device("meta"):
+            m = SLAMFormer(SLAMFormerConfig.named(size, conv_point_head=conv))
+        _SHAPES[key] = {k: tuple(v.shape) for k, v in m.state_dict().items()}
+    return _SHAPES[key]
+
+
+_SHAPES: dict[tuple[str, bool], dict[str, tuple]] = {}
+
+
+def infer_size(state_dict: dict, conv: bool) -> str | None:
+    """The named size (tiny / small / large) whose keys and shapes the state dict has exactly."""
+    from slamformer.model import SIZES
+
+    shapes = {k: tuple(v.shape) for k, v in state_dict.items()}
+    for size in SIZES:
+        if _expected_shapes(size, conv) == shapes:
+            return size
+    return None
+
+
+def config_metadata(config) -> dict[str, str]:
+    """safetensors metadata recording a model's config (and its named size, if it is one)."""
+    from slamformer.model import SIZES, SLAMFormerConfig
+
+    fields = dataclasses.asdict(config)
+    size = next((n for n in SIZES if dataclasses.asdict(SLAMFormerConfig.named(n, conv_point_head=config.conv_point_head,
+                                                                             attn_impl=config.attn_impl)) == fields), "")
+    return {"format": METADATA_FORMAT, "slamformer_config": json.dumps(fields), "size": size,
+            "head_variant": "conv" if config.conv_point_head else "linear"}
+
+
+def config_from_metadata(meta: dict[str, str], path) -> "SLAMFormerConfig | None":
+    from slamformer.model import SLAMFormerConfig
+
+    if meta.get("format") != METADATA_FORMAT or "slamformer_config" not in meta:
+        return None
+    try:
+        fields = json.loads(meta["slamformer_config"])
+        known = {f.name: f for f in dataclasses.fields(SLAMFormerConfig)}
+        fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in fields.items() if k in known}
+        return SLAMFormerConfig(**fields)
+    except (ValueError, TypeError) as e:
+        raise CheckpointError(f"{path}: unreadable model config in the file's metadata ({e})") from e
+
+
+def save_model(model: nn.Module, path: str | Path) -> Path:
+    """Write a model's weights as safetensors (atomically) with its config in the metadata, so
+    `load_pretrained(path)` rebuilds it with no other argument, whatever its size."""
+    from safetensors.torch import save_file
+
+    from slamformer.core.io import atomic_path
+
+    path = Path(path)
+    state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    with atomic_path(path) as tmp:
+        save_file(state, str(tmp), metadata=config_metadata(model.config))
+    return path
+
+
+def load_pretrained(path: str | Path, model: nn.Module | None = None, size: str | None = None,
                     dtype: torch.dtype = torch.float32, **config_overrides):
     """Load a checkpoint strictly. Returns (model, LoadReport).
 
-    With `model=None` a `SLAMFormer` of `size` is built (on the meta device, then the weights
-    are assigned, so a large model is never held twice) with the detected point-head variant.
-    A given model must already have the matching variant and sizes."""
+    With `model=None` a `SLAMFormer` is built (on the meta device, then the weights are
+    assigned, so a large model is never held twice) with the detected point-head variant and
+    the size recorded in the file (`save_model`) or recognised from its shapes; `size` names
+    the expected one (an error naming the size found if it differs). A given model must
+    already have the matching variant and sizes. `config_overrides` (e.g. attn_impl) apply
+    on top of the file's config."""
     from slamformer.model import SLAMFormer, SLAMFormerConfig
 
     report = LoadReport(path=str(path))
@@ -165,7 +271,19 @@ def load_pretrained(path: str | Path, model: nn.Module | None = None, size: str 
         raise CheckpointError(f"{path}: {e}") from None
     conv = report.head_variant == "conv"
     if model is None:
-        config = SLAMFormerConfig.named(size, conv_point_head=conv, **config_overrides)
+        recorded = config_from_metadata(read_metadata(path), path) if report.container == "safetensors" else None
+        found = infer_size(state_dict, conv)
+        if size is not None and found is not None and found != size:
+            raise CheckpointError(f"{path}: holds a '{found}' SLAM-Former, not '{size}' "
+                                  f"(pass size='{found}', or leave size out to take it from the file)")
+        if recorded is not None and size is None:
+            config = dataclasses.replace(recorded, **config_overrides)
+        elif size is not None or found is not None:
+            config = SLAMFormerConfig.named(size or found, conv_point_head=conv, **config_overrides)
+        else:
+            raise CheckpointError(f"{path}: its shapes match no named SLAM-Former size (tiny / small / large) "
+                                  f"and it records no config; {_shape_hint(state_dict)}")
+        report.size = found or (size or "")
         with torch.device("meta"):
             target = SLAMFormer(config)
     else:
@@ -183,3 +301,10 @@ def load_pretrained(path: str | Path, model: nn.Module | None = None, size: str 
         target.load_state_dict(state_dict, strict=True)
     log.info("loaded %s", report.summary())
     return target, report
+
+
+def _shape_hint(state_dict: dict) -> str:
+    reg = state_dict.get("register_token")
+    blocks = {k.split(".")[1] for k in state_dict if k.startswith("decoder.") and k.split(".")[1].isdigit()}
+    width = tuple(reg.shape)[-1] if reg is not None else "?"
+    return f"found decoder width {width} and {len(blocks)} decoder blocks"

@@ -95,8 +95,58 @@ def test_missing_unexpected_and_shape_errors_name_the_keys(tmp_path):
         load_pretrained(tmp_path / "extra.pth", size="tiny")
 
     torch.save(sd, tmp_path / "tiny.pth")
-    with pytest.raises(CheckpointError, match="shape mismatch"):
-        load_pretrained(tmp_path / "tiny.pth", size="small")  # wrong size: no partial load
+    with pytest.raises(CheckpointError, match="holds a 'tiny' SLAM-Former, not 'small'"):
+        load_pretrained(tmp_path / "tiny.pth", size="small")  # wrong size: named, no partial load
+    # one tensor of a wrong shape is no named size: the mismatch is listed
+    odd = dict(sd, **{"camera_head.fc_t.bias": torch.zeros(4)})
+    torch.save(odd, tmp_path / "odd.pth")
+    with pytest.raises(CheckpointError, match=r"shape mismatch 1 \(camera_head.fc_t.bias"):
+        load_pretrained(tmp_path / "odd.pth", size="tiny")
+
+
+@pytest.mark.parametrize("size", ["tiny", "small"])
+@pytest.mark.parametrize("conv", [False, True])
+def test_size_comes_from_the_file(tmp_path, size, conv):
+    """Our own save_model files (config in the metadata) and plain state dicts (recognised by
+    their shapes) load with no argument but the path."""
+    from slamformer.checkpoint import save_model
+
+    torch.manual_seed(0)
+    src = SLAMFormer(size, conv_point_head=conv)
+    save_model(src, tmp_path / "model.safetensors")
+    torch.save(src.state_dict(), tmp_path / "plain.pth")
+    for name in ("model.safetensors", "plain.pth"):
+        loaded, report = load_pretrained(tmp_path / name)
+        assert loaded.config == src.config and report.size == size
+        assert_same_weights(src, loaded)
+
+
+def test_custom_config_round_trips_through_the_metadata(tmp_path):
+    from slamformer.checkpoint import save_model
+    from slamformer.model import SLAMFormerConfig
+
+    cfg = SLAMFormerConfig.named("tiny", depth=2, head_depth=2)  # no named size
+    src = SLAMFormer(cfg)
+    save_model(src, tmp_path / "custom.safetensors")
+    loaded, report = load_pretrained(tmp_path / "custom.safetensors")
+    assert loaded.config == cfg and report.size == ""
+    assert_same_weights(src, loaded)
+    torch.save(src.state_dict(), tmp_path / "custom.pth")
+    with pytest.raises(CheckpointError, match="match no named SLAM-Former size"):
+        load_pretrained(tmp_path / "custom.pth")
+
+
+def test_directories_and_trainer_checkpoint_folders(tmp_path):
+    with pytest.raises(CheckpointError, match="is a directory"):
+        load_pretrained(tmp_path)
+    src = tiny()
+    # an accelerate save_state folder of the trainer's wrapper: keys prefixed `model.`
+    folder = tmp_path / "step-00000010"
+    folder.mkdir()
+    save_file({"model." + k: v.contiguous() for k, v in src.state_dict().items()}, str(folder / "model.safetensors"))
+    loaded, report = load_pretrained(folder)
+    assert_same_weights(src, loaded)
+    assert len(report.renamed) == len(src.state_dict())
 
 
 def test_failed_load_leaves_given_model_untouched(tmp_path):
