@@ -106,3 +106,51 @@ def test_frontend_rejects_mismatched_inputs(model):
             Frontend(model).step(torch.rand(1, 3, 28, 28), cache)
         with pytest.raises(ValueError, match="1 or 2"):
             Frontend(model).init(x)
+
+
+def test_grown_cache_is_frame_major(model):
+    """After init and two steps every cache tensor starts with the earlier cache (new frames
+    are appended at the end, never in front), in every global block, keys and values."""
+    x = images(4, seed=5)
+    fe = Frontend(model)
+    with torch.no_grad():
+        _, c0 = fe.init(x[:, :2])
+        _, c1 = fe.step(x[:, 2], c0)
+        _, c2 = fe.step(x[:, 3], c1)
+    P = model.tokens_per_frame(IMAGE_SIZE)
+    assert (c0.num_tokens, c1.num_tokens, c2.num_tokens) == (2 * P, 3 * P, 4 * P)
+    for earlier, later in ((c0, c1), (c1, c2), (c0, c2)):
+        L = earlier.num_tokens
+        for a, b in zip(earlier.keys + earlier.values, later.keys + later.values):
+            assert torch.equal(b[:, :, :L], a)
+
+
+def test_pruning_a_grown_cache_keeps_the_intended_frames(model):
+    """Select per-frame tokens from a cache grown by steps (including one that was pruned
+    before growing): what is kept is exactly those frames' K/V, taken from the caches in
+    which each frame first appeared."""
+    x = images(4, seed=6)
+    fe = Frontend(model)
+    P = model.tokens_per_frame(IMAGE_SIZE)
+    with torch.no_grad():
+        _, c0 = fe.init(x[:, :2])
+        _, c1 = fe.step(x[:, 2], c0)
+        # frame 0: tokens 0..2; frame 1: all; frame 2: last token only
+        keep = torch.cat([torch.arange(3), torch.arange(P, 2 * P), torch.tensor([3 * P - 1])])
+        pruned = c1.select_tokens(keep)
+        _, grown = fe.step(x[:, 3], pruned)
+        # prune the grown cache again: frame 1's first 2 kept tokens and frame 3's tokens 1, 4
+        offsets = [0, 3, 3 + P, 4 + P]
+        keep2 = torch.tensor([offsets[1], offsets[1] + 1, offsets[3] + 1, offsets[3] + 4])
+        again = grown.select_tokens(keep2)
+    assert pruned.frame_tokens == (3, P, 1) and grown.frame_tokens == (3, P, 1, P)
+    assert again.frame_tokens == (0, 2, 0, 2)
+    for j in range(len(c1.keys)):
+        for kind in ("keys", "values"):
+            src0, src1 = getattr(c0, kind)[j], getattr(c1, kind)[j]
+            frame3 = getattr(grown, kind)[j][:, :, -P:]
+            expect_pruned = torch.cat([src0[:, :, :3], src0[:, :, P:2 * P], src1[:, :, 3 * P - 1:]], dim=2)
+            assert torch.equal(getattr(pruned, kind)[j], expect_pruned)
+            assert torch.equal(getattr(grown, kind)[j][:, :, :P + 4], expect_pruned)
+            expect_again = torch.cat([src0[:, :, P:P + 2], frame3[:, :, [1, 4]]], dim=2)
+            assert torch.equal(getattr(again, kind)[j], expect_again)
