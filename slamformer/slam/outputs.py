@@ -23,7 +23,9 @@ from slamformer.core.io import atomic_path, atomic_write_json, atomic_write_text
 def tum_lines(timestamps: np.ndarray, cam2world: np.ndarray) -> str:
     q = matrix_to_quat_xyzw(cam2world[:, :3, :3])
     t = cam2world[:, :3, 3]
-    return "".join(f"{ts:.6f} {x[0]:.8f} {x[1]:.8f} {x[2]:.8f} {qq[0]:.8f} {qq[1]:.8f} {qq[2]:.8f} {qq[3]:.8f}\n"
+    # Positions with 10 significant digits: the network's output scale is arbitrary (a random or
+    # young model predicts millimetre baselines), fixed decimals would lose the trajectory.
+    return "".join(f"{ts:.6f} {x[0]:.10g} {x[1]:.10g} {x[2]:.10g} {qq[0]:.10f} {qq[1]:.10f} {qq[2]:.10f} {qq[3]:.10f}\n"
                    for ts, x, qq in zip(timestamps, t, q))
 
 

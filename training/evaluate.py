@@ -1,0 +1,289 @@
+"""Evaluate SLAM on a dataset in the shard format: trajectory (ATE, RPE) and reconstruction
+(accuracy, completion, chamfer) against the ground truth, per sequence and averaged.
+
+    python -m training.evaluate --checkpoint CKPT --dataset DIR --out OUT [key=value ...]
+
+For each sequence the frames are fed to the SLAM runner (`slamformer.slam.SLAM`) as it would
+take a video; its keyframe trajectory and the GT poses of the same frames are written as TUM
+files with the same timestamps (`OUT/<sequence_id>/trajectory.txt`, `groundtruth.txt`), so
+`evo_ape tum OUT/s/groundtruth.txt OUT/s/trajectory.txt -as` gives `ate_rmse_m`. Metrics
+(`slamformer.metrics`): ATE after Sim(3) Umeyama alignment with scale on the keyframes; RPE
+between consecutive keyframes; the frontend-only ATE (a second run with the backend off, the
+paper's Table 6 ablation); accuracy / completion / chamfer by the NICER-SLAM recipe against the
+keyframes' GT depth back-projected with the GT poses. Also FPS and the keyframe count. Writes
+`OUT/results.json` ({"sequences": {...}, "mean": {...}}), `OUT/results.md`, `OUT/config.yaml`.
+
+`evaluate_sequences(model, dataset_dir, sequence_ids, cfg)` is the same evaluation as a function
+(trainer validation, the demo). Exit codes: 0 done, 1 no sequence could be scored, 2 bad input,
+130 interrupted.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from datagen.shards import SHARD_DIR, ShardFormatError, decode_sample, iter_shard, read_manifest
+from slamformer.core.config import ConfigError, config_to_dict, load_config, save_config
+from slamformer.core.geometry import depth_to_world_points
+from slamformer.core.io import atomic_write_json, atomic_write_text
+from slamformer.core.logs import add_logging_args, progress, setup_logging
+from slamformer.slam.config import SLAMConfig, validate as validate_slam
+
+log = logging.getLogger(__name__)
+DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "slam" / "evaluate.yaml"
+KEYFRAME_SOURCES = ("detect", "dataset", "all")
+EXIT_NO_RESULT, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 1, 2, 130
+MEAN_KEYS = ("ate_rmse_m", "frontend_ate_rmse_m", "rpe_trans_rmse_m", "rpe_rot_rmse_deg", "accuracy_m",
+             "completion_m", "chamfer_m", "completion_ratio", "fps", "frontend_fps", "keyframes", "frames")
+
+
+@dataclass
+class EvalConfig:
+    slam: SLAMConfig = field(default_factory=SLAMConfig)
+    sequences: list[str] = field(default_factory=list)   # ids to evaluate; empty = all in the manifest
+    max_sequences: int = 0                               # 0 = all
+    # detect: the runner's keyframe test on every frame (the paper's protocol); dataset: the
+    # frames the dataset marks is_keyframe, each one a keyframe; all: every frame a keyframe.
+    keyframes: str = "detect"
+    frontend_only: bool = True                           # also run without backend (frontend ATE)
+    reconstruction: bool = True
+    num_points: int = 200_000                            # sampled from each side (NICER-SLAM)
+    gt_points_per_keyframe: int = 20_000                 # GT depth pixels drawn per keyframe before sampling
+    icp: bool = True
+    icp_threshold_m: float = 0.1
+    completion_threshold_m: float = 0.05
+    seed: int = 0
+
+
+def validate(cfg: EvalConfig) -> EvalConfig:
+    validate_slam(cfg.slam)
+    if cfg.keyframes not in KEYFRAME_SOURCES:
+        raise ConfigError(f"key 'keyframes': must be one of {KEYFRAME_SOURCES}, got {cfg.keyframes!r}")
+    for key in ("num_points", "gt_points_per_keyframe", "max_sequences"):
+        if getattr(cfg, key) < 0:
+            raise ConfigError(f"key '{key}': must be >= 0, got {getattr(cfg, key)}")
+    return cfg
+
+
+# ---------------------------------------------------------------- data
+def sequence_frames(dataset_dir: Path, entry: dict):
+    """Decoded frames of one manifest sequence, in stored order."""
+    shard = dataset_dir / SHARD_DIR / entry["shard"]
+    if not shard.is_file():
+        raise ShardFormatError(f"{shard}: shard of sequence '{entry['id']}' is missing")
+    prefix = entry["id"] + "/"
+    seen = False
+    for sample in iter_shard(shard):
+        if sample["__key__"].startswith(prefix):
+            seen = True
+            yield decode_sample(sample)
+        elif seen:
+            return  # a sequence is stored contiguously
+    if not seen:
+        raise ShardFormatError(f"{shard}: no frames of sequence '{entry['id']}' (manifest and shard disagree)")
+
+
+def frame_timestamps(frames_info: list[dict], n: int) -> np.ndarray:
+    """The frames' json timestamps when strictly increasing, else the frame indices."""
+    ts = np.array([float(f.get("timestamp", math.nan)) for f in frames_info])
+    if len(ts) == n and np.isfinite(ts).all() and (np.diff(ts) > 0).all():
+        return ts
+    log.warning("timestamps missing or not increasing; using frame indices")
+    return np.arange(n, dtype=np.float64)
+
+
+# ---------------------------------------------------------------- one run
+def run_slam(model, dataset_dir: Path, entry: dict, cfg: EvalConfig, slam_cfg: SLAMConfig, rng, collect_gt: bool):
+    """Feed a sequence to a fresh SLAM run. Returns (result, gt) where gt holds the GT pose,
+    timestamp of every taken frame and GT points of the keyframes (when collect_gt)."""
+    from slamformer.slam import SLAM
+    slam = SLAM(model, slam_cfg)
+    gt_pose, gt_info, gt_points, kf_points_for = {}, {}, [], []
+    bar = progress(desc=f"{entry['id']}{'' if slam_cfg.backend.enabled else ' (frontend only)'}", total=entry.get("num_frames"),
+                   unit="frame")
+    for frame in sequence_frames(dataset_dir, entry):
+        bar.update(1)
+        if cfg.keyframes == "dataset" and not frame.info.get("is_keyframe", True):
+            continue
+        info = slam.add_frame(frame.rgb, float(frame.frame_index), f"{entry['id']}/{frame.frame_index:06d}")
+        if info is None:
+            continue
+        gt_pose[info.index] = frame.cam2world
+        gt_info[info.index] = frame.info
+        if info.is_keyframe and collect_gt:
+            valid = frame.depth_m > 0
+            pts = depth_to_world_points(frame.depth_m, frame.K, frame.cam2world)[valid]
+            if cfg.gt_points_per_keyframe and len(pts) > cfg.gt_points_per_keyframe:
+                pts = pts[rng.choice(len(pts), cfg.gt_points_per_keyframe, replace=False)]
+            gt_points.append(pts)
+    bar.close()
+    if slam.num_frames == 0:
+        raise ShardFormatError(f"sequence '{entry['id']}': no frames to run on")
+    result = slam.finish()
+    n = slam.num_frames
+    stamps = frame_timestamps([gt_info[i] for i in range(n)], n)
+    return result, {"pose": np.stack([gt_pose[i] for i in range(n)]), "timestamps": stamps,
+                    "points": np.concatenate(gt_points) if gt_points else np.zeros((0, 3))}
+
+
+def _slam_config(cfg: EvalConfig, backend: bool) -> SLAMConfig:
+    import copy
+    c = copy.deepcopy(cfg.slam)
+    if cfg.keyframes in ("dataset", "all"):
+        c.keyframe.mode = "all"
+    c.backend.enabled = backend and c.backend.enabled
+    c.output.per_frame_poses = False
+    return c
+
+
+def evaluate_sequence(model, dataset_dir: Path, entry: dict, cfg: EvalConfig, out_dir: Path | None = None) -> dict:
+    """Metrics of one sequence (None where undefined, with the reason in `notes`)."""
+    from slamformer import metrics
+    from slamformer.slam.outputs import confident_points, write_tum
+
+    rng = np.random.default_rng(cfg.seed)
+    result, gt = run_slam(model, dataset_dir, entry, cfg, _slam_config(cfg, True), rng, cfg.reconstruction)
+    kf = result.frame_indices
+    est, ref, stamps = result.cam2world, gt["pose"][kf], gt["timestamps"][kf]
+    row = {"frames": result.stats["frames"], "keyframes": int(len(kf)), "backend_passes": result.stats["backend_passes"],
+           "fps": result.stats["fps"], "notes": []}
+    if out_dir is not None:
+        seq_dir = out_dir / entry["id"]
+        write_tum(seq_dir / "trajectory.txt", stamps, est)
+        write_tum(seq_dir / "groundtruth.txt", stamps, ref)
+    sim3 = None
+    if len(kf) >= 3:
+        try:
+            a = metrics.ate(ref, est)
+            sim3 = a["sim3"]
+            r = metrics.rpe(ref, est)
+            row.update(ate_rmse_m=a["rmse"], ate_mean_m=a["mean"], ate_max_m=a["max"], ate_scale=a["scale"],
+                       rpe_trans_rmse_m=r["trans"]["rmse"], rpe_rot_rmse_deg=r["rot_deg"]["rmse"])
+        except (ValueError, np.linalg.LinAlgError) as e:
+            row["notes"].append(f"trajectory metrics undefined: {e}")
+    else:
+        row["notes"].append(f"only {len(kf)} keyframe(s): ATE needs >= 3")
+    if cfg.reconstruction:
+        if sim3 is None:
+            row["notes"].append("reconstruction not scored: no trajectory alignment")
+        else:
+            pred, _ = confident_points(result.points, result.conf, result.colors, cfg.slam.output.conf_percentile)
+            if len(pred) and len(gt["points"]):
+                rec = metrics.reconstruction(pred, gt["points"], sim3, cfg.icp_threshold_m, cfg.num_points,
+                                             cfg.completion_threshold_m, cfg.seed, cfg.icp)
+                row.update(accuracy_m=rec["accuracy"], completion_m=rec["completion"], chamfer_m=rec["chamfer"],
+                           completion_ratio=rec["completion_ratio"])
+            else:
+                row["notes"].append("reconstruction not scored: no valid points")
+    if cfg.frontend_only:
+        fe, fe_gt = run_slam(model, dataset_dir, entry, cfg, _slam_config(cfg, False), rng, False)
+        row["frontend_fps"] = fe.stats["fps"]
+        fkf = fe.frame_indices
+        if out_dir is not None:
+            write_tum(out_dir / entry["id"] / "trajectory_frontend.txt", fe_gt["timestamps"][fkf], fe.cam2world)
+        if len(fkf) >= 3:
+            try:
+                row["frontend_ate_rmse_m"] = metrics.ate(fe_gt["pose"][fkf], fe.cam2world)["rmse"]
+            except (ValueError, np.linalg.LinAlgError) as e:
+                row["notes"].append(f"frontend ATE undefined: {e}")
+    if out_dir is not None:
+        atomic_write_json(out_dir / entry["id"] / "metrics.json", row)
+    return row
+
+
+def mean_row(rows: dict) -> dict:
+    out = {}
+    for key in MEAN_KEYS:
+        vals = [r[key] for r in rows.values() if r.get(key) is not None and np.isfinite(r[key])]
+        out[key] = float(np.mean(vals)) if vals else None
+    out["sequences_scored"] = sum(1 for r in rows.values() if r.get("ate_rmse_m") is not None)
+    out["sequences"] = len(rows)
+    return out
+
+
+def evaluate_sequences(model, dataset_dir, sequence_ids=None, cfg: EvalConfig | None = None, out_dir=None) -> dict:
+    """{"sequences": {id: metrics}, "mean": {...}} for the given (default: all) sequences of a
+    shard dataset; with `out_dir` also the per-sequence TUM files and results.json/.md."""
+    cfg = validate(cfg or EvalConfig())
+    dataset_dir = Path(dataset_dir)
+    manifest = read_manifest(dataset_dir)
+    entries = {s["id"]: s for s in manifest["sequences"]}
+    ids = list(sequence_ids or cfg.sequences or entries)
+    unknown = [i for i in ids if i not in entries]
+    if unknown:
+        raise ShardFormatError(f"{dataset_dir}: no sequence(s) {unknown} in the manifest")
+    if cfg.max_sequences:
+        ids = ids[: cfg.max_sequences]
+    out_dir = Path(out_dir) if out_dir is not None else None
+    rows = {}
+    for sid in progress(ids, desc="sequences"):
+        rows[sid] = evaluate_sequence(model, dataset_dir, entries[sid], cfg, out_dir)
+        log.info("%s: %s", sid, ", ".join(f"{k} {v:.4g}" for k, v in rows[sid].items() if isinstance(v, float)))
+    results = {"sequences": rows, "mean": mean_row(rows)}
+    if out_dir is not None:
+        atomic_write_json(out_dir / "results.json", results)
+        atomic_write_text(out_dir / "results.md", results_markdown(results, dataset_dir))
+    return results
+
+
+def results_markdown(results: dict, dataset_dir) -> str:
+    cols = [("keyframes", "kf", "{:.0f}"), ("ate_rmse_m", "ATE (m)", "{:.4f}"), ("frontend_ate_rmse_m", "frontend ATE (m)", "{:.4f}"),
+            ("rpe_trans_rmse_m", "RPE t (m)", "{:.4f}"), ("rpe_rot_rmse_deg", "RPE r (deg)", "{:.3f}"),
+            ("accuracy_m", "Acc (m)", "{:.4f}"), ("completion_m", "Comp (m)", "{:.4f}"), ("chamfer_m", "Chamfer (m)", "{:.4f}"),
+            ("fps", "FPS", "{:.2f}")]
+    fmt = lambda r, k, f: f.format(r[k]) if r.get(k) is not None else "-"  # noqa: E731
+    lines = [f"# SLAM evaluation on `{dataset_dir}`", "",
+             "ATE: Sim(3) Umeyama with scale on keyframes (as `evo_ape tum GT EST -as`); RPE: consecutive keyframes; "
+             "Acc/Comp/Chamfer: NICER-SLAM recipe (trajectory Sim(3), point-to-point ICP, sampled points, NN distances).", "",
+             "| sequence | " + " | ".join(c[1] for c in cols) + " |", "|---|" + "---|" * len(cols)]
+    for sid, r in results["sequences"].items():
+        lines.append(f"| {sid} | " + " | ".join(fmt(r, k, f) for k, _, f in cols) + " |")
+    lines.append("| **mean** | " + " | ".join(fmt(results["mean"], k, f) for k, _, f in cols) + " |")
+    notes = [f"- {sid}: {n}" for sid, r in results["sequences"].items() for n in r.get("notes", [])]
+    return "\n".join(lines + ([""] + notes if notes else [])) + "\n"
+
+
+# ---------------------------------------------------------------- CLI
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m training.evaluate", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", required=True)
+    parser.add_argument("--dataset", required=True, help="dataset folder (manifest.json + shards/)")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--config", default=str(DEFAULT_CONFIG))
+    parser.add_argument("overrides", nargs="*", help="key.sub=value, e.g. slam.pruning.schedule=sqrt keyframes=dataset")
+    add_logging_args(parser)
+    args = parser.parse_args(argv)
+    setup_logging(args.quiet, args.verbose)
+    from slamformer.checkpoint import CheckpointError
+    from slamformer.slam import InputError
+    from slamformer.slam.__main__ import load_model
+    try:
+        cfg = validate(load_config(EvalConfig, args.config, args.overrides))
+        read_manifest(args.dataset)  # fail on a bad dataset before loading a large model
+        model = load_model(args.checkpoint, cfg.slam.model_size)
+        out = Path(args.out)
+        results = evaluate_sequences(model, args.dataset, None, cfg, out)
+        save_config(cfg, out / "config.yaml")
+    except (ConfigError, CheckpointError, InputError, ShardFormatError) as e:
+        log.error("%s", e)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        log.error("interrupted")
+        return EXIT_INTERRUPTED
+    mean = results["mean"]
+    if not mean["sequences_scored"]:
+        log.error("no sequence could be scored (see %s/results.md)", args.out)
+        return EXIT_NO_RESULT
+    log.info("%d/%d sequences scored: ATE %.4f m, chamfer %s -> %s", mean["sequences_scored"], mean["sequences"],
+             mean["ate_rmse_m"], f"{mean['chamfer_m']:.4f} m" if mean["chamfer_m"] is not None else "-", args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
