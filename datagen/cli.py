@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from collections import Counter
 from pathlib import Path
 
 from slamformer.core.config import ConfigError, load_config
@@ -40,13 +41,29 @@ def _generate(argv) -> int:
     cfg = load_config(DatagenConfig, args.config, args.overrides)
     manifest = generate(cfg, workers=args.workers, shard_index=args.shard_index, num_shards=args.num_shards,
                         retry_skipped=args.retry_skipped)
+    return report_generation(cfg.out, manifest)
+
+
+def report_generation(out, manifest: dict) -> int:
+    """Log what a generate run left in `out`; the exit code: 0 only when every sequence is
+    generated or skipped for a property of its scene, and at least one sequence exists."""
     t = manifest["totals"]
-    log.info("%s: %d sequences, %d frames, %d skipped%s", cfg.out, t["sequences"], t["frames"],
-             sum(len(s["sequences"]) for s in manifest["skipped"]),
+    skipped = manifest["skipped"]
+    retried = [s for s in skipped if s["retried"]]
+    log.info("%s: %d sequences, %d frames, %d skipped%s", out, t["sequences"], t["frames"], len(skipped),
              "" if manifest["complete"] else " (incomplete: rerun to finish)")
-    for err in manifest.get("errors", []):
-        log.error("sequence %s failed: %s (rerun to retry)", err["sequence"], err["reason"])
-    return 1 if manifest.get("errors") else 0
+    for reason, n in Counter(s["reason"] for s in skipped if not s["retried"]).most_common():
+        log.warning("%d sequence(s) skipped: %s", n, reason)
+    for reason, n in Counter(s["reason"] for s in retried).most_common():
+        log.error("%d sequence(s) not generated (a rerun retries them): %s", n, reason)
+    for err in manifest["errors"]:
+        log.error("sequence %s failed: %s (rerun to retry)", err["sequence_id"], err["reason"])
+    if t["sequences"] == 0:
+        why = "; ".join(f"{n} x {r}" for r, n in Counter(s["reason"] for s in skipped).most_common(3)) or \
+            "no scenes or trajectories were planned"
+        print(f"error: {out}: no sequences were generated ({why})", file=sys.stderr)
+        return 1
+    return 1 if manifest["errors"] or retried else 0
 
 
 def _dataset_command(name, argv) -> int:
@@ -72,10 +89,24 @@ def _dataset_command(name, argv) -> int:
             print(f"FAIL {prob}", file=sys.stderr)
         print(f"{args.dataset}: {'OK' if not problems else f'{len(problems)} problem(s)'}")
         return 1 if problems else 0
-    from .generate import merge_records
+    from . import manifest as manifest_mod
 
-    merge_records(args.dataset)
-    return 0
+    folder = Path(args.dataset)
+    if manifest_mod.is_converted(folder):  # made by training.data.convert
+        manifest = manifest_mod.merge_converted(folder)
+        manifest_mod.write(folder, manifest)
+        manifest = manifest.to_dict()
+    elif (folder / "config.yaml").is_file():  # made by datagen generate
+        from .generate import merge_records
+
+        manifest = merge_records(folder)
+    else:
+        raise ValueError(f"{folder}: not a dataset folder made by 'datagen generate' (config.yaml) or by "
+                         "training.data.convert (convert/header.json)")
+    t = manifest["totals"]
+    print(f"{folder}: {t['sequences']} sequences, {t['frames']} frames in {t['shards']} shards"
+          + ("" if manifest["complete"] else " (incomplete)"))
+    return 0 if t["sequences"] else 1
 
 
 def main(argv=None) -> int:
@@ -87,6 +118,13 @@ def main(argv=None) -> int:
         if argv[0] == "generate":
             return _generate(argv[1:])
         return _dataset_command(argv[0], argv[1:])
-    except (ConfigError, ValueError, FileNotFoundError) as exc:
+    except KeyboardInterrupt:
+        resume = ": finished sequences are kept, rerun the same command to resume" if argv[0] == "generate" else ""
+        print(f"\ninterrupted{resume}", file=sys.stderr)
+        return 130
+    except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # an output path that is a file, a read-only folder, a missing root
+        print(f"error: {exc.filename or ''}{': ' if exc.filename else ''}{exc.strerror or exc}", file=sys.stderr)
         return 2

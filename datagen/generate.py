@@ -24,11 +24,14 @@ opening its own simulator per scene, and die with their parent.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import importlib.util
 import json
 import logging
 import multiprocessing as mp
 import os
 import queue as queue_mod
+import signal
 import time
 import zlib
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -45,8 +48,11 @@ from slamformer.core.logs import progress
 from . import __version__
 from .clearance import ClearanceChecker
 from .config import DatagenConfig, check_config
+from .path_shaping import WallDistance, shape_path
 from .perturb import perturb_and_render
-from .shards import SHARD_DIR, Frame, read_manifest, shard_name, write_manifest, write_shard
+from . import manifest as manifest_mod
+from .manifest import ErrorEntry, Manifest, SequenceEntry, SkippedEntry
+from .shards import SHARD_DIR, Frame, read_manifest, shard_name, write_shard
 from .sim.camera import centered_pinhole
 from .sources import SceneEntry, list_scenes, materialize
 from .startgoal import NoValidPair, floor_index, region_candidates, sample_start_goal, scene_floor_levels
@@ -123,19 +129,81 @@ def hashed_config(cfg: DatagenConfig) -> dict:
 def read_record(out: Path, job: SequenceJob) -> Optional[dict]:
     path = out / SHARD_DIR / job.record_name
     try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
+        rec = json.loads(path.read_text())
+    except (OSError, ValueError):
         return None
+    return rec if isinstance(rec, dict) else None
+
+
+def record_matches(rec: dict, job: SequenceJob) -> bool:
+    """Whether `rec` was written for `job` (same global index and sequence id): a record left by
+    a plan in which this index belonged to another sequence counts for nothing."""
+    return rec.get("index") == job.index and (rec.get("sequence") or {}).get("id") == job.sequence_id
+
+
+def file_digest(path: Path) -> tuple[int, str]:
+    """(size in bytes, sha256 hex) of a file, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+            size += len(block)
+    return size, h.hexdigest()
+
+
+def shard_intact(out: Path, rec: dict) -> bool:
+    """Whether the shard a done-record names exists with the size and sha256 the record holds."""
+    path = out / SHARD_DIR / rec["sequence"]["shard"]
+    if not path.is_file():
+        return False
+    want = rec.get("shard_bytes"), rec.get("shard_sha256")
+    if want[0] is not None and path.stat().st_size != want[0]:
+        return False
+    return want[1] is None or file_digest(path)[1] == want[1]
+
+
+# Record statuses: "done" and "skipped" (a property of the scene: no long-enough path, no usable
+# floor, a procedural layout that cannot be built) are final; "unavailable" (the scene's files
+# cannot be read) and "error" (anything unexpected) are retried by every rerun.
+FINAL_STATUSES = ("done", "skipped")
 
 
 def is_finished(out: Path, job: SequenceJob, chash: str, rec: Optional[dict]) -> bool:
     """Whether `rec` (the job's record as read by read_record, None when absent) makes the job
-    final under config hash `chash`."""
-    if rec is None or rec.get("config_hash") != chash:
+    final under config hash `chash`. A done-record whose shard is missing, truncated or
+    corrupt does not (the sequence is generated again)."""
+    if rec is None or rec.get("config_hash") != chash or not record_matches(rec, job):
         return False
     if rec.get("status") == "done":
-        return (out / SHARD_DIR / job.shard).is_file()
+        if shard_intact(out, rec):
+            return True
+        log.warning("%s: shard missing, truncated or corrupt; generating sequence %s again", job.shard, job.sequence_id)
+        return False
     return rec.get("status") == "skipped"
+
+
+def check_environment(cfg: DatagenConfig) -> None:
+    """Configuration and environment problems, found before any scene is touched (ConfigError:
+    one line, exit 2), so they never turn into per-scene skip records."""
+    from .sim.base import _BACKENDS
+
+    backend = cfg.sim.backend
+    if backend not in _BACKENDS:
+        raise ConfigError(f"config key 'sim.backend': unknown backend '{backend}'; choose one of {sorted(_BACKENDS)}")
+    if backend == "habitat" and importlib.util.find_spec("habitat_sim") is None:
+        from .sim.habitat import INSTALL_HINT
+
+        raise ConfigError(f"config key 'sim.backend': the habitat backend needs habitat-sim, which is not installed "
+                          f"here; install it with: {INSTALL_HINT}")
+    if cfg.scenes.source == "procedural":
+        from .scenes.procedural import SceneGenerationError, resolve_params
+
+        for preset in dict.fromkeys(cfg.scenes.presets):
+            try:  # unknown presets and parameters, values out of range
+                resolve_params(preset, np.random.default_rng(0), dict(cfg.scenes.params))
+            except SceneGenerationError as exc:
+                raise ConfigError(f"config keys 'scenes.presets' / 'scenes.params': {exc}") from None
 
 
 # ---------------------------------------------------------------- one sequence
@@ -236,6 +304,13 @@ def generate_sequence(ctx: SceneContext, job: SequenceJob, cfg: DatagenConfig, o
     path = np.asarray(ctx.sim.shortest_path(sg.start, sg.goal), dtype=np.float64)
     if len(path) < 2:
         raise NoValidPair(f"the planner found no path between the sampled start and goal ({sg.geodesic_m:.1f} m)")
+    shaping = None
+    if cfg.trajectory.path_shaping:  # walk like a person: away from walls, not ending at one
+        t = cfg.trajectory
+        shaping = shape_path(path, ctx.sim, WallDistance.for_simulator(ctx.sim), target_clearance_m=t.path_clearance_m,
+                             end_free_view_m=t.end_free_view_m, max_trim_m=t.end_max_trim_m,
+                             camera_height_m=t.camera_height_m)
+        path = shaping.points
     traj = plan_camera_trajectory(path, cfg.trajectory, rng_for(cfg.seed, key, job.trajectory, _TRAJECTORY))
     keys = select_keyframes(traj.cam2world, cfg.trajectory.keyframe_translation_m, cfg.trajectory.keyframe_rotation_deg)
     report(("total", key, len(keys), job.sequence_id))
@@ -281,10 +356,13 @@ def generate_sequence(ctx: SceneContext, job: SequenceJob, cfg: DatagenConfig, o
         "start_region": sg.start_region,
         "goal_region": sg.goal_region,
     }
+    shard_bytes, shard_sha256 = file_digest(shards_dir / job.shard)
     record = {
         "status": "done",
         "index": job.index,
         "config_hash": chash,
+        "shard_bytes": shard_bytes,
+        "shard_sha256": shard_sha256,
         "sequence": sequence,
         "stats": {
             "dense_poses": len(traj),
@@ -293,6 +371,11 @@ def generate_sequence(ctx: SceneContext, job: SequenceJob, cfg: DatagenConfig, o
             "fallback_to_planned": stats["fallbacks"],
             "rejections": stats["rejections"],
             "start_goal_tries": sg.tries,
+            "path_shaping": None if shaping is None else {
+                "shaped": shaping.shaped, "trimmed_end_m": round(shaping.trimmed_end_m, 3),
+                "min_clearance_before_m": round(shaping.min_clearance_before_m, 3),
+                "min_clearance_after_m": round(shaping.min_clearance_after_m, 3),
+                "end_free_view_m": round(min(shaping.end_free_view_m, 1e3), 3)},
             "seconds": round(time.perf_counter() - t0, 3),
         },
     }
@@ -307,35 +390,42 @@ def _skip_record(out: Path, job: SequenceJob, chash: str, reason: str, status: s
     return rec
 
 
-# Exceptions that mean a bug in this code base rather than bad scene data: recorded as "error"
-# (retried by the next run, reported by a non-zero exit) instead of a permanent skip.
-_PROGRAMMING_ERRORS = (TypeError, AttributeError, NameError, ImportError, AssertionError, NotImplementedError)
+def _scene_property_errors() -> tuple[type[BaseException], ...]:
+    """Exceptions that state a property of the scene itself (final skips); the procedural
+    generator's errors about the config are caught at start-up by check_environment."""
+    from .scenes.procedural import SceneGenerationError
+
+    return (NoValidPair, SceneGenerationError)
 
 
 def run_scene(entry: SceneEntry, jobs: list[SequenceJob], cfg: DatagenConfig, chash: str,
               report: Callable = lambda m: None) -> list[dict]:
-    """All pending sequences of one scene. Scene-level failures (unreadable files, no
-    navigable space, ...) skip every sequence of the scene with the reason; a sequence without
-    a valid start/goal pair is skipped alone; unexpected errors are recorded as "error" (retried
-    by the next run)."""
+    """All pending sequences of one scene. A scene that is unusable by its nature (no valid
+    start/goal, a layout that cannot be built) skips its sequences for good; one whose files
+    cannot be read or opened is "unavailable" (skipped with the reason, retried by a rerun); a
+    sequence without a valid start/goal pair is skipped alone; unexpected errors are recorded as
+    "error" (retried by the next run, reported by a non-zero exit)."""
     out = Path(cfg.out)
     (out / SHARD_DIR).mkdir(parents=True, exist_ok=True)
+    if entry.problem is not None:
+        reason = f"scene could not be read: {entry.problem}"
+        return [_skip_record(out, j, chash, reason, "unavailable") for j in jobs]
     try:
         ctx = open_scene_context(entry, cfg)
-    except _PROGRAMMING_ERRORS as exc:  # a bug, not a bad scene: retried by the next run
-        log.exception("scene %s failed", entry.key)
-        reason = f"{type(exc).__name__}: {exc}"
-        return [_skip_record(out, j, chash, reason, "error") for j in jobs]
-    except Exception as exc:  # unreadable or unusable scene files: skipped, with the reason
-        reason = f"scene could not be opened: {type(exc).__name__}: {exc}"
+    except _scene_property_errors() as exc:
+        reason = f"scene unusable: {exc}"
         log.warning("scene %s skipped: %s", entry.key, reason)
         return [_skip_record(out, j, chash, reason, "skipped") for j in jobs]
+    except Exception as exc:  # unreadable files, a simulator that cannot load them, a bug: retried
+        reason = f"scene could not be opened: {type(exc).__name__}: {exc}"
+        log.warning("scene %s not generated (a rerun retries it): %s", entry.key, reason)
+        return [_skip_record(out, j, chash, reason, "unavailable") for j in jobs]
     records = []
     try:
         for job in jobs:
             try:
                 rec = generate_sequence(ctx, job, cfg, out, chash, report)
-            except NoValidPair as exc:
+            except _scene_property_errors() as exc:
                 log.warning("sequence %s skipped: %s", job.sequence_id, exc)
                 rec = _skip_record(out, job, chash, str(exc), "skipped")
             except Exception as exc:  # a bug or a transient failure: retried by the next run
@@ -356,9 +446,11 @@ def _init_worker(q) -> None:
     global _QUEUE
     _QUEUE = q
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    # Ctrl-C reaches the whole process group: the driver handles it (and these workers die
+    # with it), so a worker must not print a traceback of its own.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:  # die with the parent (a killed driver must not leave writers behind)
         import ctypes
-        import signal
 
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except Exception:
@@ -431,6 +523,7 @@ def generate(cfg: DatagenConfig, workers: int = 1, shard_index: int = 0, num_sha
     shard_index / num_shards: this process handles scenes i with i % num_shards == shard_index
     (cluster array jobs writing to one folder); the manifest lists whatever is finished."""
     check_config(cfg)
+    check_environment(cfg)
     if not 0 <= shard_index < num_shards:
         raise ValueError(f"--shard-index {shard_index} must be in [0, --num-shards {num_shards})")
     out = Path(cfg.out)
@@ -472,9 +565,16 @@ def _run_parallel(pending, cfg, chash, workers, bars) -> list[str]:
     q = ctx.Queue()
     failures = []
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by spawned workers
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(q,)) as ex:
-        futures = {ex.submit(_worker_run_scene, sjobs[0].scene, sjobs, cfg, chash): sjobs[0].scene.key
-                   for sjobs in pending.values()}
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(q,))
+    try:
+        # Workers start while SIGINT is ignored, so they ignore it from their first instruction
+        # (a Ctrl-C while they import would print their tracebacks); the driver handles it.
+        default_sigint = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            futures = {ex.submit(_worker_run_scene, sjobs[0].scene, sjobs, cfg, chash): sjobs[0].scene.key
+                       for sjobs in pending.values()}
+        finally:
+            signal.signal(signal.SIGINT, default_sigint)
         remaining = set(futures)
         while remaining:
             done, remaining = wait(remaining, timeout=0.2, return_when=FIRST_COMPLETED)
@@ -487,6 +587,15 @@ def _run_parallel(pending, cfg, chash, workers, bars) -> list[str]:
                     log.error("scene %s: worker failed: %s", key, exc)
                     failures.append(f"{key}: {exc}")
         _drain(q, bars)
+    except BaseException:
+        # Ctrl-C: stop the running scenes now instead of waiting for them (finished sequences
+        # are on disk; a rerun resumes). The executor has no public way to stop its workers
+        # before Python 3.14 (terminate_workers), hence its process table.
+        for proc in list(ex._processes.values()):
+            proc.terminate()
+        ex.shutdown(wait=False, cancel_futures=True)
+        raise
+    ex.shutdown(wait=True)
     return failures
 
 
@@ -500,45 +609,52 @@ def _drain(q, bars) -> None:
 
 # ---------------------------------------------------------------- manifest
 def build_manifest(out: Path, cfg: DatagenConfig, chash: str, jobs: list[SequenceJob] | None = None) -> dict:
-    """Rebuild `manifest.json` from the records in `out/shards` that match this config."""
+    """Rebuild `manifest.json` from the records in `out/shards` that match this config (and,
+    when the plan is known, are the records of its jobs)."""
     out = Path(out)
-    sequences, skipped, errors = [], {}, []
+    by_name = {j.record_name: j for j in jobs} if jobs is not None else None
+    sequences, skipped, errors = [], [], []
     for path in sorted((out / SHARD_DIR).glob("*.json")):
         try:
             rec = json.loads(path.read_text())
-        except json.JSONDecodeError:
+        except (OSError, ValueError):
             log.warning("%s: unreadable record, ignored", path)
             continue
-        if rec.get("config_hash") != chash:
+        if not isinstance(rec, dict) or rec.get("config_hash") != chash:
             continue
-        status = rec.get("status")
+        if by_name is not None and (path.name not in by_name or not record_matches(rec, by_name[path.name])):
+            continue
+        status, seq = rec.get("status"), rec.get("sequence") or {}
         if status == "done":
-            if (out / SHARD_DIR / rec["sequence"]["shard"]).is_file():
-                sequences.append(rec["sequence"])
-        elif status == "skipped":
-            s = rec["sequence"]
-            skipped.setdefault((s["scene_id"], rec["reason"]), []).append(s["id"])
+            if (out / SHARD_DIR / seq["shard"]).is_file():
+                sequences.append(seq)
+        elif status in ("skipped", "unavailable"):
+            skipped.append(SkippedEntry(seq.get("scene_id"), seq.get("id"), rec.get("reason", ""),
+                                        retried=status == "unavailable"))
         elif status == "error":
-            errors.append({"sequence": rec["sequence"]["id"], "reason": rec.get("reason", "")})
+            errors.append(ErrorEntry(seq.get("id", path.stem), rec.get("reason", "")))
     sequences.sort(key=lambda s: s["index"])
     planned = len(jobs) if jobs is not None else None
-    manifest = {
-        "generator": {"name": "datagen", "version": __version__},
-        "config": config_to_dict(cfg),
-        "config_hash": chash,
-        "seed": cfg.seed,
-        "split": cfg.split,
-        "source": {"backend": cfg.sim.backend, "scenes": cfg.scenes.source,
-                   "root": cfg.scenes.root if cfg.scenes.source == "hm3d" else None,
-                   "scene_split": cfg.scenes.split if cfg.scenes.source == "hm3d" else None,
-                   "presets": list(cfg.scenes.presets) if cfg.scenes.source == "procedural" else None},
-        "sequences": sequences,
-        "skipped": [{"scene_id": k[0], "sequences": v, "reason": k[1]} for k, v in sorted(skipped.items())],
-        "errors": errors,
-        "planned_sequences": planned,
-        "complete": planned is not None and len(sequences) + sum(len(v) for v in skipped.values()) == planned,
-    }
-    write_manifest(out, manifest)
+    final = len(sequences) + sum(not s.retried for s in skipped)
+    manifest = Manifest(
+        generator={"name": "datagen", "version": __version__},
+        config=config_to_dict(cfg),
+        config_hash=chash,
+        seed=cfg.seed,
+        split=cfg.split,
+        source={"backend": cfg.sim.backend, "scenes": cfg.scenes.source,
+                "root": cfg.scenes.root if cfg.scenes.source == "hm3d" else None,
+                "scene_split": cfg.scenes.split if cfg.scenes.source == "hm3d" else None,
+                "presets": list(cfg.scenes.presets) if cfg.scenes.source == "procedural" else None,
+                "metric": True},
+        metric=True,
+        sequences=[SequenceEntry.from_dict(s, f"{out / SHARD_DIR}: record of {s.get('id')}") for s in sequences],
+        skipped=skipped,
+        errors=errors,
+        planned_sequences=planned,
+        complete=planned is not None and final == planned,
+    )
+    manifest_mod.write(out, manifest)
     return read_manifest(out)
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +22,7 @@ from typing import Optional
 import numpy as np
 
 from slamformer.core.geometry import depth_to_world_points
+from slamformer.core.io import atomic_write_text
 
 from .shards import SHARD_DIR, decode_sample, iter_shard, read_manifest, split_key
 
@@ -29,6 +31,16 @@ log = logging.getLogger(__name__)
 CONTACT_FRAMES = 8
 MAP_FRAMES = 80  # frames per sequence whose depth is drawn into the map
 MAP_POINTS_PER_FRAME = 1500
+
+
+def _scene_of(seq: dict) -> str:
+    """The scene a sequence shows (its own id where the producer recorded none)."""
+    return str(seq["scene_id"] or seq["id"])
+
+
+def _file_stem(name: str) -> str:
+    """A file name part from a scene id (converted ids may hold '/', e.g. HyperSim's scene/camera)."""
+    return re.sub(r"[^A-Za-z0-9_.\-]+", "-", name).strip("-") or "x"
 
 
 def summarize(manifest: dict) -> str:
@@ -43,28 +55,32 @@ def summarize(manifest: dict) -> str:
         pl = np.array([s.get("path_length_m", np.nan) for s in seqs], float)
         gd = np.array([s.get("start_goal_geodesic_m", np.nan) for s in seqs], float)
         nr = np.array([len(s.get("regions", [])) for s in seqs])
+        lines.append(f"frames per sequence: min {nf.min()}, median {np.median(nf):.0f}, max {nf.max()}")
+        for what, v in (("path length (m)", pl), ("start-goal geodesic (m)", gd)):
+            if np.isfinite(v).any():  # generated data only
+                lines.append(f"{what}: min {np.nanmin(v):.1f}, median {np.nanmedian(v):.1f}, max {np.nanmax(v):.1f}")
         lines += [
-            f"frames per sequence: min {nf.min()}, median {np.median(nf):.0f}, max {nf.max()}",
-            f"path length (m): min {np.nanmin(pl):.1f}, median {np.nanmedian(pl):.1f}, max {np.nanmax(pl):.1f}",
-            f"start-goal geodesic (m): min {np.nanmin(gd):.1f}, median {np.nanmedian(gd):.1f}, max {np.nanmax(gd):.1f}",
             f"regions visited per sequence: min {nr.min()}, median {np.median(nr):.0f}, max {nr.max()}",
             "floors visited: " + ", ".join(f"{k} floor(s): {v}" for k, v in
                                            sorted(Counter(len(s.get("floors", [])) for s in seqs).items())),
             "categories: " + ", ".join(f"{k}: {v}" for k, v in sorted(Counter(str(s.get("category")) for s in seqs).items())),
-            f"scenes: {len({s['scene_id'] for s in seqs})}",
+            f"scenes: {len({_scene_of(s) for s in seqs})}",
             "",
             f"{'sequence':<28} {'scene':<22} {'frames':>6} {'path m':>7} {'geo m':>6} floors  regions",
         ]
         for s in seqs:
-            lines.append(f"{s['id']:<28} {s['scene_id']:<22} {s['num_frames']:>6} {s.get('path_length_m', 0):>7.1f} "
+            lines.append(f"{s['id']:<28} {_scene_of(s):<22} {s['num_frames']:>6} {s.get('path_length_m', 0):>7.1f} "
                          f"{s.get('start_goal_geodesic_m', 0):>6.1f} {str(s.get('floors')):<7} {s.get('regions')}")
-    skipped = manifest.get("skipped", [])
+    skipped = manifest["skipped"]
     lines.append("")
-    lines.append(f"skipped: {sum(len(s['sequences']) for s in skipped)} sequence(s)")
+    lines.append(f"skipped: {len(skipped)} sequence(s)")
+    by_scene = defaultdict(list)
     for s in skipped:
-        lines.append(f"  {s['scene_id']} ({len(s['sequences'])}): {s['reason']}")
-    for e in manifest.get("errors", []):
-        lines.append(f"  error {e['sequence']}: {e['reason']}")
+        by_scene[(str(s["scene_id"]), s["reason"], s["retried"])].append(s["sequence_id"])
+    for (scene_id, reason, retried), ids in sorted(by_scene.items()):
+        lines.append(f"  {scene_id} ({len(ids)}){' [a rerun retries it]' if retried else ''}: {reason}")
+    for e in manifest["errors"]:
+        lines.append(f"  error {e['sequence_id']}: {e['reason']}")
     return "\n".join(lines)
 
 
@@ -212,16 +228,16 @@ def inspect_dataset(dataset_dir, out_dir=None, max_sequences: int = 0) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     text = summarize(manifest)
     print(text)
-    (out / "summary.txt").write_text(text + "\n")
+    atomic_write_text(out / "summary.txt", text + "\n")
     seqs = manifest["sequences"][:max_sequences] if max_sequences > 0 else manifest["sequences"]
     by_scene = defaultdict(list)
     for s in seqs:
-        by_scene[s["scene_id"]].append(s)
+        by_scene[_scene_of(s)].append(s)
     cam_h = float(((manifest.get("config") or {}).get("trajectory") or {}).get("camera_height_m", 1.4))
     for scene_id, scene_seqs in by_scene.items():
         frames = {s["id"]: _read_sequence(dataset, s) for s in scene_seqs}
-        draw_scene_map(dataset, scene_id, scene_seqs, frames, out / f"map_{scene_id}.png", cam_h)
+        draw_scene_map(dataset, scene_id, scene_seqs, frames, out / f"map_{_file_stem(scene_id)}.png", cam_h)
         for s in scene_seqs:
-            draw_contact_sheet(s, frames[s["id"]], out / f"contact_{s['id']}.png")
+            draw_contact_sheet(s, frames[s["id"]], out / f"contact_{_file_stem(s['id'])}.png")
     log.info("pictures in %s", out)
     return out

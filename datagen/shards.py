@@ -20,7 +20,6 @@ import json
 import os
 import re
 import tarfile
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator
@@ -28,11 +27,12 @@ from typing import Any, Iterable, Iterator
 import cv2
 import numpy as np
 
-from slamformer.core.io import atomic_path, atomic_write_json
+from slamformer.core.io import atomic_path
 
-FORMAT_VERSION = 1
+from . import manifest as manifest_mod
+from .manifest import FORMAT_VERSION, MANIFEST, Manifest, ManifestError, to_jsonable
+
 SHARD_DIR = "shards"
-MANIFEST = "manifest.json"
 _SEQUENCE_ID = re.compile(r"^[A-Za-z0-9_\-]+$")
 DEPTH_PNG_MAX_M = 65.535  # uint16 millimetres
 
@@ -79,18 +79,6 @@ def split_member(name: str) -> tuple[str, str]:
     head, slash, base = name.rpartition("/")
     stem, _, ext = base.partition(".")
     return head + slash + stem, ext
-
-
-def _to_jsonable(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, (np.floating, np.integer, np.bool_)):
-        return value.item()
-    if isinstance(value, dict):
-        return {k: _to_jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_to_jsonable(v) for v in value]
-    return value
 
 
 def encode_rgb(rgb: np.ndarray, rgb_format: str = "jpg", jpeg_quality: int = 95) -> tuple[str, bytes]:
@@ -144,7 +132,7 @@ def encode_info(K: np.ndarray, cam2world: np.ndarray, width: int, height: int, t
     for k, v in (meta or {}).items():
         if k in info:
             raise ShardFormatError(f"frame meta key '{k}' collides with a reserved field")
-        info[k] = _to_jsonable(v)
+        info[k] = to_jsonable(v)
     return json.dumps(info).encode()
 
 
@@ -263,51 +251,29 @@ def iter_shard(path: str | os.PathLike) -> Iterator[dict[str, Any]]:
 
 
 # ---------------------------------------------------------------- manifest
-_MANIFEST_SEQUENCE_KEYS = ("id", "shard", "num_frames")
-
-
-def write_manifest(dataset_dir: str | os.PathLike, manifest: dict) -> Path:
-    """Write `manifest.json` atomically, filling `format_version`, totals and the write time."""
-    dataset_dir = Path(dataset_dir)
-    manifest = dict(manifest)
-    manifest.setdefault("format_version", FORMAT_VERSION)
-    seqs = manifest.setdefault("sequences", [])
-    manifest["totals"] = {
-        "sequences": len(seqs),
-        "frames": int(sum(s["num_frames"] for s in seqs)),
-        "shards": len({s["shard"] for s in seqs}),
-    }
-    manifest.setdefault("skipped", [])
-    manifest.setdefault("written_at", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
-    path = dataset_dir / MANIFEST
-    atomic_write_json(path, _to_jsonable(manifest))
-    return path
+# The schema, writer and reader live in datagen.manifest; these are the dict-shaped entry points.
+def write_manifest(dataset_dir: str | os.PathLike, manifest: dict | Manifest) -> Path:
+    """Write `manifest.json` atomically through `datagen.manifest.write` (a dict is read as a
+    current-version manifest: its totals and write time are filled in)."""
+    if not isinstance(manifest, Manifest):
+        try:
+            manifest = Manifest.from_dict(dict(manifest), "manifest to write")
+        except ManifestError as exc:
+            raise ShardFormatError(str(exc)) from None
+    return manifest_mod.write(dataset_dir, manifest)
 
 
 def read_manifest(dataset_dir: str | os.PathLike) -> dict:
-    """Read and check `manifest.json`; errors name the file and the problem."""
-    path = Path(dataset_dir) / MANIFEST
-    if not path.is_file():
-        raise ShardFormatError(f"{path}: no manifest (is this a dataset folder?)")
+    """`manifest.json` read and checked by `datagen.manifest.read` (older versions upgraded),
+    as the current version's JSON-shaped dict; errors name the file and the problem."""
     try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ShardFormatError(f"{path}: not valid JSON: {exc}") from None
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise ShardFormatError(f"{path}: format_version {manifest.get('format_version')!r}, this reader knows {FORMAT_VERSION}")
-    for i, seq in enumerate(manifest.get("sequences", [])):
-        missing = [k for k in _MANIFEST_SEQUENCE_KEYS if k not in seq]
-        if missing:
-            raise ShardFormatError(f"{path}: sequences[{i}] lacks {missing}")
-    return manifest
+        return manifest_mod.read(dataset_dir).to_dict()
+    except ManifestError as exc:
+        raise ShardFormatError(str(exc)) from None
 
 
 def shard_paths(dataset_dir: str | os.PathLike, manifest: dict | None = None) -> list[Path]:
     """Shard files of a dataset in manifest order (each listed once)."""
     dataset_dir = Path(dataset_dir)
     manifest = manifest or read_manifest(dataset_dir)
-    names: list[str] = []
-    for seq in manifest["sequences"]:
-        if seq["shard"] not in names:
-            names.append(seq["shard"])
-    return [dataset_dir / SHARD_DIR / n for n in names]
+    return [dataset_dir / SHARD_DIR / n for n in dict.fromkeys(s["shard"] for s in manifest["sequences"])]

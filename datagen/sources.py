@@ -4,23 +4,32 @@ procedural: entry i is preset presets[i % len(presets)] with generator seed scen
 generated on first use into `<cache_dir>/<key>/` (default cache_dir: `<out>/scenes`). A
 `description.json` written last marks a complete scene folder; reruns reuse it and a folder
 without it (an interrupted generation) is regenerated.
-hm3d: the scenes found by `datagen.scenes.hm3d.discover(root, split)`, sorted by id, optionally
-only those with semantic annotations.
-The list (and so every sequence's global index) depends only on the config, never on which
-array-job shard or worker handles a scene.
+hm3d: every `NNNNN-<sceneId>` folder of `<root>/<split>/`, sorted by scene id, optionally only
+those with semantic annotations (and, for the builtin renderer, a textured `.glb`). A folder whose
+files are missing or corrupt keeps its place in the list as an entry with a `problem` (its
+sequences are recorded as skipped with that reason and retried by a rerun), so fixing a scene
+later never renumbers the sequences of the others.
+The list (and so every sequence's global index) depends only on the config and the folder
+names, never on which scenes happen to be readable or on which array-job shard or worker
+handles a scene.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
+import logging
 import shutil
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Optional
 
+from slamformer.core.config import ConfigError
 from slamformer.core.io import atomic_write_json
 
 from .config import DatagenConfig
 from .scenes.base import SceneDescription
+
+log = logging.getLogger(__name__)
 
 DESCRIPTION = "description.json"
 _PATH_FIELDS = ("mesh_path", "semantic_txt_path", "semantic_mesh_path", "navmesh_path", "scene_dataset_config")
@@ -35,6 +44,7 @@ class SceneEntry:
     preset: Optional[str] = None  # procedural
     seed: Optional[int] = None  # procedural
     description: Optional[SceneDescription] = None  # hm3d (already on disk)
+    problem: Optional[str] = None  # why the scene's files cannot be read (hm3d), None when usable
 
 
 def list_scenes(cfg: DatagenConfig) -> list[SceneEntry]:
@@ -43,16 +53,43 @@ def list_scenes(cfg: DatagenConfig) -> list[SceneEntry]:
         entries = [SceneEntry(i, f"proc-{sc.presets[i % len(sc.presets)]}-{sc.seed + i}",
                               preset=sc.presets[i % len(sc.presets)], seed=sc.seed + i) for i in range(sc.count)]
     elif sc.source == "hm3d":
-        from .scenes.hm3d import discover
-
-        # the builtin renderer reads textured .glb; habitat can also use .basis.glb
-        found = sorted(discover(sc.root, sc.split, semantic_only=sc.semantic_only,
-                                require_glb=cfg.sim.backend == "builtin"), key=lambda d: d.scene_id)
-        entries = [SceneEntry(i, d.scene_id, description=d) for i, d in enumerate(found)]
+        found = sorted(_hm3d_scenes(cfg), key=lambda e: e.key)
+        entries = [dataclasses.replace(e, index=i) for i, e in enumerate(found)]
     else:
         raise ValueError(f"config key 'scenes.source': unknown source '{sc.source}'")
     if sc.limit > 0:
         entries = entries[:sc.limit]
+    return entries
+
+
+def _hm3d_scenes(cfg: DatagenConfig) -> list[SceneEntry]:
+    """One entry per scene folder (index not yet set); unreadable ones carry their problem."""
+    from .scenes.hm3d import SCENE_DIR_RE, HM3DError, load_scene_folder
+
+    sc = cfg.scenes
+    split_dir = Path(sc.root) / sc.split
+    if not split_dir.is_dir():
+        raise ConfigError(f"config keys 'scenes.root' / 'scenes.split': {split_dir} is not a folder")
+    entries = []
+    for folder in sorted(p for p in split_dir.iterdir() if p.is_dir()):
+        m = SCENE_DIR_RE.match(folder.name)
+        if not m:
+            continue  # not a scene folder (README, configs)
+        try:
+            desc, warnings = load_scene_folder(folder, sc.split)
+        except HM3DError as exc:
+            log.warning("scene %s cannot be read: %s", folder, exc)
+            entries.append(SceneEntry(-1, m.group(2), problem=str(exc)))
+            continue
+        for path, why in warnings:
+            log.warning("%s: %s", path, why)
+        # filters chosen by the config (which files the scene has), not read failures
+        if sc.semantic_only and desc.semantic_txt_path is None:
+            continue
+        if cfg.sim.backend == "builtin" and desc.metadata.get("glb_path") is None:
+            log.info("%s: only a .basis.glb; the builtin renderer needs the textured .glb", folder)
+            continue
+        entries.append(SceneEntry(-1, desc.scene_id, description=desc))
     return entries
 
 

@@ -7,12 +7,15 @@ is finite and its valid values lie in the configured range. Between consecutive 
 depth must agree by reprojection: pixels of frame i, unprojected with its depth and pose and
 projected into frame i+1, must land on frame i+1's depth (bilinear, relative tolerance) for most
 pixels that stay in view. A wrong pose or a depth that is not z-depth fails this check.
+Datasets converted from real sources (generator other than datagen) get the format checks only:
+their K may change per frame and their depth and poses are what the source published.
 Returns the problems, each naming the shard and sample; the CLI exits non-zero if any.
 Must not import torch.
 """
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -92,7 +95,8 @@ def validate_sequence(dataset_dir: Path, seq: dict, limits: dict) -> list[str]:
     shard = Path(dataset_dir) / SHARD_DIR / seq["shard"]
     if not shard.is_file():
         return [f"{shard}: shard of sequence '{seq['id']}' is missing"]
-    K_manifest = np.asarray(seq.get("K")) if seq.get("K") is not None else None
+    # generated data has one camera per sequence; converted data keeps each source frame's own
+    K_manifest = np.asarray(seq["K"]) if limits["synthetic"] and seq.get("K") is not None else None
     expected = 0
     count = 0
     prev = None
@@ -118,7 +122,7 @@ def validate_sequence(dataset_dir: Path, seq: dict, limits: dict) -> list[str]:
             count += 1
             frame_problems = [f"{where}: {p}" for p in _frame_problems(fr, seq, K_manifest, limits)]
             problems += frame_problems
-            if prev is not None and not frame_problems:
+            if prev is not None and not frame_problems and limits["reprojection"]:
                 overlap, agree = reprojection_agreement(prev.depth_m, prev.K, prev.cam2world, fr.depth_m, fr.K, fr.cam2world)
                 # too little shared view (a sharp turn at a door) leaves nothing to compare
                 if overlap >= REPROJ_MIN_OVERLAP:
@@ -145,7 +149,8 @@ def _frame_problems(fr, seq: dict, K_manifest, limits: dict) -> list[str]:
     out = []
     info = fr.info
     h, w = fr.depth_m.shape
-    if (info.get("width"), info.get("height")) != (w, h) or (seq.get("width", w), seq.get("height", h)) != (w, h):
+    manifest_size = (w, h) if seq.get("sizes_vary") else (seq.get("width", w), seq.get("height", h))
+    if (info.get("width"), info.get("height")) != (w, h) or manifest_size != (w, h):
         out.append(f"size {w}x{h} does not match the json ({info.get('width')}x{info.get('height')}) "
                    f"or the manifest ({seq.get('width')}x{seq.get('height')})")
     if K_manifest is not None and not np.allclose(fr.K, K_manifest, atol=1e-9):
@@ -183,20 +188,24 @@ def validate_dataset(dataset_dir, max_sequences: int = 0) -> list[str]:
         manifest = read_manifest(dataset_dir)
     except ShardFormatError as exc:
         return [str(exc)]
-    cfg = manifest.get("config") or {}
-    perturb = cfg.get("perturb") or {}
+    synthetic = manifest["generator"].get("name") == "datagen"
+    perturb = (manifest["config"].get("perturb") or {}) if synthetic else {}
     limits = {
-        "synthetic": manifest.get("generator", {}).get("name") == "datagen",
+        "synthetic": synthetic,
+        # Converted real data holds what its source published (sensor noise, unordered photo
+        # collections, depth far beyond a room): its frames are checked for format, finite
+        # values and rigid poses, not for reprojection agreement or a depth range.
+        "reprojection": synthetic,
         # the generator stores depth beyond max_depth_m as invalid; below min_depth_m is allowed
         # (only the valid fraction counts it) but nothing can be nearer than ~1 cm to a camera
         # kept min_clearance_m from geometry
-        "min_depth_m": 0.01,
-        "max_depth_m": float(perturb.get("max_depth_m", 65.535)),
+        "min_depth_m": 0.01 if synthetic else 0.0,
+        "max_depth_m": float(perturb.get("max_depth_m", 65.535)) if synthetic else float("inf"),
         "min_valid_fraction": max(0.0, float(perturb.get("min_valid_depth_fraction", 0.0)) - 0.01),
     }
     sequences = manifest["sequences"][:max_sequences] if max_sequences > 0 else manifest["sequences"]
-    ids = [s["id"] for s in manifest["sequences"]]
-    problems = [f"manifest: sequence id '{i}' listed more than once" for i in sorted({i for i in ids if ids.count(i) > 1})]
+    ids = Counter(s["id"] for s in manifest["sequences"])
+    problems = [f"manifest: sequence id '{i}' listed more than once" for i in sorted(i for i, n in ids.items() if n > 1)]
     for seq in progress(sequences, desc="validate"):
         problems += validate_sequence(dataset_dir, seq, limits)
     return problems

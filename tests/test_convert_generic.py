@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from convert_fixtures import (Expect, check_round_trip, frame, random_K, random_depth, random_pose, random_rgb,
+from convert_fixtures import (Expect, check_round_trip, frame, random_K, random_depth, random_pose, random_rgb, W,
                               write_depth_mm, write_jpg, write_npy, write_png_rgb)
 from training.data.convert import convert_dataset
 
@@ -75,7 +75,10 @@ def build_tum(root: Path, rng) -> Expect:
     for name, fr in (("rgbd_dataset_freiburg1_xyz", "freiburg1"), ("rgbd_dataset_freiburg3_office", "freiburg3")):
         d = root / name
         fx, fy, cx, cy = defaults[fr]
-        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+        # the defaults are for 640x480; the 16x12 images get them scaled by 1/40 (pixel centres
+        # at integers: an image edge at -0.5 maps to -0.5)
+        s = W / 640
+        K = np.array([[fx * s, 0, (cx + 0.5) * s - 0.5], [0, fy * s, (cy + 0.5) * s - 0.5], [0, 0, 1.0]])
         rgb_lines, depth_lines, gt_lines, frames = ["# color images"], ["# depth maps"], ["# timestamp tx ty tz qx qy qz qw"], []
         t0 = 1305031452.0
         for i in range(5):

@@ -81,20 +81,75 @@ def _frames(out: Path, seq: dict):
     return [decode_sample(s) for s in iter_shard(out / SHARD_DIR / seq["shard"])]
 
 
-def test_manifest_layout(dataset):
+# every field the generator writes into a sequence entry; each is recomputed below
+SEQUENCE_FIELDS = {"id", "index", "scene_id", "shard", "num_frames", "path_length_m", "start_goal_geodesic_m", "floors",
+                   "regions", "category", "width", "height", "K", "trajectory", "start", "goal", "start_region",
+                   "goal_region"}
+PERTURB_FIELDS = {"rejections", "dropped_keyframes"}  # counts by reason (datagen.perturb), checked where written
+
+
+def test_every_manifest_field_against_recomputation(dataset, sims):
+    """Each manifest field recomputed from something other than the generator's bookkeeping:
+    the shard's own samples, the trajectory file, the scene's semantic files and rooms sidecar,
+    the simulator's geodesic, the pinhole formula, the config."""
+    from datagen import __version__
+    from datagen.generate import hashed_config
+    from datagen.scenes.procedural import load_rooms
+    from datagen.scenes.semantic import RegionLookup
+    from slamformer.core.config import config_hash, config_to_dict
+
     m = read_manifest(dataset)
-    assert m["complete"] and m["skipped"] == [] and len(m["sequences"]) == 2
     cfg = _cfg(dataset)
-    for s in m["sequences"]:
-        for key in ("id", "scene_id", "shard", "num_frames", "path_length_m", "start_goal_geodesic_m", "floors",
-                    "regions", "category", "width", "height", "K"):
-            assert key in s
-        assert (s["width"], s["height"]) == (64, 48) and np.allclose(s["K"], intrinsics(cfg))
-        assert s["num_frames"] >= 30 and len(s["regions"]) >= 2
-        assert (dataset / s["trajectory"]).is_file()
-    assert m["sequences"][1]["category"] == "multi-floor"
+    expected_hash = config_hash({k: v for k, v in config_to_dict(cfg).items() if k != "out"}
+                                | {"scenes": {k: v for k, v in config_to_dict(cfg)["scenes"].items() if k != "cache_dir"}})
+    assert expected_hash == config_hash(hashed_config(cfg))
+    top = {k: v for k, v in m.items() if k not in ("sequences", "written_at")}
+    assert top == {
+        "format_version": 2, "generator": {"name": "datagen", "version": __version__}, "config": config_to_dict(cfg),
+        "config_hash": expected_hash, "seed": cfg.seed, "split": "train",
+        "source": {"backend": "builtin", "scenes": "procedural", "root": None, "scene_split": None,
+                   "presets": ["apartment", "multi-floor"], "metric": True},
+        "metric": True, "skipped": [], "errors": [], "planned_sequences": 2, "complete": True,
+        "totals": {"sequences": 2, "frames": sum(s["num_frames"] for s in m["sequences"]), "shards": 2}}
+    f = 32.0 / np.tan(np.radians(cfg.render.hfov_deg) / 2)  # (W / 2) / tan(hfov / 2)
+    K = [[f, 0.0, 31.5], [0.0, f, 23.5], [0.0, 0.0, 1.0]]
+    for index, (s, preset) in enumerate(zip(m["sequences"], ["apartment", "multi-floor"])):
+        assert set(s) - PERTURB_FIELDS == SEQUENCE_FIELDS, set(s) ^ SEQUENCE_FIELDS
+        scene = f"proc-{preset}-{index}"  # scene i: preset i % 2, seed scenes.seed + i
+        assert (s["id"], s["index"], s["scene_id"], s["shard"]) == (f"{scene}_000", index, scene, f"train-{index:06d}.tar")
+        assert s["trajectory"] == f"trajectories/{scene}_000.npz"
+        frames = _frames(dataset, s)
+        assert s["num_frames"] == len(frames) >= 30
+        rec = json.loads((dataset / SHARD_DIR / f"train-{index:06d}.json").read_text())
+        if "dropped_keyframes" in s:  # by reason: together, the planned keyframes that are not stored
+            assert sum(s["dropped_keyframes"].values()) == rec["stats"]["keyframes_planned"] - len(frames)
+        if "rejections" in s:
+            assert all(isinstance(n, int) and n > 0 for n in s["rejections"].values())
+        assert all(fr.rgb.shape == (48, 64, 3) for fr in frames) and (s["width"], s["height"]) == (64, 48)
+        np.testing.assert_allclose(s["K"], K, rtol=1e-12)
+        assert all(np.array_equal(fr.K, s["K"]) for fr in frames)
+        sim = sims[scene]
+        rooms = load_rooms(sim.scene)
+        assert s["category"] == rooms["preset"] == preset
+        lookup = RegionLookup.from_scene(sim.scene)
+        with np.load(dataset / s["trajectory"]) as z:
+            path, kept, floor_pts = z["path"], z["keyframe_indices"], z["floor_points"]
+            assert np.array_equal(s["start"], z["start"]) and np.array_equal(s["goal"], z["goal"])
+            dense = z["planned_cam2world"]
+        assert [fr.info["dense_index"] for fr in frames] == kept.tolist()
+        # the length of the planned path's polyline (the camera walks it; look-arounds add none)
+        assert abs(np.linalg.norm(np.diff(path, axis=0), axis=1).sum() - s["path_length_m"]) < 1e-6
+        assert all(np.allclose(fr.info["planned_cam2world"], dense[k]) for fr, k in zip(frames, kept))
+        assert abs(sim.geodesic_distance(np.array(s["start"]), np.array(s["goal"])) - s["start_goal_geodesic_m"]) < 1e-6
+        assert s["start_region"] == lookup.region_of(s["start"]) >= 0
+        assert s["goal_region"] == lookup.region_of(s["goal"]) >= 0
+        visited = lookup.regions_of(floor_pts[kept])
+        assert s["regions"] == sorted(set(visited.tolist()) - {-1}) and len(s["regions"]) >= 2
+        # floors: the sidecar's floor level nearest to each keyframe's floor point
+        levels = np.array([fl["y"] for fl in rooms["floors"]])
+        nearest = np.abs(floor_pts[kept][:, 1:2] - levels[None]).argmin(axis=1)
+        assert s["floors"] == sorted(set(nearest.tolist()))
     assert {p.name for p in shard_paths(dataset)} == {"train-000000.tar", "train-000001.tar"}
-    assert m["format_version"] == 1 and m["config_hash"] and m["source"]["backend"] == "builtin"
 
 
 def test_start_goal_geodesic_and_regions(dataset, sims):
@@ -251,9 +306,10 @@ def test_corrupt_scene_is_skipped_with_reason(dataset, tmp_path):
     manifest = generate(_cfg(out, [f"scenes.cache_dir={cache}"]))
     assert [s["id"] for s in manifest["sequences"]] == ["proc-multi-floor-1_000"]
     (skip,) = manifest["skipped"]
-    assert skip["scene_id"] == "proc-apartment-0" and skip["sequences"] == ["proc-apartment-0_000"]
+    assert skip["scene_id"] == "proc-apartment-0" and skip["sequence_id"] == "proc-apartment-0_000"
     assert "could not be opened" in skip["reason"] and "proc-apartment-0" in skip["reason"]
-    assert not manifest["complete"] or manifest["planned_sequences"] == 2
+    # unreadable files are not a property of the scene: not final, a rerun retries them
+    assert skip["retried"] is True and manifest["complete"] is False and manifest["planned_sequences"] == 2
     # the healthy scene's sequence is exactly the reference one
     assert (out / SHARD_DIR / "train-000001.tar").read_bytes() == (dataset / SHARD_DIR / "train-000001.tar").read_bytes()
 
@@ -391,3 +447,100 @@ def test_hm3d_source(dataset, tmp_path):
     assert manifest["source"]["scenes"] == "hm3d" and manifest["source"]["root"] == str(root)
     assert all(s["start_goal_geodesic_m"] >= 10.0 and len(s["regions"]) >= 2 for s in manifest["sequences"])
     assert validate_dataset(out) == []
+
+
+# ---------------------------------------------------------------- no success for a wrong or empty dataset
+def _run(args, **kw):
+    return subprocess.run(args, env=ENV, cwd=REPO, capture_output=True, text=True, timeout=300, **kw)
+
+
+@pytest.mark.parametrize("override,message", [
+    ("sim.backend=nope", "unknown backend 'nope'"),
+    ("sim.backend=habitat", "needs habitat-sim"),
+    ("scenes.presets=[apartment,castle]", "unknown preset 'castle'"),
+    ("scenes.params={rooms_typo: 3}", "rooms_typo"),
+])
+def test_config_and_environment_errors_stop_at_start_up(tmp_path, override, message):
+    if override == "sim.backend=habitat":
+        import importlib.util
+
+        if importlib.util.find_spec("habitat_sim") is not None:
+            pytest.skip("habitat-sim is installed here")
+    out = tmp_path / "out"
+    r = _run(_cli(out, extra=[override]))
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], r.stderr
+    assert not (out / SHARD_DIR).exists()  # no per-scene record, permanent or not
+
+
+def test_fixing_an_unreadable_scene_keeps_every_sequence_identity(dataset, tmp_path):
+    """HM3D scenes: one truncated GLB on the first run, repaired before the second. The other
+    scene's sequence keeps its index and shard, the repaired one is generated into its own, and
+    the record of one job never counts for another."""
+    from datagen.scenes.hm3d import write_scene_folder
+    from datagen.validate import validate_dataset
+
+    root = tmp_path / "hm3d"
+    folders = [write_scene_folder(load_description(f), root, "train", i)
+               for i, f in enumerate(sorted((dataset / "scenes").iterdir()))]
+    first = min(folders, key=lambda f: f.name.split("-", 1)[1])  # sorts first by scene id: index 0
+    sid = first.name.split("-", 1)[1]
+    glb = first / f"{sid}.glb"
+    good = glb.read_bytes()
+    glb.write_bytes(good[: len(good) // 2])
+    out = tmp_path / "out"
+    cfg = load_config(DatagenConfig, REPO / "configs" / "datagen" / "hm3d_224.yaml",
+                      [f"out={out}", f"scenes.root={root}", "num_trajectories=2", *TINY[3:], "sim.agent_radius=0.18"])
+    m1 = generate(cfg)
+    assert [(s["index"], s["shard"]) for s in m1["sequences"]] == [(1, "train-000001.tar")]
+    (skip,) = m1["skipped"]
+    assert skip["sequence_id"] == f"{sid}_000" and skip["retried"] and f"{sid}.glb" in skip["reason"]
+    assert m1["complete"] is False
+    other = (out / SHARD_DIR / "train-000001.tar").read_bytes()
+    glb.write_bytes(good)  # repaired
+    m2 = generate(cfg)
+    assert m2["complete"] and m2["skipped"] == []
+    assert [(s["index"], s["id"]) for s in m2["sequences"]] == [(0, f"{sid}_000"), (1, m1["sequences"][0]["id"])]
+    assert m2["sequences"][1] == m1["sequences"][0]
+    assert (out / SHARD_DIR / "train-000001.tar").read_bytes() == other  # kept, not regenerated
+    assert validate_dataset(out) == []
+
+
+def test_a_run_without_sequences_fails_and_says_why(dataset, tmp_path):
+    out = tmp_path / "empty"
+    r = _run(_cli(out, extra=["scenes.count=1", "start_goal.min_geodesic_m=400", "start_goal.max_geodesic_m=500",
+                              f"scenes.cache_dir={dataset / 'scenes'}"]))
+    assert r.returncode == 1, r.stderr
+    assert "no sequences were generated" in r.stderr and "no start/goal pair" in r.stderr and "Traceback" not in r.stderr
+    (skip,) = read_manifest(out)["skipped"]
+    assert skip["retried"] is False  # a property of the scene: final
+
+
+def test_rerun_regenerates_a_truncated_or_corrupt_shard(dataset, tmp_path):
+    out = tmp_path / "damaged"
+    shutil.copytree(dataset, out, ignore=shutil.ignore_patterns("scenes", "inspect"))
+    a, b = out / SHARD_DIR / "train-000000.tar", out / SHARD_DIR / "train-000001.tar"
+    a.write_bytes(a.read_bytes()[: a.stat().st_size // 2])  # truncated
+    data = bytearray(b.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one flipped byte, same size
+    b.write_bytes(bytes(data))
+    manifest = generate(_cfg(out, [f"scenes.cache_dir={dataset / 'scenes'}"]))
+    assert _dataset_bytes(out) == _dataset_bytes(dataset)
+    assert manifest["sequences"] == _sequences(dataset)
+
+
+def test_ctrl_c_says_interrupted_and_exits_130(dataset, tmp_path):
+    out = tmp_path / "interrupted"
+    proc = subprocess.Popen(_cli(out, "--workers", "2", extra=[f"scenes.cache_dir={dataset / 'scenes'}"]), env=ENV,
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.time() + 120
+    while not (out / "run.json").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    assert proc.poll() is None, "the run finished before it could be interrupted"
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C does: the whole foreground group
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "rerun" in err and "Traceback" not in err, err

@@ -48,13 +48,12 @@ class SequenceRecord:
 
 
 def manifest_metric(manifest: dict) -> bool | None:
-    """The metric flag a manifest carries (`source.metric`, else top-level `metric`), or None."""
+    """The metric flag a manifest (as `read_manifest` returns it) carries, or None. The reader
+    (datagen.manifest) fills the top-level `metric` from `source.metric` where only that is set."""
     src = manifest.get("source")
-    if isinstance(src, dict) and "metric" in src:
+    if isinstance(src, dict) and src.get("metric") is not None:
         return bool(src["metric"])
-    if "metric" in manifest:
-        return bool(manifest["metric"])
-    return None
+    return None if manifest.get("metric") is None else bool(manifest["metric"])
 
 
 def resolve_metric(override: bool | None, manifests: Iterable[dict]) -> bool:

@@ -21,10 +21,13 @@ module does the rest, identically for every layout:
 - frames are renumbered 0..n-1 in stored order; each frame's json keeps `source_name` (the
   source file stem) and `source_index` (its position in the source sequence).
 
-Manifest fields written here, on top of `datagen.shards.write_manifest`'s (format_version,
-totals, skipped, written_at):
+The manifest follows `datagen.manifest` (its schema, writer and reader; it is rebuilt from
+`convert/header.json` and the done-records by `datagen.manifest.merge_converted`, which
+`python -m datagen merge` also runs). Fields set here:
+  `generator` {`name`: "training.data.convert", `dataset`, `version`},
   `source`: {`dataset`, `root`, `split`, `converter_version`, `metric`}, `metric` (the same
-  bool at top level: depth and translations in metres), `generator`, `config` (the resolved options) and `config_hash`,
+  bool at top level: depth and translations in metres), `config` (the resolved options) and
+  `config_hash` (of the options that change what the shards hold: not out, workers, shard size),
   `bad_frame_counts` ({reason: n} over the whole run), `skipped` ([{`scene_id`, `sequence_id`,
   `reason`}]), and per sequence: `id`, `scene_id`, `shard`, `num_frames`, `source_frames`,
   `width`, `height` (first frame), `sizes_vary` (true when frames differ in size), `K` (first
@@ -49,6 +52,7 @@ import json
 import logging
 import os
 import re
+import signal
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,7 +63,10 @@ import numpy as np
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # must precede the cv2 import
 import cv2  # noqa: E402
 
-from datagen.shards import FORMAT_VERSION, SHARD_DIR, encode_depth, encode_info, shard_name, write_manifest, write_shard  # noqa: E402
+from datagen import manifest as manifest_mod  # noqa: E402
+from datagen.manifest import CONVERT_DIR, CONVERT_HEADER, FORMAT_VERSION, merge_converted, write_if_changed  # noqa: E402
+from datagen.manifest import MANIFEST as MANIFEST_NAME  # noqa: E402
+from datagen.shards import SHARD_DIR, encode_depth, encode_info, shard_name, write_shard  # noqa: E402
 from slamformer.core.geometry import make_intrinsics, make_pose, scale_intrinsics  # noqa: E402
 from slamformer.core.io import atomic_write_json  # noqa: E402
 from slamformer.core.logs import progress  # noqa: E402
@@ -67,7 +74,7 @@ from slamformer.core.logs import progress  # noqa: E402
 log = logging.getLogger(__name__)
 
 CONVERTER_VERSION = "1"
-STATE_DIR = "convert"  # done-records, one per shard
+STATE_DIR = CONVERT_DIR  # the header and the done-records, one per shard
 OPTIONS_FILE = "convert_options.json"
 MAX_EXAMPLES = 20
 
@@ -82,6 +89,11 @@ UNREADABLE_DEPTH = "unreadable_depth"
 UNREADABLE_CAMERA = "unreadable_camera"
 EMPTY_DEPTH = "empty_depth"
 SHAPE_MISMATCH = "shape_mismatch"
+DEPTH_8BIT = "depth_8bit"  # an 8-bit depth PNG: no unit it could be stored in
+INTRINSICS_SIZE = "intrinsics_size"  # K is for an image of another aspect ratio (or clearly another size)
+# A principal point further than this share of the image size from its centre means K was
+# calibrated for another image size (real cameras: a few per cent).
+MAX_PRINCIPAL_OFFSET = 0.2
 
 
 class ConvertError(RuntimeError):
@@ -195,6 +207,25 @@ def dir_size(path: Path, recursive: bool = True) -> int:
     except OSError:
         pass
     return total
+
+
+def read_text_lines(path: Path) -> list[str]:
+    """The lines of a metadata text file: UTF-8 with or without a byte-order mark, LF or CRLF
+    line ends. Anything else (UTF-16, a binary file) raises BadScene naming the file, which
+    skips that sequence rather than the whole conversion."""
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise BadScene(f"{path}: missing") from None
+    except OSError as exc:
+        raise BadScene(f"{path}: cannot read: {exc}") from None
+    if b"\x00" in data:  # UTF-16/32 text and binary files; no UTF-8 text holds a NUL byte
+        raise BadScene(f"{path}: not UTF-8 text (holds NUL bytes: UTF-16 or a binary file?)")
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise BadScene(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    return text.splitlines()
 
 
 def load_npz(path: Path, allow_pickle: bool = False) -> dict:
@@ -331,10 +362,11 @@ def _read_depth(ref: FrameRef) -> tuple[np.ndarray, np.ndarray | None, bytes | N
             raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
             if raw is None:
                 raise ValueError("does not decode")
-            if raw.ndim != 2 or raw.dtype not in (np.uint16, np.uint8):
+            if raw.dtype == np.uint8:  # 0..255 cannot be millimetres (or any depth unit): a visualisation?
+                raise BadFrame(DEPTH_8BIT, path, f"8-bit PNG {raw.shape}; depth must be a 16-bit PNG or .npy/.exr")
+            if raw.ndim != 2 or raw.dtype != np.uint16:
                 raise ValueError(f"expected a single-channel 16-bit PNG, got {raw.dtype} {raw.shape}")
-            is_mm16 = raw.dtype == np.uint16 and ref.depth_scale == 1000.0
-            raw = raw.astype(np.uint16)
+            is_mm16 = ref.depth_scale == 1000.0
             depth = raw.astype(np.float32) / np.float32(ref.depth_scale)
             return depth, (raw if ref.depth_scale == 1000.0 else None), (data if is_mm16 else None)
         if suffix == ".npy":
@@ -429,6 +461,23 @@ class Converter:
         return bool(self.metric)
 
     # -- one frame
+    @staticmethod
+    def _intrinsics_for(K: np.ndarray, K_size: tuple[int, int] | None, w: int, h: int, cam_file) -> np.ndarray:
+        """K for the stored w x h rgb. K given for another size of the same aspect ratio is
+        scaled; another aspect ratio (a crop) is refused; K given without a size must have its
+        principal point near the image centre (else it belongs to another image size)."""
+        if K_size is not None and tuple(K_size) != (w, h):
+            kw, kh = K_size
+            if abs(kw / kh - w / h) > 0.01 * (w / h):
+                raise BadFrame(INTRINSICS_SIZE, cam_file, f"intrinsics are for {kw}x{kh}, the rgb is {w}x{h} "
+                                                          "(another aspect ratio: a crop cannot be undone by scaling)")
+            return scale_intrinsics(K, w / kw, h / kh)
+        off_x, off_y = abs(K[0, 2] - (w - 1) / 2) / w, abs(K[1, 2] - (h - 1) / 2) / h
+        if max(off_x, off_y) > MAX_PRINCIPAL_OFFSET:
+            raise BadFrame(INTRINSICS_SIZE, cam_file, f"principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) is far from the "
+                                                      f"centre of the {w}x{h} rgb: intrinsics for another image size?")
+        return K
+
     def load_frame(self, ref: FrameRef, source_index: int) -> EncodedFrame:
         if ref.bad is not None:
             raise BadFrame(ref.bad[0], ref.bad[1])
@@ -481,8 +530,7 @@ class Converter:
             if np.count_nonzero(depth_mm) != n_source:
                 depth_png = None  # the layout's filter invalidated pixels: encode what is kept
         # Unchanged millimetre PNGs are copied through like the JPEGs (saves the slow encode).
-        if K_size is not None and tuple(K_size) != (w, h):
-            K = scale_intrinsics(K, w / K_size[0], h / K_size[1])
+        K = self._intrinsics_for(K, K_size, w, h, cam_file)
         ts = float(ref.timestamp) if ref.timestamp is not None else float(source_index)
         members = encode_members(rgb_ext, rgb_bytes, depth, depth_mm, K, T, w, h, ts,
                                  {"source_name": ref.name, "source_index": int(source_index)}, depth_png)
@@ -608,6 +656,17 @@ def convert_shard(converter: Converter, out: Path, shard: str, specs: list[Seque
     return record
 
 
+def remove_stale_temporaries(out: Path, split: str) -> None:
+    """Delete the hidden temporary files a killed run (kill -9: no cleanup ran) left in the
+    shard and record folders. Only this split's names: another split may share the folder."""
+    for folder, pattern in ((out / SHARD_DIR, f".{split}-*.tar.*.tmp"), (out / STATE_DIR, f".{split}-*.json.*.tmp"),
+                            (out, f".{MANIFEST_NAME}.*.tmp")):
+        if folder.is_dir():
+            for tmp in folder.glob(pattern):
+                log.info("removing %s (left by an interrupted run)", tmp)
+                tmp.unlink(missing_ok=True)
+
+
 def _record_if_done(out: Path, shard: str, converter: Converter, specs: list[SequenceSpec], options_hash: str) -> dict | None:
     rec_path = out / STATE_DIR / (Path(shard).stem + ".json")
     if not (out / SHARD_DIR / shard).is_file() or not rec_path.is_file():
@@ -645,13 +704,32 @@ def convert(converter: Converter, out: str | os.PathLike, workers: int = 1, shar
         keep = set(scenes[:limit_scenes])
         specs = [s for s in specs if s.scene_id in keep]
     options = dict(resolved_options or {})
-    atomic_write_json(out / OPTIONS_FILE, options)
+    write_if_changed(out / OPTIONS_FILE, options)
     # Options that change what a shard holds; the others (workers, plan size, output) do not.
     content = {k: v for k, v in options.items() if k not in _NOT_CONTENT}
     content["root"] = str(converter.root.resolve())
     content_hash = _options_hash(content)
     split = converter.split
     plan = [(shard_name(split, i), group) for i, group in enumerate(plan_shards(specs, shard_size_mb))]
+    remove_stale_temporaries(out, split)
+    # The manifest's header, written before any shard: `datagen merge` rebuilds the manifest
+    # from it and the done-records (datagen.manifest.merge_converted), as this run does at its end.
+    header = {
+        "format_version": FORMAT_VERSION,
+        "generator": {"name": "training.data.convert", "dataset": converter.name, "version": CONVERTER_VERSION},
+        "source": {"dataset": converter.name, "root": str(converter.root.resolve()), "split": split,
+                   "converter_version": CONVERTER_VERSION, "metric": converter.is_metric()},
+        "metric": converter.is_metric(),
+        "config": options,
+        "config_hash": content_hash,
+        "seed": None,
+        "split": split,
+        "skipped": skipped,
+        "planned_shards": [shard for shard, _ in plan],
+        "planned_sequences": len(specs) + len(skipped),
+    }
+    (out / STATE_DIR).mkdir(parents=True, exist_ok=True)
+    write_if_changed(out / STATE_DIR / CONVERT_HEADER, header)
     records: dict[str, dict] = {}
     todo = []
     for shard, group in plan:
@@ -667,35 +745,34 @@ def convert(converter: Converter, out: str | os.PathLike, workers: int = 1, shar
         for shard, group in progress(todo, desc=f"{converter.name} shards", total=len(todo)):
             records[shard] = convert_shard(converter, out, shard, group, True, content_hash)
     else:
-        with concurrent.futures.ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = {pool.submit(convert_shard, converter, out, shard, group, False, content_hash): shard for shard, group in todo}
+        pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers)
+        try:
+            # Workers are started while SIGINT is ignored and keep ignoring it: a Ctrl-C is
+            # handled once, by this process, instead of printing a traceback per worker.
+            default_sigint = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            try:
+                futures = {pool.submit(convert_shard, converter, out, shard, group, False, content_hash): shard
+                           for shard, group in todo}
+            finally:
+                signal.signal(signal.SIGINT, default_sigint)
             for fut in progress(concurrent.futures.as_completed(futures), desc=f"{converter.name} shards", total=len(futures)):
                 records[futures[fut]] = fut.result()
+        except BaseException:
+            # Ctrl-C or a failed shard: stop the other workers now (their shards are written
+            # atomically; a rerun removes the temporaries). No public API before Python 3.14.
+            for proc in list(pool._processes.values()):
+                proc.terminate()
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
     planned = {shard for shard, _ in plan}
     stale = sorted(p.name for p in (out / SHARD_DIR).glob(f"{split}-*.tar") if p.name not in planned) if (out / SHARD_DIR).is_dir() else []
     if stale:
         log.warning("%s: shards not in the current plan are left on disk and not in the manifest: %s", out, stale[:10])
-    sequences, bad_total = [], Counter()
-    all_skipped = list(skipped)
-    for shard, _ in plan:
-        rec = records[shard]
-        sequences.extend(rec["sequences"])
-        all_skipped.extend(rec["skipped"])
-        bad_total.update(rec["bad_frame_counts"])
-    manifest = {
-        "format_version": FORMAT_VERSION,
-        "generator": f"training.data.convert ({converter.name}) v{CONVERTER_VERSION}",
-        "source": {"dataset": converter.name, "root": str(converter.root.resolve()), "split": split,
-                   "converter_version": CONVERTER_VERSION, "metric": converter.is_metric()},
-        "metric": converter.is_metric(),
-        "config": options,
-        "config_hash": _options_hash(options),
-        "seed": None,
-        "sequences": sequences,
-        "skipped": all_skipped,
-        "bad_frame_counts": dict(sorted(bad_total.items())),
-    }
-    manifest = json.loads(write_manifest(out, manifest).read_text())  # with the totals write_manifest adds
+    manifest_obj = merge_converted(out)
+    manifest_mod.write(out, manifest_obj)
+    manifest = manifest_obj.to_dict()
+    sequences, all_skipped, bad_total = manifest["sequences"], manifest["skipped"], manifest["bad_frame_counts"]
     n_bad = sum(bad_total.values())
     log.info("%s: %d sequences, %d frames, %d bad frames skipped %s, %d sequences skipped -> %s",
              converter.name, len(sequences), sum(s["num_frames"] for s in sequences), n_bad,

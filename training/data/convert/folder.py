@@ -33,7 +33,7 @@ import numpy as np
 from slamformer.core.geometry import make_intrinsics
 
 from .base import (MISSING_FILE, MISSING_POSE, BAD_INTRINSICS, BadScene, Converter, ConvertError, FrameRef,
-                   SequenceData, SequenceSpec, natural_key, subdirs)
+                   SequenceData, SequenceSpec, natural_key, read_text_lines, subdirs)
 
 RGB_EXTS = (".jpg", ".jpeg", ".png")
 DEPTH_EXTS = (".png", ".npy")
@@ -41,7 +41,7 @@ DEPTH_EXTS = (".png", ".npy")
 
 def _numeric_lines(path: Path) -> list[list[str]]:
     rows = []
-    for line in path.read_text().splitlines():
+    for line in read_text_lines(path):
         line = line.strip()
         if line and not line.startswith("#"):
             rows.append(line.replace(",", " ").split())

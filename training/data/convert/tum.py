@@ -31,7 +31,7 @@ import numpy as np
 from slamformer.core.geometry import make_intrinsics, make_pose, quat_xyzw_to_matrix
 
 from .base import (MISSING_FILE, MISSING_POSE, BadScene, Converter, ConvertError, FrameRef, SequenceData,
-                   SequenceSpec, subdirs)
+                   SequenceSpec, read_text_lines, subdirs)
 
 TUM_INTRINSICS = {
     "freiburg1": (517.3, 516.5, 318.6, 255.3),
@@ -39,12 +39,13 @@ TUM_INTRINSICS = {
     "freiburg3": (535.4, 539.2, 320.1, 247.6),
 }
 TUM_DEPTH_SCALE = 5000.0
+TUM_FRAME_SIZE = (640, 480)  # the freiburg calibrations are for the Kinect's 640x480 frames
 
 
 def read_list(path: Path) -> tuple[np.ndarray, list[list[str]]]:
     """A TUM text file -> (timestamps, the remaining fields of each line)."""
     stamps, rest = [], []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(read_text_lines(path), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -119,6 +120,8 @@ class TUMConverter(Converter):
     def open_sequence(self, spec: SequenceSpec) -> SequenceData:
         d = Path(spec.args["dir"])
         K = self._intrinsics(d.name)
+        # the defaults are scaled to resized images; --intrinsics describes the images as stored
+        K_size = None if self.options.get("intrinsics") else TUM_FRAME_SIZE
         max_dt = float(self.options.get("max_dt", 0.02))
         scale = float(self.options.get("depth_scale", TUM_DEPTH_SCALE))
         rgb_t, rgb_rest = read_list(d / "rgb.txt")
@@ -143,7 +146,7 @@ class TUMConverter(Converter):
             j = nearest(depth_t, t, max_dt)
             k = nearest(gt_t, t, max_dt)
             ref = FrameRef(Path(rgb_rel).stem, rgb, d / depth_rest[j][0] if j is not None else d / "depth",
-                           depth_scale=scale, K=K, timestamp=t, camera_file=d / "groundtruth.txt")
+                           depth_scale=scale, K=K, K_size=K_size, timestamp=t, camera_file=d / "groundtruth.txt")
             if j is None:
                 ref.bad = (MISSING_FILE, f"{d / 'depth.txt'} (no depth within {max_dt} s of {t:.6f})")
             elif k is None:

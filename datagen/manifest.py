@@ -1,0 +1,338 @@
+"""The dataset manifest (`manifest.json`): its schema, its one writer and its one reader.
+Torch-free; imports nothing of slamformer beyond `slamformer.core`.
+
+Every producer of a dataset folder (`datagen generate` / `merge`, `training.data.convert`) builds
+a `Manifest` and writes it with `write`; every consumer (validate, inspect, the training reader)
+reads it with `read` (or `datagen.shards.read_manifest`, the same reader returning the
+JSON-shaped dict). The reader checks `format_version` and upgrades older versions, so one
+in-memory form serves every dataset the project can make.
+
+Format version 2 (written now):
+  format_version  2
+  generator       {"name": "datagen" | "training.data.convert", "version": str, ...}
+                  (the converter adds "dataset": the layout name)
+  config          the resolved config / options (a dict)
+  config_hash     hash of what determines the content (never the output folder or the number
+                  of workers: two folders made with the same settings agree)
+  seed, split     int | None, str | None
+  source          {...}: where the data came from; `metric` in it (bool) when known
+  metric          bool | None (the same as source.metric, for older readers)
+  sequences       [SequenceEntry]: `id`, `shard`, `num_frames`, `scene_id` and whatever else the
+                  producer records (generator: path_length_m, start_goal_geodesic_m, floors,
+                  regions, category, width, height, K, ...; converter: bad_frames, overlap, ...)
+  skipped         [SkippedEntry]: one per skipped sequence: `scene_id`, `sequence_id`, `reason`,
+                  `retried` (true when a rerun tries it again: unreadable files, as opposed to a
+                  property of the scene such as no long-enough path)
+  errors          [ErrorEntry]: `sequence_id`, `reason` (failed; a rerun retries them)
+  planned_sequences, complete   int | None, bool | None
+  totals          {"sequences", "frames", "shards"} (computed by the writer)
+  written_at      UTC time of writing
+and any further top-level fields (e.g. the converter's `bad_frame_counts`), kept as they are.
+
+Format version 1 (read, upgraded): the generator wrote `skipped` as {scene_id, sequences: [ids],
+reason} and `errors` as {sequence, reason}; the converter wrote `generator` as a string
+"training.data.convert (<dataset>) v<version>".
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from slamformer.core.io import atomic_write_json
+
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+MANIFEST = "manifest.json"
+
+
+class ManifestError(ValueError):
+    """A manifest that does not follow the schema; the message names the file."""
+
+
+def to_jsonable(value: Any) -> Any:
+    """numpy arrays and scalars (nested in dicts / lists) -> plain JSON values."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        return value.item()
+    if isinstance(value, dict):
+        return {k: to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_jsonable(v) for v in value]
+    return value
+
+
+def _known(cls) -> list[str]:
+    return [f.name for f in fields(cls) if f.name != "extra"]
+
+
+def _split(cls, d: dict) -> tuple[dict, dict]:
+    names = set(_known(cls))
+    return {k: v for k, v in d.items() if k in names}, {k: v for k, v in d.items() if k not in names}
+
+
+@dataclass
+class SequenceEntry:
+    """One sequence of the dataset: all its frames are in `shard`, stored in order."""
+
+    id: str
+    shard: str
+    num_frames: int
+    scene_id: Optional[str] = None
+    extra: dict = field(default_factory=dict)  # producer-specific fields, kept as written
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "sequence") -> "SequenceEntry":
+        if not isinstance(d, dict):
+            raise ManifestError(f"{where} is not an object")
+        missing = [k for k in ("id", "shard", "num_frames") if k not in d]
+        if missing:
+            raise ManifestError(f"{where} lacks {missing}")
+        known, extra = _split(cls, d)
+        try:
+            known["num_frames"] = int(known["num_frames"])
+        except (TypeError, ValueError):
+            raise ManifestError(f"{where}: num_frames {d['num_frames']!r} is not an integer") from None
+        if known["num_frames"] < 0:
+            raise ManifestError(f"{where}: num_frames {known['num_frames']} is negative")
+        known["id"], known["shard"] = str(known["id"]), str(known["shard"])
+        return cls(**known, extra=extra)
+
+    def to_dict(self) -> dict:
+        d = {"id": self.id, "scene_id": self.scene_id, "shard": self.shard, "num_frames": self.num_frames}
+        d.update(self.extra)
+        return d
+
+
+@dataclass
+class SkippedEntry:
+    """A sequence that is not in the dataset, and why."""
+
+    scene_id: Optional[str]
+    sequence_id: Optional[str]
+    reason: str
+    retried: bool = False  # a rerun tries it again (unreadable files), vs a property of the scene
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "skipped") -> "SkippedEntry":
+        if not isinstance(d, dict) or "reason" not in d:
+            raise ManifestError(f"{where} is not an object with a 'reason'")
+        return cls(d.get("scene_id"), d.get("sequence_id"), str(d["reason"]), bool(d.get("retried", False)))
+
+    def to_dict(self) -> dict:
+        return {"scene_id": self.scene_id, "sequence_id": self.sequence_id, "reason": self.reason,
+                "retried": self.retried}
+
+
+@dataclass
+class ErrorEntry:
+    """A sequence whose generation failed unexpectedly (a rerun retries it)."""
+
+    sequence_id: str
+    reason: str
+
+    def to_dict(self) -> dict:
+        return {"sequence_id": self.sequence_id, "reason": self.reason}
+
+
+@dataclass
+class Manifest:
+    generator: dict
+    config: dict
+    config_hash: Optional[str]
+    sequences: list[SequenceEntry] = field(default_factory=list)
+    skipped: list[SkippedEntry] = field(default_factory=list)
+    errors: list[ErrorEntry] = field(default_factory=list)
+    seed: Optional[int] = None
+    split: Optional[str] = None
+    source: dict = field(default_factory=dict)
+    metric: Optional[bool] = None
+    planned_sequences: Optional[int] = None
+    complete: Optional[bool] = None
+    written_at: Optional[str] = None
+    format_version: int = FORMAT_VERSION
+    extra: dict = field(default_factory=dict)  # further top-level fields, kept as written
+
+    @property
+    def totals(self) -> dict:
+        return {"sequences": len(self.sequences), "frames": int(sum(s.num_frames for s in self.sequences)),
+                "shards": len({s.shard for s in self.sequences})}
+
+    def shards(self) -> list[str]:
+        """Shard file names in manifest order, each once."""
+        return list(dict.fromkeys(s.shard for s in self.sequences))
+
+    def to_dict(self) -> dict:
+        d = {"format_version": self.format_version, "generator": self.generator, "config": self.config,
+             "config_hash": self.config_hash, "seed": self.seed, "split": self.split, "source": self.source,
+             "metric": self.metric, "sequences": [s.to_dict() for s in self.sequences],
+             "skipped": [s.to_dict() for s in self.skipped], "errors": [e.to_dict() for e in self.errors],
+             "planned_sequences": self.planned_sequences, "complete": self.complete, "totals": self.totals,
+             "written_at": self.written_at}
+        d.update(self.extra)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = MANIFEST) -> "Manifest":
+        """The current-version Manifest of a manifest dict of any readable version."""
+        if not isinstance(d, dict):
+            raise ManifestError(f"{where}: top level is not an object")
+        version = d.get("format_version", FORMAT_VERSION)
+        if version not in READABLE_VERSIONS:
+            raise ManifestError(f"{where}: format_version {version!r}, this reader knows {list(READABLE_VERSIONS)}")
+        d = _upgrade_v1(d) if version == 1 else dict(d)
+        seqs = d.pop("sequences", []) or []
+        if not isinstance(seqs, list):
+            raise ManifestError(f"{where}: 'sequences' is not a list")
+        sequences = [SequenceEntry.from_dict(s, f"{where}: sequences[{i}]") for i, s in enumerate(seqs)]
+        skipped = [SkippedEntry.from_dict(s, f"{where}: skipped[{i}]") for i, s in enumerate(d.pop("skipped", []) or [])]
+        errors = []
+        for i, e in enumerate(d.pop("errors", []) or []):
+            if not isinstance(e, dict) or "sequence_id" not in e:
+                raise ManifestError(f"{where}: errors[{i}] is not an object with a 'sequence_id'")
+            errors.append(ErrorEntry(str(e["sequence_id"]), str(e.get("reason", ""))))
+        d.pop("totals", None)  # always recomputed
+        d["format_version"] = FORMAT_VERSION
+        generator = d.get("generator")
+        if generator is None:
+            d["generator"] = {}
+        elif not isinstance(generator, dict):
+            raise ManifestError(f"{where}: 'generator' is not an object")
+        d.setdefault("config", {})
+        d.setdefault("config_hash", None)
+        d["source"] = d.get("source") or {}
+        if d.get("metric") is None and isinstance(d["source"], dict) and "metric" in d["source"]:
+            d["metric"] = bool(d["source"]["metric"])
+        known, extra = _split(cls, d)
+        return cls(**{k: v for k, v in known.items() if k not in ("sequences", "skipped", "errors")},
+                   sequences=sequences, skipped=skipped, errors=errors, extra=extra)
+
+
+_V1_CONVERTER = re.compile(r"^(?P<name>\S+) \((?P<dataset>[^)]*)\) v(?P<version>\S+)$")
+
+
+def _upgrade_v1(d: dict) -> dict:
+    d = dict(d)
+    gen = d.get("generator")
+    if isinstance(gen, str):
+        m = _V1_CONVERTER.match(gen)
+        d["generator"] = m.groupdict() if m else {"name": gen}
+    skipped = []
+    for s in d.get("skipped", []) or []:
+        if isinstance(s, dict) and isinstance(s.get("sequences"), list):
+            skipped += [{"scene_id": s.get("scene_id"), "sequence_id": sid, "reason": s.get("reason", "")}
+                        for sid in s["sequences"]]
+        else:
+            skipped.append(s)
+    d["skipped"] = skipped
+    d["errors"] = [{"sequence_id": e.get("sequence_id", e.get("sequence")), "reason": e.get("reason", "")}
+                   if isinstance(e, dict) else e for e in d.get("errors", []) or []]
+    return d
+
+
+# ---------------------------------------------------------------- the writer and the reader
+def write(dataset_dir: str | os.PathLike, manifest: Manifest) -> Path:
+    """Write `<dataset_dir>/manifest.json` atomically (totals and write time filled in).
+
+    An unchanged manifest is not rewritten (a finished dataset on read-only storage can be
+    merged / validated again), so `written_at` says when the content last changed."""
+    path = Path(dataset_dir) / MANIFEST
+    manifest.format_version = FORMAT_VERSION
+    content = to_jsonable(manifest.to_dict())
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            old = None
+        if isinstance(old, dict) and {k: v for k, v in old.items() if k != "written_at"} == \
+                {k: v for k, v in content.items() if k != "written_at"}:
+            manifest.written_at = old.get("written_at")
+            return path
+    manifest.written_at = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    content["written_at"] = manifest.written_at
+    atomic_write_json(path, content)
+    return path
+
+
+def read(dataset_dir: str | os.PathLike) -> Manifest:
+    """Read and check `<dataset_dir>/manifest.json` (any readable version); errors name the file."""
+    path = Path(dataset_dir) / MANIFEST
+    if not path.is_file():
+        raise ManifestError(f"{path}: no manifest (is this a dataset folder?)")
+    try:
+        raw = json.loads(path.read_text(encoding="utf-8-sig"))
+    except UnicodeDecodeError as exc:
+        raise ManifestError(f"{path}: not UTF-8 text: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise ManifestError(f"{path}: not valid JSON: {exc}") from None
+    except OSError as exc:
+        raise ManifestError(f"{path}: cannot read: {exc}") from None
+    if isinstance(raw, dict) and "format_version" not in raw:
+        raise ManifestError(f"{path}: no format_version (not a dataset manifest?)")
+    return Manifest.from_dict(raw, str(path))
+
+
+# ---------------------------------------------------------------- converted datasets
+# `training.data.convert` writes, next to the shards, `convert/header.json` (the manifest's
+# fields other than sequences, plus `planned_shards`) and one done-record `convert/<shard>.json`
+# per finished shard ({shard, options_hash, planned, sequences, skipped, bad_frame_counts}).
+# The manifest is rebuilt from them here, so `datagen merge` rebuilds a converted dataset's
+# manifest without importing the converters (datagen never imports training).
+CONVERT_DIR = "convert"
+CONVERT_HEADER = "header.json"
+
+
+def write_if_changed(path: Path, obj: Any) -> None:
+    """Atomically write JSON unless the file already holds exactly `obj` (read-only reruns)."""
+    obj = to_jsonable(obj)
+    try:
+        if json.loads(path.read_text(encoding="utf-8")) == obj:
+            return
+    except (OSError, ValueError):
+        pass
+    atomic_write_json(path, obj)
+
+
+def is_converted(dataset_dir: str | os.PathLike) -> bool:
+    return (Path(dataset_dir) / CONVERT_DIR / CONVERT_HEADER).is_file()
+
+
+def merge_converted(dataset_dir: str | os.PathLike) -> Manifest:
+    """The manifest of a converted dataset from its header and the done-records of its planned
+    shards (in plan order; a shard without a matching record or tar is not finished)."""
+    folder = Path(dataset_dir)
+    header_path = folder / CONVERT_DIR / CONVERT_HEADER
+    try:
+        header = json.loads(header_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ManifestError(f"{header_path}: unreadable conversion header: {exc}") from None
+    planned_shards = header.pop("planned_shards", [])
+    planned_total = header.pop("planned_sequences", None)
+    skipped = list(header.pop("skipped", []) or [])
+    sequences, bad_total, finished = [], {}, 0
+    for shard in planned_shards:
+        rec_path = folder / CONVERT_DIR / (Path(shard).stem + ".json")
+        try:
+            rec = json.loads(rec_path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        if rec.get("options_hash") != header.get("config_hash") or not (folder / "shards" / shard).is_file():
+            continue
+        finished += 1
+        sequences += rec.get("sequences", [])
+        skipped += rec.get("skipped", [])
+        for reason, n in (rec.get("bad_frame_counts") or {}).items():
+            bad_total[reason] = bad_total.get(reason, 0) + int(n)
+    header["sequences"], header["skipped"] = sequences, skipped
+    header["bad_frame_counts"] = dict(sorted(bad_total.items()))
+    header["planned_sequences"] = planned_total
+    header["complete"] = finished == len(planned_shards)
+    header.setdefault("format_version", FORMAT_VERSION)
+    return Manifest.from_dict(header, str(header_path))
