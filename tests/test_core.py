@@ -1,5 +1,7 @@
 """Torch-free import of datagen, atomic writes, logging conventions."""
 import logging
+import os
+import stat
 import subprocess
 import sys
 import textwrap
@@ -75,3 +77,29 @@ def test_quiet_disables_progress_and_info(caplog):
         logs.setup_logging(quiet=False)
     assert logging.getLogger().level == logging.INFO
     assert not logs.progress(range(3), disable=False).disable
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o002, 0o077])
+def test_atomic_writes_follow_the_umask(tmp_path, umask):
+    """Files get 0o666 minus the umask, like open(): a dataset written under umask 022 is
+    readable by a training job of another user (mkstemp alone gives 0o600)."""
+    import numpy as np
+
+    from datagen.shards import Frame, write_shard
+
+    old = os.umask(umask)
+    try:
+        assert cio.current_umask() == umask
+        cio.atomic_write_json(tmp_path / "a.json", {"v": 1})
+        with cio.atomic_path(tmp_path / "b.bin") as tmp:
+            tmp.write_bytes(b"x")
+        frame = Frame(np.zeros((4, 4, 3), np.uint8), np.ones((4, 4), np.float32), np.eye(3), np.eye(4))
+        write_shard(tmp_path / "shards" / "train-000000.tar", [("s", [frame])])
+        plain = tmp_path / "plain"
+        plain.write_text("x")
+    finally:
+        os.umask(old)
+    want = 0o666 & ~umask
+    assert stat.S_IMODE(plain.stat().st_mode) == want  # what open() gives: the reference
+    for p in (tmp_path / "a.json", tmp_path / "b.bin", tmp_path / "shards" / "train-000000.tar"):
+        assert stat.S_IMODE(p.stat().st_mode) == want, (p, oct(p.stat().st_mode))
