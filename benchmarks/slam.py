@@ -182,6 +182,10 @@ def render_md(results: dict) -> str:
              "Every frame a keyframe; the backend every T keyframes; latencies per frontend step and per backend "
              "pass; speedups against the `none` schedule of the same run at the same keyframe count. "
              "Peak memory: CUDA max allocated, or the CPU worker's RSS growth.", ""]
+    if not any(k.startswith("cuda") for k in results):
+        lines += ["The GPU run (`device=cuda size=large width=518 keyframes=400 dtype=bfloat16`, the issue's "
+                  "30 FPS target on an H100) has not been measured: no GPU was available when these results "
+                  "were written.", ""]
     for key, e in results.items():
         c = e["config"]
         lines += [f"## {key}", "", f"{e['device_name']}, {c['dtype']}, {c['keyframes']} keyframes, threads {c['threads']}, "

@@ -10,11 +10,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from _model_helpers import active_tiny
-from data_fixtures import make_dataset
-from datagen.shards import decode_sample, iter_shard
+from data_fixtures import make_dataset, make_frames
+from datagen.shards import decode_sample, iter_shard, write_manifest, write_shard
 from slamformer import metrics
 from slamformer.slam.outputs import read_tum
 from training.evaluate import EvalConfig, evaluate_sequences, main
@@ -26,7 +25,7 @@ def dataset(tmp_path_factory):
 
 
 def small_cfg(**kw):
-    cfg = EvalConfig(keyframes="all", num_points=3000, frontend_only=False, **kw)
+    cfg = EvalConfig(**{"keyframes": "all", "num_points": 3000, "frontend_only": False, **kw})
     cfg.slam.image_width = 42
     cfg.slam.backend.every = 4
     return cfg
@@ -70,9 +69,9 @@ def test_unscorable_sequence_is_reported_not_averaged(dataset, tmp_path):
 
 
 def test_cli_exit_codes(dataset, tmp_path, capsys):
-    ckpt = tmp_path / "tiny.pth"
-    torch.save(active_tiny(seed=4).state_dict(), ckpt)
-    common = ["--quiet", "slam.image_width=42", "slam.model_size=tiny", "keyframes=all", "frontend_only=false",
+    from slamformer.checkpoint import save_model
+    ckpt = save_model(active_tiny(seed=4), tmp_path / "model.safetensors")
+    common = ["--quiet", "slam.image_width=42", "keyframes=all", "frontend_only=false",
               "reconstruction=false"]
     assert main(["--checkpoint", str(ckpt), "--dataset", str(tmp_path / "nope"), "--out", str(tmp_path / "o"), *common]) == 2
     assert "no manifest" in capsys.readouterr().err
@@ -84,3 +83,16 @@ def test_cli_exit_codes(dataset, tmp_path, capsys):
     assert main(["--checkpoint", str(ckpt), "--dataset", str(dataset), "--out", str(tmp_path / "o"), *common,
                  "keyframes=sometimes"]) == 2
     assert "Traceback" not in capsys.readouterr().err
+
+
+def test_dataset_keyframes_take_the_marked_frames(tmp_path):
+    frames = make_frames(6, np.random.default_rng(1), H=28, W=42)
+    for i in (1, 4):
+        frames[i].is_keyframe = False
+    write_shard(tmp_path / "ds" / "shards" / "train-000000.tar", [("s", frames)], depth_format="npy")
+    write_manifest(tmp_path / "ds", {"sequences": [{"id": "s", "shard": "train-000000.tar", "num_frames": 6}]})
+    res = evaluate_sequences(active_tiny(seed=4), tmp_path / "ds", None, small_cfg(keyframes="dataset", reconstruction=False),
+                             tmp_path / "out")
+    assert res["sequences"]["s"]["keyframes"] == 4
+    ts, _ = read_tum(tmp_path / "out" / "s" / "groundtruth.txt")
+    np.testing.assert_allclose(ts, [0.0, 0.2, 0.3, 0.5])

@@ -20,9 +20,18 @@ from slamformer.slam.outputs import confident_points, read_ply, read_tum, voxel_
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    path = tmp_path_factory.mktemp("ckpt") / "tiny.pth"
-    torch.save(active_tiny(seed=1).state_dict(), path)
-    return path
+    """Our own checkpoint format: load_pretrained(path) finds the size in the file."""
+    from slamformer.checkpoint import save_model
+    return save_model(active_tiny(seed=1), tmp_path_factory.mktemp("ckpt") / "model.safetensors")
+
+
+def test_cli_plain_state_dict_with_model_size(tmp_path):
+    """A plain state dict (no size recorded) loads with model_size given."""
+    write_frames(tmp_path / "in", ["f1.png", "f2.png"])
+    ckpt = tmp_path / "tiny.pth"
+    torch.save(active_tiny(seed=1).state_dict(), ckpt)
+    assert main(["--checkpoint", str(ckpt), "--input", str(tmp_path / "in"), "--out", str(tmp_path / "o"), "--quiet",
+                 "image_width=42", "model_size=tiny", "keyframe.mode=all"]) == 0
 
 
 def write_frames(folder: Path, names, size=(30, 42), seed=0):
@@ -82,7 +91,7 @@ def test_cli_outputs(tmp_path, checkpoint):
     write_frames(tmp_path / "in", [f"frame{i:06d}.jpg" for i in range(5)])
     out = tmp_path / "out"
     rc = main(["--checkpoint", str(checkpoint), "--input", str(tmp_path / "in"), "--out", str(out), "--quiet",
-               "image_width=42", "model_size=tiny", "keyframe.mode=all", "backend.every=2", "output.dense_npz=true",
+               "image_width=42", "keyframe.mode=all", "backend.every=2", "output.dense_npz=true",
                "output.conf_percentile=50"])
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
@@ -117,14 +126,14 @@ def test_cli_stdin_paths(tmp_path, checkpoint, monkeypatch):
     listing = "".join(f"{i * 0.5} {tmp_path / 'in' / n}\n" for i, n in enumerate(["a1.png", "a2.png", "a3.png"]))
     monkeypatch.setattr(sys, "stdin", type("S", (), {"buffer": io.BytesIO(listing.encode())})())
     rc = main(["--checkpoint", str(checkpoint), "--input", "-", "--out", str(tmp_path / "o"), "--quiet",
-               "image_width=42", "model_size=tiny", "keyframe.mode=all"])
+               "image_width=42", "keyframe.mode=all"])
     assert rc == 0
     assert list(read_tum(tmp_path / "o" / "trajectory.txt")[0]) == [0.0, 0.5, 1.0]
 
 
 def bad_run(capsys, checkpoint, inp, out, *extra):
     rc = main(["--checkpoint", str(checkpoint), "--input", str(inp), "--out", str(out), "--quiet",
-               "image_width=42", "model_size=tiny", *extra])
+               "image_width=42", *extra])
     err = capsys.readouterr().err
     assert "Traceback" not in err
     assert not Path(out).exists(), "nothing is written for a failed run"

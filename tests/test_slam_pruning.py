@@ -69,7 +69,7 @@ def test_runner_cache_sizes_follow_schedule(schedule, gamma):
     cfg.keyframe.mode = "all"
     cfg.backend.every = 2
     cfg.pruning.schedule, cfg.pruning.gamma, cfg.pruning.pool_frames = schedule, gamma, 2
-    slam = SLAM(model, cfg, device="cpu")
+    slam = SLAM(model, cfg)
     x = images(9, seed=4)
     for f in x[0]:
         slam.add_frame((f.permute(1, 2, 0).numpy() * 255).astype(np.uint8))

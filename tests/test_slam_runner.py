@@ -42,7 +42,7 @@ def config(every=100, schedule="none", **pruning):
 
 
 def run(model, frames, cfg):
-    slam = SLAM(model, cfg, device="cpu")
+    slam = SLAM(model, cfg)
     for i, f in enumerate(frames):
         slam.add_frame(f, float(i))
     return slam, slam.finish()
@@ -109,7 +109,7 @@ def test_runs_share_a_model_without_state(model):
     frames, _ = quantised(5, seed=3)
     cfg = config(every=2, schedule="constant", gamma=0.5)
     _, ref = run(model, frames, cfg)
-    a, b = SLAM(model, cfg, device="cpu"), SLAM(model, cfg, device="cpu")
+    a, b = SLAM(model, cfg), SLAM(model, cfg)
     other, _ = quantised(5, seed=4)
     for f, g in zip(frames, other):  # interleaved with an unrelated sequence
         a.add_frame(f)
@@ -118,6 +118,15 @@ def test_runs_share_a_model_without_state(model):
     np.testing.assert_array_equal(got.cam2world, ref.cam2world)
     np.testing.assert_array_equal(got.points, ref.points)
     assert not any(isinstance(v, SLAM) for v in vars(model).values())
+    model.train()  # a trainer's model in training mode is left in it (validation calls the runner)
+    try:
+        slam = SLAM(model, cfg)
+        slam.add_frame(frames[0])
+        slam.add_frame(frames[1])
+        slam.finish()
+        assert model.training
+    finally:
+        model.eval()
 
 
 def test_pruned_backend_equals_masked_full_attention(model):
@@ -167,7 +176,7 @@ def test_per_frame_poses_and_single_keyframe(model):
     cfg = SLAMConfig(image_width=IMAGE_SIZE[1])
     cfg.keyframe.tau = 1e9
     cfg.output.per_frame_poses = True
-    slam = SLAM(model, cfg, device="cpu")
+    slam = SLAM(model, cfg)
     infos = [slam.add_frame(f, 10.0 + i) for i, f in enumerate(frames)]
     res = slam.finish()
     assert [i.is_keyframe for i in infos] == [True, False, False, False]
@@ -186,22 +195,22 @@ def test_keyframe_rotation_threshold_and_stride(model):
     frames, _ = quantised(6, seed=11)
     cfg = SLAMConfig(image_width=IMAGE_SIZE[1], stride=2)
     cfg.keyframe.tau = 1e9
-    slam = SLAM(model, cfg, device="cpu")
+    slam = SLAM(model, cfg)
     taken = [slam.add_frame(f) for f in frames]
     assert [t is not None for t in taken] == [True, False, True, False, True, False]
     cfg.keyframe.rotation_deg = 1e-6  # any rotation at all
-    slam = SLAM(model, cfg, device="cpu")
+    slam = SLAM(model, cfg)
     kf = [slam.add_frame(f) for f in frames]
     assert all(k.is_keyframe for k in kf if k is not None)
 
 
 def test_mixed_sizes_and_bad_frames_are_input_errors(model):
     from slamformer.slam import InputError
-    slam = SLAM(model, SLAMConfig(image_width=42), device="cpu")
+    slam = SLAM(model, SLAMConfig(image_width=42))
     slam.add_frame(np.zeros((28, 42, 3), np.uint8), name="a.png")
     with pytest.raises(InputError, match="b.png.*differs from the first"):
         slam.add_frame(np.zeros((30, 42, 3), np.uint8), name="b.png")
     with pytest.raises(InputError, match="c.png.*uint8"):
         slam.add_frame(np.zeros((28, 42, 3), np.float32), name="c.png")
     with pytest.raises(InputError, match="no frames"):
-        SLAM(model, SLAMConfig(image_width=42), device="cpu").finish()
+        SLAM(model, SLAMConfig(image_width=42)).finish()

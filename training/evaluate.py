@@ -209,7 +209,9 @@ def mean_row(rows: dict) -> dict:
 
 def evaluate_sequences(model, dataset_dir, sequence_ids=None, cfg: EvalConfig | None = None, out_dir=None) -> dict:
     """{"sequences": {id: metrics}, "mean": {...}} for the given (default: all) sequences of a
-    shard dataset; with `out_dir` also the per-sequence TUM files and results.json/.md."""
+    shard dataset; with `out_dir` also the per-sequence TUM files and results.json/.md.
+    Runs on the model's device and leaves the model's mode and device as they are (pass the
+    unwrapped model, e.g. `accelerator.unwrap_model(model)`)."""
     cfg = validate(cfg or EvalConfig())
     dataset_dir = Path(dataset_dir)
     manifest = read_manifest(dataset_dir)
@@ -266,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = validate(load_config(EvalConfig, args.config, args.overrides))
         read_manifest(args.dataset)  # fail on a bad dataset before loading a large model
-        model = load_model(args.checkpoint, cfg.slam.model_size)
+        model = load_model(args.checkpoint, cfg.slam.model_size, cfg.slam.device)
         out = Path(args.out)
         results = evaluate_sequences(model, args.dataset, None, cfg, out)
         save_config(cfg, out / "config.yaml")

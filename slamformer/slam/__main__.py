@@ -24,12 +24,15 @@ EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 
 
-def load_model(checkpoint: str, model_size: str = ""):
-    """load_pretrained(checkpoint) (strict; the size from the file, or `model_size`)."""
+def load_model(checkpoint: str, model_size: str = "", device: str = "auto"):
+    """load_pretrained(checkpoint) (strict; the size from the file, or `model_size`), in eval
+    mode on `device` (auto: CUDA when available)."""
     from slamformer.checkpoint import load_pretrained
+    from slamformer.slam.runner import resolve_device
+    target = resolve_device(device)  # before loading: a wrong device is a config error, not a late crash
     kwargs = {"size": model_size} if model_size else {}
     model, _ = load_pretrained(checkpoint, **kwargs)  # logs what it loaded and renamed
-    return model
+    return model.eval().to(target)
 
 
 def run(model, frames, cfg, out_dir: Path, input_name: str = "") -> dict:
@@ -80,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = validate(load_config(SLAMConfig, args.config, args.overrides))
         frames = open_input(args.input)
-        model = load_model(args.checkpoint, cfg.model_size)
+        model = load_model(args.checkpoint, cfg.model_size, cfg.device)
         summary = run(model, frames, cfg, Path(args.out), args.input)
     except (ConfigError, CheckpointError, InputError) as e:
         log.error("%s", e)

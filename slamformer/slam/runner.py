@@ -96,11 +96,13 @@ def resolve_device(name: str) -> torch.device:
 class SLAM:
     """SLAM(model, cfg).add_frame(rgb, timestamp) ... .finish() -> SLAMResult."""
 
-    def __init__(self, model: SLAMFormer, cfg: SLAMConfig | None = None, device: str | torch.device | None = None) -> None:
+    def __init__(self, model: SLAMFormer, cfg: SLAMConfig | None = None) -> None:
+        """Runs on the model's device and leaves the model as it is (no .eval(), no .to():
+        the network has no dropout or batch norm, and a trainer may be holding it); the CLIs
+        move the model to `cfg.device` first (`resolve_device`)."""
         self.cfg = validate(cfg or SLAMConfig())
-        self.model = model.eval()
-        self.device = torch.device(device) if device is not None else resolve_device(self.cfg.device)
-        self.model.to(self.device)
+        self.model = model
+        self.device = next(model.parameters()).device
         c = model.config
         self.patch, self.num_registers = c.patch_size, c.num_register_tokens
         self.dtype = getattr(torch, self.cfg.dtype)
