@@ -43,7 +43,8 @@ published. Imports torch and `slamformer.geometry` only.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import List
 
 import torch
 import torch.nn.functional as F
@@ -68,7 +69,7 @@ class LossConfig:
     rotation_weight: float = 1.0
     conf_alpha: float = 0.1         # weight of -mean(log conf)
     conf_min: float = 1e-6          # confidence clamp before weighting and log
-    normal_strides: tuple = (1, 2, 4)
+    normal_strides: List[int] = field(default_factory=lambda: [1, 2, 4])
     normal_eps: float = 1e-6
     scale_clamp: float = 1e-7       # |x| floor in the weighted median for s*
 
@@ -207,30 +208,59 @@ def gradient_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -
     return (gx + gy) / 2
 
 
+def _cross(a: tuple, b: tuple) -> tuple:
+    """Cross product of vectors given as coordinate planes (x, y, z): elementwise on whole
+    images, several times faster than `linalg.cross` on a trailing dimension of 3."""
+    ax, ay, az = a
+    bx, by, bz = b
+    return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+
+
 def point_normals(points: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     """Four unit normals per pixel of a pointmap (..., H, W, 3) -> (4, ..., H, W, 3): the cross
     products up x left, left x down, down x right, right x up of neighbour differences, with
     zero padding at the border (as published)."""
+    planes = normal_planes(points, eps)
+    return torch.stack([torch.stack(n, dim=-1) for n in planes])
+
+
+def normal_planes(points: torch.Tensor, eps: float = 1e-6) -> list[tuple]:
+    """`point_normals` as four (nx, ny, nz) triples of (..., H, W) planes."""
     pad = F.pad(points, (0, 0, 1, 1, 1, 1))  # pads W then H of (..., H, W, 3)
-    centre = pad[..., 1:-1, 1:-1, :]
-    up = pad[..., :-2, 1:-1, :] - centre
-    left = pad[..., 1:-1, :-2, :] - centre
-    down = pad[..., 2:, 1:-1, :] - centre
-    right = pad[..., 1:-1, 2:, :] - centre
-    n = torch.stack([torch.linalg.cross(up, left), torch.linalg.cross(left, down),
-                     torch.linalg.cross(down, right), torch.linalg.cross(right, up)])
-    return F.normalize(n, dim=-1, eps=eps)
+    pad = [pad[..., c].contiguous() for c in range(3)]
+    centre = [c[..., 1:-1, 1:-1] for c in pad]
+
+    def towards(rows, cols):
+        return tuple(c[..., rows, cols] - m for c, m in zip(pad, centre))
+
+    inner = slice(1, -1)
+    up, left = towards(slice(None, -2), inner), towards(inner, slice(None, -2))
+    down, right = towards(slice(2, None), inner), towards(inner, slice(2, None))
+    out = []
+    for a, b in ((up, left), (left, down), (down, right), (right, up)):
+        n = _cross(a, b)
+        # max(|n|, eps) as sqrt(max(|n|^2, eps^2)): no infinite sqrt slope at a zero normal
+        norm = torch.sqrt((n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).clamp_min(eps * eps))
+        out.append(tuple(c / norm for c in n))
+    return out
 
 
-def normal_loss(pred_points: torch.Tensor, target_points: torch.Tensor, cfg: LossConfig) -> torch.Tensor:
+def normal_loss(pred_points: torch.Tensor, target_points: torch.Tensor, cfg: LossConfig,
+                target_planes: dict | None = None) -> torch.Tensor:
     """(B,N): 1 - mean cosine similarity of the four normals of pred and target pointmaps
-    (B,N,H,W,3), no mask, no confidence, averaged over the strides."""
+    (B,N,H,W,3), no mask, no confidence, averaged over the strides. `target_planes` caches
+    the target's normals per stride (the same targets serve the three modes)."""
     terms = []
     for s in cfg.normal_strides:
-        n_pred = point_normals(pred_points[..., ::s, ::s, :], cfg.normal_eps)
-        n_gt = point_normals(target_points[..., ::s, ::s, :], cfg.normal_eps)
-        cos = (n_pred * n_gt).sum(-1)                        # (4, B, N, h, w)
-        terms.append(1 - cos.permute(1, 2, 0, 3, 4).flatten(2).mean(-1))
+        n_pred = normal_planes(pred_points[..., ::s, ::s, :], cfg.normal_eps)
+        if target_planes is not None and s in target_planes:
+            n_gt = target_planes[s]
+        else:
+            n_gt = normal_planes(target_points[..., ::s, ::s, :], cfg.normal_eps)
+            if target_planes is not None:
+                target_planes[s] = n_gt
+        cos = sum(p[0] * g[0] + p[1] * g[1] + p[2] * g[2] for p, g in zip(n_pred, n_gt)) / 4  # (B,N,h,w)
+        terms.append(1 - cos.flatten(2).mean(-1))
     return torch.stack(terms).mean(0)
 
 
@@ -246,6 +276,14 @@ def depth_loss(pred: dict, target: dict, scale: torch.Tensor, cfg: LossConfig) -
 
 
 # ---------------------------------------------------------------- 2.5 pointmap
+def pointmap_target(target: dict) -> torch.Tensor:
+    """GT pointmaps in view 0's frame: Rel_0j applied to the normalised local points (the
+    camera centre where invalid), as published."""
+    gt_cam2cam0 = target["world2cam"][:, :1] @ se3_inverse(target["world2cam"])
+    return (torch.einsum("bnij,bnhwj->bnhwi", gt_cam2cam0[..., :3, :3], target["local_points"])
+            + gt_cam2cam0[:, :, None, None, :3, 3])
+
+
 def pointmap_loss(pred: dict, target: dict, scale: torch.Tensor, cfg: LossConfig) -> torch.Tensor:
     """Per-sequence pointmap loss (B,) in view 0's frame: mean over the N views of
     main (3 coordinates) + normal term + regulariser."""
@@ -255,12 +293,12 @@ def pointmap_loss(pred: dict, target: dict, scale: torch.Tensor, cfg: LossConfig
     pts = (torch.einsum("bnij,bnhwj->bnhwi", pred_cam2cam0[..., :3, :3], pred["local_points"])
            + pred_cam2cam0[:, :, None, None, :3, 3]) * s
     # GT: Rel_0j applied to the normalised local points (the camera centre where invalid).
-    gt_cam2cam0 = target["world2cam"][:, :1] @ se3_inverse(target["world2cam"])
-    gt = (torch.einsum("bnij,bnhwj->bnhwi", gt_cam2cam0[..., :3, :3], target["local_points"])
-          + gt_cam2cam0[:, :, None, None, :3, 3])
+    gt = target.get("pointmap_cam0")
+    if gt is None:
+        gt = pointmap_target(target)
     mask = _view_mask(target["valid"])
     main, reg = _conf_terms((pts - gt).abs().mean(-1), pred["conf"], mask, cfg)
-    normal = normal_loss(pts, gt, cfg)
+    normal = normal_loss(pts, gt, cfg, target.get("normal_planes"))
     return (main + normal + reg).mean(1)
 
 
@@ -293,6 +331,9 @@ def three_mode_loss(outputs: dict, batch: dict, cfg: LossConfig | None = None) -
     detached scalars `<mode>/{loss,camera,depth,pointmap}` and `total`."""
     cfg = cfg or LossConfig()
     targets = normalize_targets(batch)
+    # Shared by the three modes: the GT pointmaps and their normals, computed once.
+    targets["pointmap_cam0"] = pointmap_target(targets)
+    targets["normal_planes"] = {}
     weights = {"causal": cfg.causal_mode_weight, "mixed": cfg.mixed_mode_weight, "full": cfg.full_mode_weight}
     total = 0.0
     logs: dict[str, torch.Tensor] = {}

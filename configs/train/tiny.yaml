@@ -1,0 +1,45 @@
+# The embedded default: a tiny SLAM-Former trained from scratch on the procedural dataset that
+# `make demo` generates (outputs/demo/dataset), 224-wide buckets, a few minutes on two CPU cores.
+# Whole sequences are held out for validation (every scene's trajectory *_001).
+#   python -m training.train --config configs/train/tiny.yaml [key=value ...]
+#   accelerate launch --multi_gpu --num_processes 2 -m training.train --config configs/train/tiny.yaml
+# Every key is a field of training.config.TrainConfig.
+out: outputs/train/tiny
+seed: 0
+max_steps: 150
+batch_size: 1
+num_workers: 1
+save_every: 50
+eval_every: 75
+model:
+  size: tiny
+  freeze_encoder: false        # a random encoder has nothing worth freezing
+  freeze_register_token: false
+optim:
+  lr: 1.0e-3                   # a random tiny model, not fine-tuning: far above the paper's 1e-5
+  min_lr: 1.0e-5
+  warmup_epochs: 0.25
+  clip_grad: 1.0
+data:
+  sources:
+    - name: procedural
+      paths: [outputs/demo/dataset]
+      exclude_sequences: ["*_001"]
+      samples_per_epoch: 40
+      num_views: 8
+      max_interval: 3
+  buckets:
+    resolutions: [[224, 168], [224, 126]]
+    weights: [2.0, 1.0]
+    zoom_px: 8
+val:
+  sources:
+    - name: procedural_val
+      paths: [outputs/demo/dataset]
+      sequences: ["*_001"]
+      samples_per_epoch: 4
+      num_views: 8
+      max_interval: 3
+  resolution: [224, 168]
+logging:
+  log_every: 5

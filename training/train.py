@@ -1,0 +1,492 @@
+"""The SLAM-Former trainer: three attention modes per iteration, the published losses, Accelerate.
+
+    accelerate launch [accelerate flags] -m training.train --config configs/train/tiny.yaml [key=value ...]
+    python -m training.train --config configs/train/tiny.yaml out=/runs/tiny     # one process
+
+Phases, top to bottom in `train`: run folder (config saved; a rerun resumes), data (the epoch
+plan of `training.data`, sharded by rank; never passed through `accelerator.prepare`), model
+(`init` weights, frozen encoder and register token, optional frozen camera head, gradient
+checkpointing), optimiser (AdamW, the published decay groups, LR set every step from the
+fractional epoch), the step (`ThreeModeStep` + `three_mode_loss` under
+`accelerator.accumulate`; a non-finite loss or gradient skips the update on every rank), eval
+(`training.validation`), checkpoint (`accelerator.save_state` into a temporary folder renamed
+when complete; the final weights as `out/model.safetensors`).
+
+Run folder `out/`: `config.yaml`, `metrics.jsonl` (one JSON line per logged step, `kind`
+train or val), `tensorboard/`, `checkpoints/step-NNNNNNNN/` (accelerate state + `trainer_state`),
+`model.safetensors`, `loss_curve.png`, `summary.json`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import resource
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from slamformer.core.config import ConfigError, config_to_dict, load_config, save_config
+from slamformer.core.io import atomic_write_json
+from slamformer.core.logs import add_logging_args, progress, setup_logging
+
+from training.config import TrainConfig, check_train_config
+
+log = logging.getLogger("training.train")
+
+CHECKPOINT_DIR = "checkpoints"
+COMPLETE_MARKER = "COMPLETE"
+# Keys that may differ on resume without changing what the run computes.
+RESUME_FREE_KEYS = ("num_workers", "logging.", "data.pin_memory", "data.prefetch_factor")
+
+
+class TrainingError(RuntimeError):
+    """The run cannot go on (exit 1): e.g. too many non-finite steps in a row."""
+
+
+@dataclass
+class TrainState:
+    """Everything of the loop's position that a resume needs besides model/optimizer/RNG
+    (saved by `accelerator.save_state` as a registered object). The LR schedule is a function
+    of `step`, so this is also the scheduler's state."""
+
+    step: int = 0                   # optimizer steps done (updates and skipped ones)
+    epoch: int = 0
+    micro_batches_in_epoch: int = 0  # the loader's `batches_consumed` in `epoch`
+    samples_seen: int = 0           # sequences, all processes
+    skipped_steps: int = 0
+    consecutive_skips: int = 0
+    loader: dict = field(default_factory=dict)  # the epoch loader's state_dict at the save
+
+    def state_dict(self) -> dict:
+        return asdict(self)
+
+    def load_state_dict(self, state: dict) -> None:
+        for k, v in state.items():
+            setattr(self, k, v)
+
+
+# ---------------------------------------------------------------- run folder
+def complete_checkpoints(out: Path) -> list[tuple[int, Path]]:
+    """(step, folder) of every complete checkpoint, oldest first. A folder is complete when it
+    was renamed from its temporary name and holds the marker (written last)."""
+    root = out / CHECKPOINT_DIR
+    found = []
+    if root.is_dir():
+        for d in root.iterdir():
+            if d.is_dir() and d.name.startswith("step-") and (d / COMPLETE_MARKER).is_file():
+                try:
+                    found.append((int(d.name[5:]), d))
+                except ValueError:
+                    continue
+    return sorted(found)
+
+
+def flat_items(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flat_items(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def config_differences(saved: dict, current: dict) -> list[str]:
+    """'key: saved -> current' for every key whose value differs (resume-free keys ignored)."""
+    a, b = flat_items(saved), flat_items(current)
+    diffs = []
+    for key in sorted(set(a) | set(b)):
+        if key.startswith(RESUME_FREE_KEYS) or a.get(key) == b.get(key):
+            continue
+        diffs.append(f"{key}: {a.get(key, '<absent>')!r} -> {b.get(key, '<absent>')!r}")
+    return diffs
+
+
+def check_run_folder(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"key 'out': {out} exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    if not os.access(out, os.W_OK):
+        raise ConfigError(f"key 'out': {out} is not writable")
+
+
+def save_checkpoint(accelerator, out: Path, state: TrainState, keep_last: int) -> Path:
+    """`accelerator.save_state` into `checkpoints/.tmp-step-N`, marker, rename to `step-N`
+    (a rename is atomic: a folder under the final name is always whole); prune old ones."""
+    root = out / CHECKPOINT_DIR
+    final = root / f"step-{state.step:08d}"
+    tmp = root / f".tmp-step-{state.step:08d}"
+    if accelerator.is_main_process:
+        root.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(tmp, ignore_errors=True)
+    accelerator.wait_for_everyone()
+    accelerator.save_state(str(tmp))
+    accelerator.wait_for_everyone()
+    if accelerator.is_main_process:
+        atomic_write_json(tmp / COMPLETE_MARKER, {"step": state.step, "epoch": state.epoch})
+        if final.exists():  # a complete one of the same step (a rerun after a crash past it)
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+        for _, old in complete_checkpoints(out)[:-keep_last]:
+            shutil.rmtree(old, ignore_errors=True)
+        for stale in root.glob(".tmp-step-*"):
+            shutil.rmtree(stale, ignore_errors=True)
+    accelerator.wait_for_everyone()
+    return final
+
+
+class MetricsLog:
+    """`metrics.jsonl`, appended by the main process; on resume, lines after the resumed step
+    (written by the interrupted run past its last checkpoint) are dropped."""
+
+    def __init__(self, path: Path, enabled: bool):
+        self.path, self.enabled = path, enabled
+
+    def truncate_after(self, step: int) -> None:
+        if not self.enabled or not self.path.is_file():
+            return
+        from training.curves import read_metrics
+        from slamformer.core.io import atomic_write_text
+
+        kept = [r for r in read_metrics(self.path) if r.get("step", 0) <= step]
+        atomic_write_text(self.path, "".join(json.dumps(r) + "\n" for r in kept))
+
+    def write(self, record: dict) -> None:
+        if self.enabled:
+            with open(self.path, "a") as f:
+                f.write(json.dumps(record) + "\n")
+
+
+# ---------------------------------------------------------------- model
+def build_model(cfg: TrainConfig):
+    """The network of the run: `init` loaded strictly (size and head variant from the file),
+    else a random init of `model.size`; then freezing and gradient checkpointing."""
+    import torch
+    from slamformer.checkpoint import load_pretrained
+    from slamformer.model import SLAMFormer
+
+    torch.manual_seed(cfg.seed)  # the same initial weights on every process
+    m = cfg.model
+    if cfg.init:
+        model, report = load_pretrained(cfg.init, size=None if m.size == "auto" else m.size, attn_impl=m.attn_impl)
+        log.info("init: %s", report.summary())
+    else:
+        model = SLAMFormer(m.size, conv_point_head=m.conv_point_head, attn_impl=m.attn_impl)
+        log.info("init: random %s SLAM-Former", m.size)
+    frozen = model.freeze(encoder=m.freeze_encoder, register_token=m.freeze_register_token, camera=m.freeze_camera_head)
+    if m.grad_checkpointing:
+        model.set_grad_checkpointing(decoder=True, heads=True)
+    trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    log.info("model: %.1f M parameters, %.1f M trainable (%d tensors frozen)",
+             sum(p.numel() for p in model.parameters()) / 1e6, trainable / 1e6, len(frozen))
+    return model.train()
+
+
+# ---------------------------------------------------------------- helpers of the loop
+def peak_memory_mb(device) -> float:
+    import torch
+
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**20
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+
+
+def all_finite(accelerator, value) -> bool:
+    """True on every process iff `value` is finite on every process (a collective)."""
+    import torch
+
+    flag = torch.isfinite(value.detach()).all().to(torch.float32).reshape(1)
+    return bool(accelerator.gather(flag).min() > 0)
+
+
+def to_device(batch: dict, device) -> dict:
+    import torch
+
+    return {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+
+
+def save_grads(path: Path, model) -> None:
+    from safetensors.torch import save_file
+
+    grads = {n: p.grad.detach().float().contiguous().cpu() for n, p in model.named_parameters() if p.grad is not None}
+    save_file(grads, str(path))
+
+
+# ---------------------------------------------------------------- the run
+def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
+    """Run (or resume) a training run; returns the summary written to out/summary.json."""
+    import torch
+    from accelerate import Accelerator
+    from accelerate.utils import DistributedDataParallelKwargs, set_seed
+
+    from slamformer.checkpoint import save_model
+    from training.curves import write_loss_curve
+    from training.data import build_train_loader, index_sources
+    from training.losses import MODE_NAMES, three_mode_loss
+    from training.step import ThreeModeStep, learning_rate, param_groups
+    from training.validation import build_val_loader, validate
+
+    check_train_config(cfg)
+    out = Path(cfg.out)
+    check_run_folder(out)
+
+    # ------------------------------------------------------------ run folder, resume
+    resolved = config_to_dict(cfg)
+    checkpoints = complete_checkpoints(out)
+    saved_config = out / "config.yaml"
+    if checkpoints and saved_config.is_file():
+        from omegaconf import OmegaConf
+
+        diffs = config_differences(OmegaConf.to_container(OmegaConf.load(saved_config)), resolved)
+        if diffs and not allow_config_change:
+            raise ConfigError(f"{out} holds a run with another config; differing keys: " + "; ".join(diffs)
+                              + ". Use another `out`, or pass --allow-config-change to resume anyway")
+        if diffs:
+            log.warning("resuming with a changed config (--allow-config-change): %s", "; ".join(diffs))
+
+    accelerator = Accelerator(
+        mixed_precision=cfg.mixed_precision or None,
+        gradient_accumulation_steps=cfg.optim.grad_accum,
+        log_with="tensorboard" if cfg.logging.tensorboard else None,
+        project_dir=str(out),
+        kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=cfg.find_unused_parameters)],
+    )
+    main_process = accelerator.is_main_process
+    rank, world = accelerator.process_index, accelerator.num_processes
+    if main_process:
+        save_config(cfg, saved_config)
+    log.info("run %s: %d process(es) on %s, mixed precision %s", out, world, accelerator.device,
+             accelerator.mixed_precision)
+
+    # ------------------------------------------------------------ data
+    records = index_sources(cfg.data)
+    log.info("data: %s", ", ".join(f"{s.name} ({len(r)} sequences)" for s, r in zip(cfg.data.sources, records)))
+
+    def epoch_loader(epoch: int):
+        return build_train_loader(cfg.data, rank=rank, world_size=world, epoch=epoch, batch_size=cfg.batch_size,
+                                  num_workers=cfg.num_workers, seed=cfg.seed, records=records)
+
+    accum = cfg.optim.grad_accum
+    steps_per_epoch = len(epoch_loader(0)) // accum
+    if steps_per_epoch < 1:
+        raise ConfigError(f"an epoch gives fewer than optim.grad_accum={accum} batches of {cfg.batch_size} x {world} "
+                          "sequences: raise the sources' samples_per_epoch")
+    total_steps = cfg.max_steps or cfg.epochs * steps_per_epoch
+    views = cfg.data.sources[0].num_views
+    val_loader = build_val_loader(cfg, rank, world) if cfg.val.sources else None
+
+    # ------------------------------------------------------------ model, optimiser
+    model = build_model(cfg)
+    step_module = ThreeModeStep(model)
+    optimizer = torch.optim.AdamW(param_groups(model, cfg.optim.weight_decay), lr=cfg.optim.lr,
+                                  betas=tuple(cfg.optim.betas))
+    step_module, optimizer = accelerator.prepare(step_module, optimizer)
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    state = TrainState()
+    accelerator.register_for_checkpointing(state)
+    set_seed(cfg.seed, device_specific=True)  # seed + process index, as published
+
+    metrics = MetricsLog(out / "metrics.jsonl", main_process)
+    if checkpoints:
+        step, folder = checkpoints[-1]
+        accelerator.load_state(str(folder))
+        log.info("resuming from %s (step %d, epoch %d, batch %d of the epoch)", folder, state.step, state.epoch,
+                 state.micro_batches_in_epoch)
+        metrics.truncate_after(state.step)
+    elif main_process:
+        metrics.truncate_after(-1)  # a fresh run in a folder with an old metrics file
+    accelerator.wait_for_everyone()
+    if cfg.logging.tensorboard:
+        hparams = {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in flat_items(resolved).items()}
+        accelerator.init_trackers("tensorboard", config=hparams)
+
+    if state.step >= total_steps and (out / "model.safetensors").is_file():
+        log.info("run already complete at step %d of %d; nothing to do", state.step, total_steps)
+        summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else {}
+        accelerator.end_training()
+        return summary
+
+    log.info("training %d steps (%d per epoch of %d batches x %d x %d sequences x %d views), from step %d",
+             total_steps, steps_per_epoch, steps_per_epoch * accum, cfg.batch_size, world, views, state.step)
+
+    def run_validation() -> dict:
+        t0 = time.perf_counter()
+        result = validate(accelerator.unwrap_model(step_module), val_loader, cfg, accelerator)
+        record = {"kind": "val", "step": state.step, "epoch": state.step / steps_per_epoch, **result,
+                  "time_s": time.perf_counter() - t0}
+        metrics.write(record)
+        if cfg.logging.tensorboard:
+            accelerator.log({k: v for k, v in result.items() if isinstance(v, (int, float))}, step=state.step)
+        log.info("validation at step %d: total %.4g, full-mode AbsRel %.3f, delta1 %.3f, rot %.2f deg, trans dir %.2f deg",
+                 state.step, result["val/total"], result["val/full/abs_rel"], result["val/full/delta1"],
+                 result["val/full/rot_err_deg"], result["val/full/trans_dir_err_deg"])
+        return result
+
+    if val_loader is not None and cfg.val.at_start and state.step == 0:
+        run_validation()  # the initial weights: "before" of a fine-tuning run
+
+    # ------------------------------------------------------------ the loop
+    bar = progress(total=total_steps, initial=state.step, desc="train", disable=not main_process, leave=True)
+    window = {"sums": {}, "n": 0, "t0": time.perf_counter(), "wait": 0.0, "samples": 0, "grad_norm": 0.0, "updates": 0}
+    last_val = None
+    last_saved = checkpoints[-1][0] if checkpoints else -1
+    while state.step < total_steps:
+        loader = epoch_loader(state.epoch)
+        loader.load_state_dict({**loader.state_dict(), "batches_consumed": state.micro_batches_in_epoch})
+        batches = iter(loader)
+        limit = steps_per_epoch * accum
+        while state.micro_batches_in_epoch < limit and state.step < total_steps:
+            lr = learning_rate(state.step / steps_per_epoch, cfg.optim.lr, cfg.optim.min_lr, cfg.optim.warmup_epochs,
+                               total_steps / steps_per_epoch)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            update_ok = True
+            for _ in range(accum):
+                t_wait = time.perf_counter()
+                batch = to_device(next(batches), accelerator.device)
+                window["wait"] += time.perf_counter() - t_wait
+                state.micro_batches_in_epoch += 1
+                with accelerator.accumulate(step_module):
+                    outputs = step_module(batch["images"])
+                    with torch.autocast(device_type=accelerator.device.type, enabled=False):
+                        outputs = {m: {k: v.float() for k, v in o.items() if k != "map_tokens"}
+                                   for m, o in outputs.items()}
+                        total, logs = three_mode_loss(outputs, batch, cfg.loss)
+                    if state.step in cfg.fault.nan_loss_steps and main_process:
+                        total = total * float("nan")
+                    if all_finite(accelerator, total):
+                        accelerator.backward(total)
+                        for k, v in logs.items():
+                            window["sums"][k] = window["sums"].get(k, 0.0) + v
+                        window["n"] += 1
+                    else:
+                        update_ok = False
+                        log.warning("step %d (rank %d): non-finite loss on sequences %s; skipping the update",
+                                    state.step, rank, batch["sequence_id"])
+            if not accelerator.sync_gradients:
+                raise TrainingError("internal: the optimizer step fell off a gradient-accumulation boundary")
+            if update_ok:
+                if cfg.fault.save_first_step_grads and state.step == 0 and main_process:
+                    save_grads(out / "first_step_grads.safetensors", model)
+                grad_norm = accelerator.clip_grad_norm_(trainable, cfg.optim.clip_grad or float("inf"))
+                if torch.isfinite(grad_norm):
+                    optimizer.step()
+                    window["grad_norm"] += float(grad_norm)
+                    window["updates"] += 1
+                else:
+                    update_ok = False
+                    log.warning("step %d: non-finite gradient norm (%s); skipping the update", state.step, float(grad_norm))
+            optimizer.zero_grad(set_to_none=True)
+            state.step += 1
+            state.samples_seen += cfg.batch_size * world * accum
+            window["samples"] += cfg.batch_size * world * accum
+            if update_ok:
+                state.consecutive_skips = 0
+            else:
+                state.skipped_steps += 1
+                state.consecutive_skips += 1
+                if state.consecutive_skips >= cfg.max_consecutive_skips:
+                    raise TrainingError(f"{state.consecutive_skips} consecutive steps with a non-finite loss or gradient "
+                                        f"(last: step {state.step - 1}); stopping. The last complete checkpoint is "
+                                        f"step {last_saved} in {out / CHECKPOINT_DIR}")
+            bar.update(1)
+
+            # -------------------------------------------------------- logging
+            if state.step % cfg.logging.log_every == 0 or state.step == total_steps:
+                elapsed = time.perf_counter() - window["t0"]
+                names = sorted(window["sums"])
+                local = torch.tensor([float(window["sums"][k]) / max(window["n"], 1) for k in names] or [0.0],
+                                     dtype=torch.float64, device=accelerator.device)
+                mean = accelerator.reduce(local, reduction="mean")
+                record = {"kind": "train", "step": state.step, "epoch": state.step / steps_per_epoch, "lr": lr,
+                          **{f"loss/{k}": float(mean[i]) for i, k in enumerate(names)},
+                          "grad_norm": window["grad_norm"] / max(window["updates"], 1),
+                          "samples_per_s": window["samples"] / elapsed, "frames_per_s": window["samples"] * views / elapsed,
+                          "data_wait_share": window["wait"] / elapsed, "peak_memory_mb": peak_memory_mb(accelerator.device),
+                          "skipped_steps": state.skipped_steps}
+                metrics.write(record)
+                if cfg.logging.tensorboard:
+                    accelerator.log({k: v for k, v in record.items() if k != "kind"}, step=state.step)
+                if "loss/total" in record:
+                    bar.set_postfix(loss=f"{record['loss/total']:.4g}", samples_s=f"{record['samples_per_s']:.2f}")
+                window = {"sums": {}, "n": 0, "t0": time.perf_counter(), "wait": 0.0, "samples": 0, "grad_norm": 0.0,
+                          "updates": 0}
+
+            # -------------------------------------------------------- eval, checkpoint
+            if val_loader is not None and cfg.eval_every and state.step % cfg.eval_every == 0 and state.step < total_steps:
+                last_val = run_validation()
+            if state.step % cfg.save_every == 0 or state.step == total_steps:
+                state.loader = loader.state_dict()
+                save_checkpoint(accelerator, out, state, cfg.checkpoint.keep_last)
+                last_saved = state.step
+                if main_process:
+                    write_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
+        if state.micro_batches_in_epoch >= limit:
+            state.epoch += 1
+            state.micro_batches_in_epoch = 0
+    bar.close()
+
+    # ------------------------------------------------------------ the end
+    if val_loader is not None:
+        last_val = run_validation()
+    if main_process:
+        save_model(accelerator.unwrap_model(step_module).model, out / "model.safetensors")
+        write_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
+    from training.curves import read_metrics
+
+    train_records = [r for r in read_metrics(out / "metrics.jsonl") if r.get("kind") == "train"] if main_process else []
+    summary = {"steps": state.step, "epochs": state.step / steps_per_epoch, "samples_seen": state.samples_seen,
+               "skipped_steps": state.skipped_steps, "processes": world,
+               "first_loss": train_records[0].get("loss/total") if train_records else None,
+               "last_loss": train_records[-1].get("loss/total") if train_records else None,
+               "validation": last_val, "model": str(out / "model.safetensors")}
+    if main_process:
+        atomic_write_json(out / "summary.json", summary)
+        log.info("done: %d steps, loss %s -> %s; weights %s, curve %s", state.step, summary["first_loss"],
+                 summary["last_loss"], out / "model.safetensors", out / "loss_curve.png")
+    accelerator.wait_for_everyone()
+    accelerator.end_training()
+    return summary
+
+
+# ---------------------------------------------------------------- CLI
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m training.train", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", required=True, help="a YAML under configs/train/")
+    parser.add_argument("overrides", nargs="*", help="key=value overrides of TrainConfig")
+    parser.add_argument("--allow-config-change", action="store_true",
+                        help="resume a run although its config changed (the differing keys are logged)")
+    add_logging_args(parser)
+    args = parser.parse_intermixed_args(argv)
+    rank = int(os.environ.get("RANK", os.environ.get("LOCAL_RANK", "0")))
+    # Other processes log warnings only (every message would appear once per process).
+    setup_logging(args.quiet or rank != 0, args.verbose and rank == 0)
+    from slamformer.checkpoint import CheckpointError
+
+    try:
+        cfg = load_config(TrainConfig, args.config, args.overrides)
+        train(cfg, allow_config_change=args.allow_config_change)
+    except (ConfigError, CheckpointError) as exc:
+        print(f"train: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except TrainingError as exc:
+        print(f"train: {exc}", file=sys.stderr)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        print("train: interrupted; rerun the same command to resume from the last complete checkpoint",
+              file=sys.stderr)
+        sys.exit(130)
+    except (ValueError, OSError) as exc:  # bad data (missing shard, bad manifest), full disk, ...
+        print(f"train: {type(exc).__name__}: {exc}", file=sys.stderr)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

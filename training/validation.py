@@ -1,0 +1,95 @@
+"""Validation during training: the three-mode losses and geometric metrics on held-out sequences.
+
+Per mode: the losses (as in training), depth AbsRel and delta < 1.25 after a per-view median
+scale fit, and the relative-pose errors over all ordered view pairs (rotation angle, and the
+angle between translation directions, both in degrees; scale-free, as the model's frame is).
+The loader is built from `val.sources` with one fixed resolution, no zoom, no colour jitter and
+its own seed, so it reads the same views every time and never touches the training order.
+"""
+from __future__ import annotations
+
+from collections import defaultdict
+
+import torch
+
+from slamformer.geometry import rotation_angle_deg, se3_inverse
+from training.data.config import BucketConfig, DataConfig, JitterConfig
+from training.data.loader import build_train_loader
+from training.losses import MODE_NAMES, three_mode_loss
+
+
+def val_data_config(cfg) -> DataConfig:
+    """The validation DataConfig of a TrainConfig."""
+    res = list(cfg.val.resolution) or list(cfg.data.buckets.resolutions[0])
+    return DataConfig(sources=list(cfg.val.sources), buckets=BucketConfig(resolutions=[res], weights=[1.0], zoom_px=0),
+                      jitter=JitterConfig(prob=0.0))
+
+
+def build_val_loader(cfg, rank: int, world_size: int):
+    return build_train_loader(val_data_config(cfg), rank=rank, world_size=world_size, epoch=0,
+                              batch_size=cfg.val.batch_size, num_workers=0, seed=cfg.val.seed)
+
+
+def depth_metrics(pred_depth: torch.Tensor, gt_depth: torch.Tensor, valid: torch.Tensor) -> dict[str, torch.Tensor]:
+    """AbsRel and delta < 1.25 per view (B, N) after fitting s = median(gt / pred) per view.
+    A view without valid pixels gives NaN (left out of the means)."""
+    ratio = torch.where(valid, gt_depth / pred_depth.clamp_min(1e-8), torch.nan)
+    scale = torch.nanmedian(ratio.flatten(2), dim=-1).values[..., None, None]
+    pred = pred_depth * scale
+    vf = valid.to(pred.dtype)
+    n = vf.flatten(2).sum(-1)
+    abs_rel = ((pred - gt_depth).abs() / gt_depth.clamp_min(1e-8) * vf).flatten(2).sum(-1) / n
+    ratio_max = torch.maximum(pred / gt_depth.clamp_min(1e-8), gt_depth / pred.clamp_min(1e-8))
+    delta1 = ((ratio_max < 1.25).to(pred.dtype) * vf).flatten(2).sum(-1) / n
+    return {"abs_rel": abs_rel, "delta1": delta1}
+
+
+def pose_metrics(pred_cam2world: torch.Tensor, gt_cam2world: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Mean over ordered pairs i != j of the relative rotation error (degrees) and the angle
+    between relative translation directions (degrees), per sequence (B,)."""
+    B, N = pred_cam2world.shape[:2]
+    def rel(c2w):
+        return se3_inverse(c2w)[:, :, None] @ c2w[:, None, :]   # camera j in camera i's frame
+    rp, rg = rel(pred_cam2world.double()), rel(gt_cam2world.double())
+    off = ~torch.eye(N, dtype=torch.bool, device=rp.device)
+    rot = rotation_angle_deg(rp[..., :3, :3].transpose(-1, -2) @ rg[..., :3, :3])[:, off]
+    tp, tg = rp[..., :3, 3][:, off], rg[..., :3, 3][:, off]
+    cos = (tp * tg).sum(-1) / (tp.norm(dim=-1) * tg.norm(dim=-1)).clamp_min(1e-12)
+    trans = torch.rad2deg(torch.arccos(cos.clamp(-1, 1)))
+    return {"rot_err_deg": rot.mean(-1), "trans_dir_err_deg": trans.mean(-1)}
+
+
+@torch.no_grad()
+def validate(step_module, loader, cfg, accelerator) -> dict[str, float]:
+    """Mean metrics over the validation loader, reduced over all processes. `step_module` is
+    the unwrapped `ThreeModeStep` (no DDP: validation runs no collective inside forward)."""
+    was_training = step_module.training
+    step_module.eval()
+    sums: dict[str, float] = defaultdict(float)
+    count = 0
+    device = accelerator.device
+    loader.load_state_dict({**loader.state_dict(), "batches_consumed": 0})  # every validation reads it all
+    for batch in loader:
+        batch = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in batch.items()}
+        with accelerator.autocast():
+            outputs = step_module(batch["images"])
+        with torch.autocast(device_type=device.type, enabled=False):
+            outputs = {m: {k: v.float() for k, v in o.items()} for m, o in outputs.items()}
+            _, logs = three_mode_loss(outputs, batch, cfg.loss)
+            B = batch["images"].shape[0]
+            for k, v in logs.items():
+                sums[k] += float(v) * B
+            for mode in MODE_NAMES:
+                o = outputs[mode]
+                dm = depth_metrics(o["local_points"][..., 2], batch["depth"], batch["valid"])
+                pm = pose_metrics(o["camera_poses"], batch["cam2world"])
+                for k, v in {**dm, **pm}.items():
+                    per_seq = torch.nanmean(v.flatten(1), dim=1) if v.dim() > 1 else v
+                    sums[f"{mode}/{k}"] += float(torch.nan_to_num(per_seq, nan=0.0).sum())
+        count += batch["images"].shape[0]
+    step_module.train(was_training)
+    keys = sorted(sums)
+    totals = torch.tensor([sums[k] for k in keys] + [float(count)], dtype=torch.float64, device=device)
+    totals = accelerator.reduce(totals, reduction="sum")
+    n = max(float(totals[-1]), 1.0)
+    return {f"val/{k}": float(totals[i]) / n for i, k in enumerate(keys)} | {"val/sequences": int(totals[-1])}
