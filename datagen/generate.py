@@ -48,7 +48,6 @@ from slamformer.core.logs import progress
 from . import __version__
 from .clearance import ClearanceChecker
 from .config import DatagenConfig, check_config
-from .path_shaping import WallDistance, shape_path
 from .perturb import perturb_and_render
 from . import manifest as manifest_mod
 from .manifest import ErrorEntry, Manifest, SequenceEntry, SkippedEntry
@@ -304,13 +303,6 @@ def generate_sequence(ctx: SceneContext, job: SequenceJob, cfg: DatagenConfig, o
     path = np.asarray(ctx.sim.shortest_path(sg.start, sg.goal), dtype=np.float64)
     if len(path) < 2:
         raise NoValidPair(f"the planner found no path between the sampled start and goal ({sg.geodesic_m:.1f} m)")
-    shaping = None
-    if cfg.trajectory.path_shaping:  # walk like a person: away from walls, not ending at one
-        t = cfg.trajectory
-        shaping = shape_path(path, ctx.sim, WallDistance.for_simulator(ctx.sim), target_clearance_m=t.path_clearance_m,
-                             end_free_view_m=t.end_free_view_m, max_trim_m=t.end_max_trim_m,
-                             camera_height_m=t.camera_height_m)
-        path = shaping.points
     traj = plan_camera_trajectory(path, cfg.trajectory, rng_for(cfg.seed, key, job.trajectory, _TRAJECTORY))
     keys = select_keyframes(traj.cam2world, cfg.trajectory.keyframe_translation_m, cfg.trajectory.keyframe_rotation_deg)
     report(("total", key, len(keys), job.sequence_id))
@@ -371,11 +363,6 @@ def generate_sequence(ctx: SceneContext, job: SequenceJob, cfg: DatagenConfig, o
             "fallback_to_planned": stats["fallbacks"],
             "rejections": stats["rejections"],
             "start_goal_tries": sg.tries,
-            "path_shaping": None if shaping is None else {
-                "shaped": shaping.shaped, "trimmed_end_m": round(shaping.trimmed_end_m, 3),
-                "min_clearance_before_m": round(shaping.min_clearance_before_m, 3),
-                "min_clearance_after_m": round(shaping.min_clearance_after_m, 3),
-                "end_free_view_m": round(min(shaping.end_free_view_m, 1e3), 3)},
             "seconds": round(time.perf_counter() - t0, 3),
         },
     }
@@ -496,9 +483,18 @@ class _Progress:
 
 
 # ---------------------------------------------------------------- the driver
+def config_text(cfg: DatagenConfig) -> str:
+    """The YAML `save_config` writes for `cfg`."""
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_yaml(OmegaConf.create(config_to_dict(cfg)))
+
+
 def prepare_output(cfg: DatagenConfig) -> str:
     """Create the dataset folder, record the config; refuse a folder made with another one."""
     out = Path(cfg.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"out={out}: is a file, not a folder")
     out.mkdir(parents=True, exist_ok=True)
     chash = config_hash(hashed_config(cfg))
     run_json = out / "run.json"
@@ -512,7 +508,10 @@ def prepare_output(cfg: DatagenConfig) -> str:
                               "use a new out=... folder or remove the old one")
     else:
         atomic_write_json(run_json, {"config_hash": chash, "generator_version": __version__})
-    save_config(cfg, out / "config.yaml")
+    config_yaml = out / "config.yaml"
+    # a resumed or finished run leaves the file as it is (a finished dataset may be read-only)
+    if not config_yaml.is_file() or config_yaml.read_text() != config_text(cfg):
+        save_config(cfg, config_yaml)
     return chash
 
 

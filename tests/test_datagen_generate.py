@@ -528,6 +528,31 @@ def test_rerun_regenerates_a_truncated_or_corrupt_shard(dataset, tmp_path):
     manifest = generate(_cfg(out, [f"scenes.cache_dir={dataset / 'scenes'}"]))
     assert _dataset_bytes(out) == _dataset_bytes(dataset)
     assert manifest["sequences"] == _sequences(dataset)
+    # finished: a rerun, merge, validate and inspect (pictures elsewhere) write nothing into it,
+    # so the same works on read-only storage
+    from datagen.inspect import inspect_dataset
+    from datagen.validate import validate_dataset
+
+    state = lambda: {p: (p.stat().st_mtime_ns, p.stat().st_size) for p in sorted(out.rglob("*"))}
+    before = state()
+    generate(_cfg(out, [f"scenes.cache_dir={dataset / 'scenes'}"]))
+    assert _run([sys.executable, "-m", "datagen", "merge", str(out)]).returncode == 0
+    assert validate_dataset(out) == []
+    inspect_dataset(out, out_dir=tmp_path / "pictures", max_sequences=1)
+    assert state() == before
+
+
+def test_user_mistakes_end_without_a_traceback(dataset, tmp_path):
+    afile = tmp_path / "a_file"
+    afile.write_text("x")
+    for args in (_cli(afile), _cli(afile / "sub"),
+                 [sys.executable, "-m", "datagen", "validate", str(tmp_path / "missing")],
+                 [sys.executable, "-m", "datagen", "inspect", str(tmp_path / "missing")],
+                 [sys.executable, "-m", "datagen", "inspect", str(dataset), "--out", str(afile)],
+                 [sys.executable, "-m", "datagen", "merge", str(tmp_path)]):
+        r = _run(args)
+        assert r.returncode in (1, 2) and "Traceback" not in r.stderr, (args, r.stderr)
+        assert str(afile) in r.stderr or str(tmp_path) in r.stderr, (args, r.stderr)
 
 
 def test_ctrl_c_says_interrupted_and_exits_130(dataset, tmp_path):

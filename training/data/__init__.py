@@ -4,7 +4,8 @@ and `slamformer.core` (geometry); never the model.
 
 Entry points: `build_train_loader` (random access, exact epochs and resume), `build_stream_loader`
 (any URL webdataset opens), and the config dataclasses `DataConfig`, `SourceConfig`,
-`BucketConfig`, `JitterConfig`. Names are loaded lazily so `python -m training.data.convert`
+`BucketConfig`, `JitterConfig`; `check_sources(cfg) -> SourcesReport` (raises `DataSourceError`),
+the trainer's start-up check that it can run on its sources. Names are loaded lazily so `python -m training.data.convert`
 does not pay for torch and webdataset.
 """
 from __future__ import annotations
@@ -16,6 +17,7 @@ _EXPORTS = {
     "check_data_config": "config", "RESOLUTIONS_518": "config", "WEIGHTS_518": "config", "RESOLUTIONS_224": "config", "WEIGHTS_224": "config",
     "build_train_loader": "loader", "build_stream_loader": "loader", "TrainLoader": "loader",
     "index_sources": "loader", "collate": "loader", "ARRAY_KEYS": "loader",
+    "check_sources": "check", "DataSourceError": "check", "SourcesReport": "check",
 }
 __all__ = sorted(_EXPORTS)
 

@@ -84,6 +84,13 @@ class DataConfig:
     jitter: JitterConfig = field(default_factory=JitterConfig)
     pin_memory: bool = False
     prefetch_factor: int = 2
+    # A frame whose members exist but do not decode (a corrupt JPEG, a truncated depth PNG):
+    # False stops the run at the first one, naming it. True replaces it by the nearest frame of
+    # its sequence that decodes, counts it (the batch's `bad_frames`) and logs its sample key,
+    # and stops the run once more than `max_bad_frame_fraction` of the frames a loader process
+    # read failed (judged over at least training.data.reader.BadFrameBudget.MIN_FRAMES frames).
+    skip_bad_frames: bool = False
+    max_bad_frame_fraction: float = 0.001
 
 
 def check_data_config(cfg: DataConfig) -> None:
@@ -115,6 +122,8 @@ def check_data_config(cfg: DataConfig) -> None:
             raise ValueError(f"data.buckets.resolutions: {list(r)} is not [W, H] with positive sizes")
     if b.zoom_px < 0:
         raise ValueError(f"data.buckets.zoom_px {b.zoom_px} must be >= 0")
+    if not 0.0 <= cfg.max_bad_frame_fraction < 1.0:
+        raise ValueError(f"data.max_bad_frame_fraction {cfg.max_bad_frame_fraction} is not in [0, 1)")
     j = cfg.jitter
     if not 0.0 <= j.prob <= 1.0 or min(j.brightness, j.contrast, j.saturation, j.hue) < 0 or j.hue > 0.5:
         raise ValueError(f"data.jitter: prob in [0, 1], factors >= 0 and hue in [0, 0.5], got {j}")

@@ -30,7 +30,7 @@ from datagen.shards import read_manifest, shard_paths
 from .augment import VIEW_ARRAYS, allocate_views, augment_views, choose_resolution
 from .config import DataConfig, SourceConfig, check_data_config
 from .mixing import BatchPlan, epoch_plan, expected_source_counts, num_batches, rank_batches
-from .reader import (SequenceRecord, ShardReader, decode_view_sets, group_sequences, index_shards, index_source,
+from .reader import (BadFrameBudget, SequenceRecord, ShardReader, decode_view_sets, group_sequences, index_shards, index_source,
                      resolve_metric, sample_view_sets)
 
 log = logging.getLogger(__name__)
@@ -44,7 +44,9 @@ def collate(arrays: dict[str, np.ndarray], meta: list[dict], global_index: int) 
     images (B,N,3,H,W) float32 in [0,1]; depth (B,N,H,W) float32 metres (0 = invalid);
     valid (B,N,H,W) bool; K (B,N,3,3), cam2world (B,N,4,4) float32 (OpenCV camera, world Y-up);
     local_points / world_points (B,N,H,W,3) float32 (zeros where invalid); metric (B,) bool;
-    frame_indices (B,N) int64; plan_index (B,) int64 (-1 when streamed); batch_index () int64
+    frame_indices (B,N) int64 (of the frames used: with data.skip_bad_frames a frame that did not
+    decode is replaced by a neighbour, counted in bad_frames (B,) int64); plan_index (B,) int64
+    (-1 when streamed); batch_index () int64
     (the step: shared by all ranks); source, sequence_id: lists of B str. Tensors share the
     arrays' memory (no copy)."""
     batch: dict[str, Any] = {k: torch.from_numpy(arrays[k]) for k in ARRAY_KEYS}
@@ -52,6 +54,7 @@ def collate(arrays: dict[str, np.ndarray], meta: list[dict], global_index: int) 
     batch["frame_indices"] = torch.tensor([list(m["frame_indices"]) for m in meta], dtype=torch.int64)
     batch["plan_index"] = torch.tensor([m.get("plan_index", -1) for m in meta], dtype=torch.int64)
     batch["batch_index"] = torch.tensor(global_index, dtype=torch.int64)
+    batch["bad_frames"] = torch.tensor([m.get("bad_frames", 0) for m in meta], dtype=torch.int64)
     batch["source"] = [m["source"] for m in meta]
     batch["sequence_id"] = [m["sequence_id"] for m in meta]
     return batch
@@ -94,6 +97,7 @@ class PlanDataset(Dataset):
     def __init__(self, cfg: DataConfig, records: list[list[SequenceRecord]], batches: list[BatchPlan]):
         self.cfg, self.records, self.batches = cfg, records, batches
         self.reader = ShardReader()
+        self.budget = BadFrameBudget(cfg.max_bad_frame_fraction)  # per process (each worker its copy)
 
     def __len__(self) -> int:
         return len(self.batches)
@@ -104,12 +108,16 @@ class PlanDataset(Dataset):
         meta = []
         for b, d in enumerate(plan.draws):
             rec = self.records[d.source][d.sequence]
-            frames = self.reader.read_frames(rec.shard, rec.sequence_id, d.frames)
+            if self.cfg.skip_bad_frames:
+                frames, used, bad = self.reader.read_frames_skipping(rec.shard, rec.sequence_id, rec.num_frames,
+                                                                     list(d.frames), self.budget)
+            else:
+                frames, used, bad = self.reader.read_frames(rec.shard, rec.sequence_id, d.frames), d.frames, 0
             rng = np.random.default_rng(d.aug_seed)  # per draw: the same pixels whichever worker runs it
             augment_views(frames, plan.size, self.cfg.buckets.zoom_px, self.cfg.jitter, rng,
                           out={k: v[b] for k, v in arrays.items()})
             meta.append({"source": rec.source, "sequence_id": rec.sequence_id, "metric": rec.metric,
-                         "frame_indices": d.frames, "plan_index": d.plan_index})
+                         "frame_indices": used, "plan_index": d.plan_index, "bad_frames": bad})
         return collate(arrays, meta, plan.global_index)
 
 
@@ -231,7 +239,7 @@ class _StreamDataset(IterableDataset):
                 group_sequences(),
                 sample_view_sets(src.num_views, src.max_interval, src.unordered_prob, src.stream_buffer_sequences,
                                  src.stream_draws_per_sequence, lambda: np.random.default_rng(rng_seed)),
-                decode_view_sets(),
+                decode_view_sets(BadFrameBudget(self.cfg.max_bad_frame_fraction) if self.cfg.skip_bad_frames else None),
             )
             got = False
             for vs in pipeline:

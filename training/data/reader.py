@@ -197,6 +197,68 @@ class ShardReader:
     def read_frames(self, shard: str, sequence_id: str, frame_indices: Iterable[int]) -> list[DecodedFrame]:
         return [decode_sample(s) for s in self.read_raw(shard, sequence_id, frame_indices)]
 
+    def read_frames_skipping(self, shard: str, sequence_id: str, num_frames: int, frame_indices: list[int],
+                             budget: "BadFrameBudget") -> tuple[list[DecodedFrame], list[int], int]:
+        """Like read_frames, but a frame that does not decode is replaced by the nearest frame of
+        the sequence (not already chosen) that does, counted in `budget`. Returns (frames, the
+        frame indices actually used, ascending where the request was, number replaced)."""
+        chosen = [int(i) for i in frame_indices]
+        used = set(chosen)
+        got: list[tuple[int, DecodedFrame]] = []
+        replaced = 0
+        for i, raw in zip(chosen, self.read_raw(shard, sequence_id, chosen)):
+            try:
+                got.append((i, decode_sample(raw)))
+                budget.count_good()
+                continue
+            except ShardFormatError as exc:
+                budget.count_bad(raw["__key__"], exc)
+            replaced += 1
+            for j in sorted(range(num_frames), key=lambda j: (abs(j - i), j)):
+                if j in used:
+                    continue
+                used.add(j)
+                try:
+                    got.append((j, self.read_frames(shard, sequence_id, [j])[0]))
+                    budget.count_good()
+                    break
+                except ShardFormatError as exc:
+                    budget.count_bad(sample_key(sequence_id, j), exc)
+            else:
+                raise ShardFormatError(f"{shard}: sequence '{sequence_id}': no frame left that decodes")
+        if chosen == sorted(chosen):  # an ordered draw stays ordered
+            got.sort(key=lambda x: x[0])
+        return [f for _, f in got], [i for i, _ in got], replaced
+
+
+class BadFrameLimit(RuntimeError):
+    """More frames failed to decode than `data.max_bad_frame_fraction` allows."""
+
+
+class BadFrameBudget:
+    """Frames read and frames that failed to decode, in this process (each DataLoader worker
+    has its own). A bad frame is logged with its key; once bad frames exceed `max_fraction` of
+    max(frames read, MIN_FRAMES) the run stops (BadFrameLimit), so a few corrupt frames early
+    on do not end it but a broken dataset does."""
+
+    MIN_FRAMES = 1000
+
+    def __init__(self, max_fraction: float):
+        self.max_fraction = float(max_fraction)
+        self.read = 0
+        self.bad = 0
+
+    def count_good(self, n: int = 1) -> None:
+        self.read += n
+
+    def count_bad(self, key: str, exc: Exception) -> None:
+        self.read += 1
+        self.bad += 1
+        log.warning("bad frame %s skipped (%d of %d frames read in this process): %s", key, self.bad, self.read, exc)
+        if self.bad > self.max_fraction * max(self.read, self.MIN_FRAMES):
+            raise BadFrameLimit(f"{self.bad} of {self.read} frames read failed to decode, more than "
+                                f"data.max_bad_frame_fraction={self.max_fraction} allows; last: {exc}")
+
 
 # ---------------------------------------------------------------- streaming stages
 def _group_sequences(samples: Iterable[dict[str, Any]]) -> Iterator[dict[str, Any]]:
@@ -253,10 +315,25 @@ sample_view_sets.__doc__ = """Stage: whole sequences -> view sets, drawn from a 
 (each used `draws_per_sequence` times); frames chosen by `views.sample_views`."""
 
 
-def _decode_view_sets(view_sets: Iterable[dict[str, Any]]) -> Iterator[dict[str, Any]]:
+def _decode_view_sets(view_sets: Iterable[dict[str, Any]], budget: BadFrameBudget | None = None) -> Iterator[dict[str, Any]]:
     for vs in view_sets:
-        yield {**vs, "frames": [decode_sample(s) for s in vs["frames"]]}
+        if budget is None:
+            yield {**vs, "frames": [decode_sample(s) for s in vs["frames"]], "bad_frames": 0}
+            continue
+        # a stream cannot go back for a replacement frame: a view set with a bad frame is dropped
+        frames: list[DecodedFrame] | None = []
+        for raw in vs["frames"]:
+            try:
+                frames.append(decode_sample(raw))
+            except ShardFormatError as exc:
+                budget.count_bad(raw.get("__key__", "?"), exc)
+                frames = None
+                break
+        if frames is not None:
+            budget.count_good(len(frames))
+            yield {**vs, "frames": frames, "bad_frames": 0}
 
 
 decode_view_sets = wds.pipelinefilter(_decode_view_sets)
-decode_view_sets.__doc__ = """Stage: decode (opencv) only the frames a view set kept."""
+decode_view_sets.__doc__ = """Stage: decode (opencv) only the frames a view set kept. With a BadFrameBudget, a view set
+holding a frame that does not decode is dropped and counted instead of stopping the stream."""
