@@ -199,7 +199,7 @@ def decode_sample(sample: dict[str, Any]) -> DecodedFrame:
         raise ShardFormatError(f"{where}: malformed: {exc}") from None
     if depth.shape != rgb.shape[:2] or K.shape != (3, 3) or T.shape != (4, 4):
         raise ShardFormatError(f"{where}: inconsistent shapes rgb {rgb.shape} depth {depth.shape} K {K.shape} cam2world {T.shape}")
-    depth[~np.isfinite(depth)] = 0.0
+    depth[~(np.isfinite(depth) & (depth >= 0))] = 0.0  # what the writer stores as invalid, from any writer
     return DecodedFrame(seq, idx, rgb, depth, K, T, info)
 
 

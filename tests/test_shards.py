@@ -95,3 +95,45 @@ def test_manifest_round_trip_and_errors(tmp_path):
     (tmp_path / "manifest.json").write_text("{")
     with pytest.raises(ShardFormatError, match="manifest.json: not valid JSON"):
         shards.read_manifest(tmp_path)
+
+
+def _round_trip_depth(depth_m: np.ndarray, depth_format: str) -> np.ndarray:
+    ext, data = shards.encode_depth(depth_m, depth_format)
+    rgb_ext, rgb = shards.encode_rgb(np.zeros((*depth_m.shape, 3), np.uint8), "png")
+    info = shards.encode_info(np.eye(3), np.eye(4), depth_m.shape[1], depth_m.shape[0])
+    return shards.decode_sample({"__key__": "s/000000", ext: data, rgb_ext: rgb, "json": info}).depth_m
+
+
+# value written -> value read back (0 = invalid), per format; hand-computed from the documented rule:
+# PNG holds round(m * 1000) millimetres in a uint16, so beyond 65.535 m is invalid, never clipped;
+# npy holds float32 metres exactly; both store non-finite and negative values as invalid.
+DEPTH_CASES = [
+    (1.25, 1.25, 1.25), (65.535, 65.535, 65.535), (65.5354, 65.535, 65.5354), (65.5356, 0.0, 65.5356),
+    (70.0, 0.0, 70.0), (1e6, 0.0, 1e6), (np.nan, 0.0, 0.0), (np.inf, 0.0, 0.0), (-np.inf, 0.0, 0.0),
+    (-0.5, 0.0, 0.0), (-70.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0004, 0.0, 0.0004),
+]
+
+
+@pytest.mark.parametrize("depth_format", ["png", "npy"])
+def test_depth_outside_the_range_becomes_invalid(depth_format):
+    written = np.array([c[0] for c in DEPTH_CASES], np.float32).reshape(1, -1)
+    want = np.array([c[1 if depth_format == "png" else 2] for c in DEPTH_CASES], np.float32).reshape(1, -1)
+    got = _round_trip_depth(written, depth_format)
+    assert got.dtype == np.float32 and np.isfinite(got).all()
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+    if depth_format == "npy":  # what is stored, not only what the reader makes of it
+        import io
+
+        stored = np.load(io.BytesIO(shards.encode_depth(written, "npy")[1]))
+        assert stored.dtype == np.float32 and np.array_equal(stored, want)
+
+
+def test_decoding_a_foreign_npy_invalidates_non_finite_and_negative_depth():
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, np.array([[2.0, np.nan, -1.0, np.inf, 80.0]], np.float32))
+    rgb_ext, rgb = shards.encode_rgb(np.zeros((1, 5, 3), np.uint8), "png")
+    got = shards.decode_sample({"__key__": "s/000000", "depth.npy": buf.getvalue(), rgb_ext: rgb,
+                                "json": shards.encode_info(np.eye(3), np.eye(4), 5, 1)}).depth_m
+    assert got.tolist() == [[2.0, 0.0, 0.0, 0.0, 80.0]]
