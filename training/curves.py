@@ -30,8 +30,9 @@ def write_loss_curve(metrics_path: str | Path, png_path: str | Path, title: str 
     import matplotlib.pyplot as plt
 
     records = read_metrics(metrics_path)
-    train = [r for r in records if r.get("kind") == "train"]
-    val = [r for r in records if r.get("kind") == "val"]
+    # (a logged window whose every step was skipped as non-finite has no losses)
+    train = [r for r in records if r.get("kind") == "train" and "loss/total" in r]
+    val = [r for r in records if r.get("kind") == "val" and "val/total" in r]
     if not train:
         return None
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))

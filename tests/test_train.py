@@ -1,0 +1,208 @@
+"""The trainer end to end on CPU (tiny model, small generated shards): the run folder, exact
+resume after kill -9, two gloo processes against one with twice the batch, the collective skip
+of non-finite steps, and the refusal of a changed config. Runs are subprocesses: the CLI a
+user types (`python -m training.train`, `accelerate launch -m training.train`)."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from safetensors.torch import load_file
+
+from data_fixtures import make_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+# One intra-op thread per process: deterministic, and two processes do not fight over two cores.
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    ids = {f"{scene}_{t:03d}": 10 for scene in ("a", "b", "c") for t in range(2)}
+    return make_dataset(tmp_path_factory.mktemp("train_data") / "ds", ids, seqs_per_shard=2, H=48, W=64)
+
+
+def write_config(path: Path, dataset: Path, validation: bool = True, **top) -> Path:
+    """A trainer config for the small dataset (held-out *_001 sequences as validation)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cfg = {
+        "out": str(path.parent / "run"),
+        "seed": 0,
+        "max_steps": 6,
+        "batch_size": 1,
+        "num_workers": 0,
+        "save_every": 2,
+        "model": {"size": "tiny", "freeze_encoder": False, "freeze_register_token": False},
+        "optim": {"lr": 2e-3, "min_lr": 1e-5, "warmup_epochs": 0.0},
+        "data": {"sources": [{"name": "syn", "paths": [str(dataset)], "exclude_sequences": ["*_001"],
+                              "samples_per_epoch": 4, "num_views": 4, "max_interval": 2}],
+                 "buckets": {"resolutions": [[56, 42]], "weights": [1.0], "zoom_px": 4}},
+        "val": {"sources": [{"name": "syn_val", "paths": [str(dataset)], "sequences": ["*_001"],
+                             "samples_per_epoch": 2, "num_views": 4, "max_interval": 2}],
+                "resolution": [56, 42]},
+        "logging": {"log_every": 1, "tensorboard": False},
+    }
+    if not validation:
+        cfg["val"] = {"sources": []}
+    cfg.update(top)
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def train_cmd(config: Path, *overrides: str, processes: int = 1) -> list[str]:
+    if processes == 1:
+        head = [sys.executable, "-m", "training.train"]
+    else:
+        head = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", str(processes),
+                "--main_process_port", str(29500 + os.getpid() % 1000), "-m", "training.train"]
+    return head + ["--config", str(config), "--quiet", *overrides]
+
+
+def run(cmd, timeout=600):
+    return subprocess.run(cmd, cwd=REPO, env=ENV, capture_output=True, text=True, timeout=timeout)
+
+
+def metrics(out: Path, kind: str = "train") -> list[dict]:
+    return [r for r in map(json.loads, (out / "metrics.jsonl").read_text().splitlines()) if r["kind"] == kind]
+
+
+def weights(path: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(path))
+
+
+def test_a_run_writes_its_folder_and_its_weights_load_by_path(tmp_path, dataset):
+    cfg = write_config(tmp_path / "cfg.yaml", dataset, logging={"log_every": 1, "tensorboard": True}, eval_every=3)
+    r = run(train_cmd(cfg))
+    assert r.returncode == 0, r.stderr[-4000:]
+    out = tmp_path / "run"
+    for name in ("config.yaml", "metrics.jsonl", "model.safetensors", "loss_curve.png", "summary.json"):
+        assert (out / name).is_file(), name
+    assert list((out / "tensorboard").rglob("events.out.tfevents.*")), "no TensorBoard event file"
+    train = metrics(out)
+    assert [r["step"] for r in train] == [1, 2, 3, 4, 5, 6]
+    need = {"lr", "loss/total", "loss/causal/loss", "loss/mixed/camera", "loss/full/pointmap", "grad_norm",
+            "samples_per_s", "frames_per_s", "peak_memory_mb", "data_wait_share", "epoch"}
+    assert need <= set(train[0])
+    val = metrics(out, "val")
+    assert [r["step"] for r in val] == [3, 6]
+    assert {"val/total", "val/full/abs_rel", "val/full/delta1", "val/causal/rot_err_deg",
+            "val/mixed/trans_dir_err_deg"} <= set(val[0])
+    assert val[0]["val/sequences"] == 2
+    # Checkpoints every 2 steps, the newest `keep_last` (2) kept, each marked complete.
+    ckpts = sorted(p.name for p in (out / "checkpoints").iterdir())
+    assert ckpts == ["step-00000004", "step-00000006"]
+    assert all((out / "checkpoints" / c / "COMPLETE").is_file() for c in ckpts)
+
+    from slamformer.checkpoint import load_pretrained
+    model, report = load_pretrained(out / "model.safetensors")
+    assert model.config.dim == 64 and report.size == "tiny"
+    # the final weights are those of the last checkpoint's model
+    ckpt = weights(out / "checkpoints" / "step-00000006" / "model.safetensors")
+    final = weights(out / "model.safetensors")
+    assert all(torch.equal(final[k], ckpt["model." + k]) for k in final)
+    # The rerun of a finished run does nothing (and says so).
+    again = run(train_cmd(cfg)[:-1])  # without --quiet: the message is logged
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "already complete" in again.stderr
+    assert weights(out / "model.safetensors").keys() == final.keys()
+
+
+def test_kill_9_then_resume_gives_the_uninterrupted_weights(tmp_path, dataset):
+    steps = 8
+    ref_cfg = write_config(tmp_path / "ref" / "cfg.yaml", dataset, validation=False, max_steps=steps)
+    r = run(train_cmd(ref_cfg))
+    assert r.returncode == 0, r.stderr[-4000:]
+    reference = weights(tmp_path / "ref" / "run" / "model.safetensors")
+
+    cfg = write_config(tmp_path / "cut" / "cfg.yaml", dataset, validation=False, max_steps=steps)
+    out = tmp_path / "cut" / "run"
+    cmd = train_cmd(cfg)
+    proc = subprocess.Popen(cmd, cwd=REPO, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 300
+    while not (out / "checkpoints" / "step-00000004" / "COMPLETE").is_file():
+        assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
+        assert time.time() < deadline
+        time.sleep(0.05)
+    time.sleep(0.3)  # somewhere in steps 5-6, possibly while writing checkpoint 6
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (out / "model.safetensors").exists()
+    # Leftovers that must never be taken for a checkpoint: a folder being written, one without its marker.
+    (out / "checkpoints" / ".tmp-step-00000007").mkdir(exist_ok=True)
+    (out / "checkpoints" / "step-00000099").mkdir()
+    r = run(cmd)
+    assert r.returncode == 0, r.stderr[-4000:]
+    resumed = weights(out / "model.safetensors")
+    assert resumed.keys() == reference.keys()
+    for k in reference:
+        assert torch.equal(resumed[k], reference[k]), k
+    assert [m["step"] for m in metrics(out)] == list(range(1, steps + 1))  # no step logged twice
+    assert not (out / "checkpoints" / ".tmp-step-00000007").exists()
+
+
+def test_resume_with_a_changed_config_names_the_keys(tmp_path, dataset):
+    cfg = write_config(tmp_path / "cfg.yaml", dataset, validation=False, max_steps=2)
+    assert run(train_cmd(cfg)).returncode == 0
+    r = run(train_cmd(cfg, "optim.lr=0.01", "max_steps=4"))
+    assert r.returncode == 2
+    assert "optim.lr" in r.stderr and "max_steps" in r.stderr and "Traceback" not in r.stderr
+    r = run(train_cmd(cfg, "max_steps=4", "--allow-config-change"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert [m["step"] for m in metrics(tmp_path / "run")] == [1, 2, 3, 4]
+
+
+def test_non_finite_steps_are_skipped_then_stop_the_run(tmp_path, dataset):
+    cfg = write_config(tmp_path / "cfg.yaml", dataset, validation=False, max_steps=4)
+    r = run(train_cmd(cfg, "fault.nan_loss_steps=[1]"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "non-finite loss on sequences" in r.stderr and "_000" in r.stderr
+    last = metrics(tmp_path / "run")[-1]
+    assert last["skipped_steps"] == 1
+    cfg = write_config(tmp_path / "b" / "cfg.yaml", dataset, validation=False, max_steps=6, max_consecutive_skips=2)
+    r = run(train_cmd(cfg, "fault.nan_loss_steps=[2,3]"))
+    assert r.returncode == 1
+    assert "2 consecutive steps" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_two_processes_equal_one_with_twice_the_batch_and_overfit(tmp_path, dataset):
+    """accelerate launch --multi_gpu --num_processes 2 (gloo on CPU): the first step's averaged
+    gradients equal a 1-process run with batch 2 on the same draws; the loss falls by half;
+    a NaN on rank 0 alone makes both ranks skip (no hang)."""
+    common = ["fault.save_first_step_grads=true", "data.sources.0.samples_per_epoch=2",
+              "optim.lr=3e-3", "save_every=100"]
+    one = run(train_cmd(write_config(tmp_path / "one" / "cfg.yaml", dataset, validation=False, max_steps=1),
+                        *common, "batch_size=2"))
+    assert one.returncode == 0, one.stderr[-3000:]
+    two = run(train_cmd(write_config(tmp_path / "two" / "cfg.yaml", dataset, validation=False, max_steps=40),
+                        *common, "fault.nan_loss_steps=[20]", "logging.log_every=2", processes=2), timeout=900)
+    assert two.returncode == 0, two.stderr[-4000:]
+    g1 = weights(tmp_path / "one" / "run" / "first_step_grads.safetensors")
+    g2 = weights(tmp_path / "two" / "run" / "first_step_grads.safetensors")
+    assert g1.keys() == g2.keys() and len(g1) > 50
+    for k in g1:
+        torch.testing.assert_close(g2[k], g1[k], rtol=1e-4, atol=1e-7, msg=k)
+    summary = json.loads((tmp_path / "two" / "run" / "summary.json").read_text())
+    assert summary["processes"] == 2 and summary["skipped_steps"] == 1
+    losses = [m["loss/total"] for m in metrics(tmp_path / "two" / "run")]
+    assert min(losses[-3:]) <= 0.5 * losses[0], losses
+
+
+def test_cli_errors_are_one_line_with_exit_2(tmp_path, dataset):
+    r = run([sys.executable, "-m", "training.train", "--config", str(tmp_path / "nope.yaml")])
+    assert r.returncode == 2 and "config file not found" in r.stderr and "Traceback" not in r.stderr
+    cfg = write_config(tmp_path / "cfg.yaml", dataset)
+    r = run(train_cmd(cfg, "optim.lrr=1"))
+    assert r.returncode == 2 and "optim.lrr" in r.stderr and "Traceback" not in r.stderr
+    (tmp_path / "afile").write_text("x")
+    r = run(train_cmd(cfg, f"out={tmp_path / 'afile'}"))
+    assert r.returncode == 2 and "not a folder" in r.stderr
+    r = run(train_cmd(cfg, "model.size=huge"))
+    assert r.returncode == 2 and "model.size" in r.stderr
