@@ -7,8 +7,8 @@ from walls, floors and ceilings. A point is reported as inside geometry (clearan
 rays hit triangles from their back side (closed furniture, wall slabs, the outside of a
 building).
 
-The simulator interface has no clearance query, so this reads the simulator's mesh when it has
-one (`BuiltinSimulator.mesh`) and loads the scene mesh otherwise.
+The geometry is the simulator's collision mesh (`Simulator.collision_mesh`: the builtin's render
+mesh, the scene file's triangles for habitat).
 """
 from __future__ import annotations
 
@@ -52,26 +52,7 @@ class ClearanceChecker:
 
     @classmethod
     def for_simulator(cls, sim) -> "ClearanceChecker":
-        mesh = getattr(sim, "mesh", None)
-        if mesh is not None and hasattr(mesh, "vertices") and hasattr(mesh, "faces"):
-            return cls(mesh.vertices, mesh.faces)
-        return cls.for_mesh_file(sim.scene.mesh_path)
-
-    @classmethod
-    def for_mesh_file(cls, path) -> "ClearanceChecker":
-        """From a scene file's geometry alone (backends without an in-memory mesh, e.g. habitat).
-        Materials are skipped: decoding textures is wasted work here, and HM3D's `.basis.glb`
-        textures cannot be decoded outside habitat at all."""
-        import trimesh
-
-        try:
-            scene = trimesh.load(str(path), force="scene", skip_materials=True)
-        except Exception as exc:
-            raise ValueError(f"{path}: cannot read the scene geometry for clearance checks: {exc}") from exc
-        mesh = trimesh.util.concatenate(scene.dump())  # world-frame geometry of every node
-        if len(mesh.faces) == 0:
-            raise ValueError(f"{path}: no triangles")
-        return cls(mesh.vertices, mesh.faces)
+        return cls(*sim.collision_mesh())
 
     def clearance(self, point: np.ndarray) -> float:
         self._origins[:] = np.asarray(point, np.float32)

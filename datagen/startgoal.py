@@ -1,11 +1,12 @@
-"""Start/goal sampling from the semantic annotations, and the floors of a scene.
+"""Start/goal sampling from the semantic annotations.
 
-Navigable points are drawn from the simulator and assigned to regions (rooms) with
+Navigable points are drawn from the simulator's main island and assigned to regions (rooms) with
 `sim.region_of`; a start is drawn region-first (so large rooms do not dominate), a goal from a
 different region (and floor, if asked), and the pair is kept when its geodesic distance is at
 least `min_geodesic_m` (the paper: 10 m). Queries are bounded by `max_tries`; a scene that
 cannot give a pair raises `NoValidPair` with the reason, which the driver records as a skip.
-Must not import torch.
+Floors are the simulator's (`floor_heights`, one rule: datagen.sim.floors). Uses only the
+Simulator interface. Must not import torch.
 """
 from __future__ import annotations
 
@@ -14,8 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import StartGoalConfig
-
-FLOOR_SEPARATION_M = 1.0  # walkable heights further apart than this are different floors
+from .sim.floors import floor_index  # noqa: F401  (the one floor rule; re-exported for callers)
 
 
 class NoValidPair(RuntimeError):
@@ -34,59 +34,15 @@ class StartGoal:
     tries: int
 
 
-def floor_levels(heights: np.ndarray, min_share: float = 0.03) -> np.ndarray:
-    """Floor heights (sorted) from the heights of many navigable points: 5 cm bins holding at
-    least `min_share` of the points (stairs spread thinly over many bins and drop out), then
-    bins closer than FLOOR_SEPARATION_M merged into one floor at their weighted mean."""
-    h = np.asarray(heights, float)
-    if h.size == 0:
-        return np.zeros(1)
-    bins = np.round(h / 0.05).astype(int)
-    vals, counts = np.unique(bins, return_counts=True)
-    keep = counts >= max(1, min_share * h.size)
-    if not keep.any():
-        keep = counts == counts.max()
-    vals, counts = vals[keep] * 0.05, counts[keep]
-    levels, group, weight = [], [vals[0]], [counts[0]]
-    for v, c in zip(vals[1:], counts[1:]):
-        if v - group[-1] > FLOOR_SEPARATION_M:
-            levels.append(np.average(group, weights=weight))
-            group, weight = [], []
-        group.append(v)
-        weight.append(c)
-    levels.append(np.average(group, weights=weight))
-    return np.asarray(levels)
-
-
-def floor_index(y: float | np.ndarray, levels: np.ndarray) -> np.ndarray | int:
-    """Index of the floor level nearest to floor height(s) y."""
-    y = np.asarray(y, float)
-    idx = np.abs(y[..., None] - np.asarray(levels, float)).argmin(axis=-1)
-    return int(idx) if idx.ndim == 0 else idx
-
-
-def sample_main_island(sim, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, 3) navigable points on the largest connected walkable area when the simulator can
-    say which that is (the builtin NavGrid numbers islands by area); otherwise anywhere.
-    Furniture tops and other small islands cannot reach anything, so they waste queries."""
-    navgrid = getattr(sim, "navgrid", None)
-    if navgrid is not None and navgrid.num_islands > 0:
-        return navgrid.sample_navigable(n, rng, island_index=0)
-    return sim.sample_navigable(n, rng)
-
-
-def scene_floor_levels(sim, rng: np.random.Generator, n: int = 2000) -> np.ndarray:
-    """Floor heights of the scene: the simulator's own when it has them, else estimated from
-    navigable samples."""
-    levels = getattr(getattr(sim, "navgrid", None), "floor_heights", None)
-    if levels is not None and len(levels):
-        return np.asarray(levels, float)
-    return floor_levels(sample_main_island(sim, n, rng)[:, 1])
+def scene_floor_levels(sim, rng: np.random.Generator | None = None) -> np.ndarray:
+    """Floor heights of the scene (the simulator's, `Simulator.floor_heights`). `rng` is unused:
+    floors are a property of the scene; it stays for the generator's call."""
+    return np.asarray(sim.floor_heights(), dtype=np.float64)
 
 
 def region_candidates(sim, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
     """(n, 3) navigable points and their region ids (-1 = outside every annotated region)."""
-    pts = sample_main_island(sim, n, rng)
+    pts = sim.sample_navigable(n, rng, main_island=True)
     return pts, np.array([sim.region_of(p) for p in pts], dtype=int)
 
 

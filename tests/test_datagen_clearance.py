@@ -1,5 +1,5 @@
-"""Camera clearance: a lower bound on the distance to geometry, from the simulator's mesh or
-from the scene file alone (the habitat path)."""
+"""Camera clearance: a lower bound on the distance to geometry, from the builtin simulator's
+collision mesh or from the scene file's triangles alone (what the habitat backend gives)."""
 import numpy as np
 import pytest
 import trimesh
@@ -7,6 +7,7 @@ import trimesh
 from datagen.clearance import ClearanceChecker
 from datagen.scenes.base import SceneDescription
 from datagen.sim import open_scene
+from datagen.sim.scene_geometry import load_scene_geometry
 
 
 @pytest.fixture
@@ -24,7 +25,7 @@ def room_glb(tmp_path):
 
 def test_file_and_simulator_meshes_agree_and_bound_the_true_distance(room_glb):
     path, block = room_glb
-    from_file = ClearanceChecker.for_mesh_file(path)
+    from_file = ClearanceChecker(*load_scene_geometry(path))
     with open_scene(SceneDescription("room", path), backend="builtin") as sim:
         from_sim = ClearanceChecker.for_simulator(sim)
     rng = np.random.default_rng(0)
@@ -47,4 +48,4 @@ def test_unreadable_file_is_named(tmp_path):
     bad = tmp_path / "broken.glb"
     bad.write_bytes(b"glTF but not really")
     with pytest.raises(ValueError, match="broken.glb"):
-        ClearanceChecker.for_mesh_file(bad)
+        load_scene_geometry(bad)

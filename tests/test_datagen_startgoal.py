@@ -1,21 +1,11 @@
-"""datagen.startgoal on real procedural scenes with the builtin simulator, and floor levels."""
+"""datagen.startgoal on real procedural scenes with the builtin simulator."""
 import numpy as np
 import pytest
 
 pytest.importorskip("embreex")
 
 from datagen.config import StartGoalConfig  # noqa: E402
-from datagen.startgoal import (NoValidPair, floor_index, floor_levels, region_candidates,  # noqa: E402
-                               sample_start_goal, scene_floor_levels)
-
-
-def test_floor_levels_from_heights():
-    rng = np.random.default_rng(0)
-    h = np.concatenate([np.zeros(600), np.full(400, 2.8), rng.uniform(0, 2.8, 60)])  # two floors + stairs
-    levels = floor_levels(h)
-    assert np.allclose(levels, [0.0, 2.8], atol=0.03)
-    assert floor_index(0.1, levels) == 0 and floor_index(2.7, levels) == 1
-    assert list(floor_index(np.array([0.0, 1.0, 2.0, 2.8]), levels)) == [0, 0, 1, 1]
+from datagen.startgoal import NoValidPair, region_candidates, sample_start_goal  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -35,9 +25,11 @@ def test_pairs_satisfy_constraints(scenes):
 
     sim = scenes["apartment"]
     lookup = RegionLookup.from_scene(sim.scene)  # regions straight from the semantic files
-    levels = scene_floor_levels(sim, np.random.default_rng(0))
+    levels = sim.floor_heights()
     cfg = StartGoalConfig(min_geodesic_m=10.0, candidates=300)
     cands = region_candidates(sim, np.random.default_rng(1), cfg.candidates)
+    # candidates come from the main island: every one reaches the first
+    assert np.isfinite([sim.geodesic_distance(cands[0][0], p) for p in cands[0][::15]]).all()
     for seed in range(4):
         sg = sample_start_goal(sim, np.random.default_rng(seed), cfg, levels, cands)
         assert sim.geodesic_distance(sg.start, sg.goal) >= 10.0
@@ -50,11 +42,12 @@ def test_pairs_satisfy_constraints(scenes):
 
 def test_floor_change(scenes):
     sim = scenes["multi-floor"]
-    levels = scene_floor_levels(sim, np.random.default_rng(0))
+    levels = sim.floor_heights()
     assert len(levels) >= 2
     cfg = StartGoalConfig(min_geodesic_m=10.0, require_floor_change=True, candidates=300)
     sg = sample_start_goal(sim, np.random.default_rng(0), cfg, levels)
     assert sg.start_floor != sg.goal_floor
+    assert (sg.start_floor, sg.goal_floor) == (sim.floor_index(sg.start), sim.floor_index(sg.goal))
     assert abs(sim.floor_height(sg.start) - sim.floor_height(sg.goal)) > 1.5  # really another storey
     path = sim.shortest_path(sg.start, sg.goal)
     assert np.ptp(path[:, 1]) > 1.5  # the planned path climbs the stairs
@@ -62,7 +55,7 @@ def test_floor_change(scenes):
 
 def test_impossible_constraints_give_reasons(scenes):
     sim = scenes["apartment"]
-    levels = scene_floor_levels(sim, np.random.default_rng(0))
+    levels = sim.floor_heights()
     with pytest.raises(NoValidPair, match="single floor"):
         sample_start_goal(sim, np.random.default_rng(0), StartGoalConfig(require_floor_change=True), levels)
     calls = []

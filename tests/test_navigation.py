@@ -12,6 +12,7 @@ import pytest
 import trimesh
 
 from datagen.sim.base import NavSettings
+from datagen.sim.floors import floor_index
 from datagen.sim.heightfield import column_y_range
 from datagen.sim.navigation import NavGrid, _links
 
@@ -359,7 +360,7 @@ def test_stairs_join_floors(stairs_ok):
     assert grid.num_floors == 2
     np.testing.assert_allclose(grid.floor_heights, [0.0, 1.8], atol=1e-6)
     a, b = np.array([1.0, 0.0, 2.5]), np.array([5.0, 1.8, 1.5])
-    assert grid.floor_index(a) == 0 and grid.floor_index(b) == 1
+    assert floor_index(a[1], grid.floor_heights) == 0 and floor_index(b[1], grid.floor_heights) == 1
     assert grid.floor_height(b + [0, 1.5, 0]) == pytest.approx(1.8)
     assert grid.floor_height([5.0, 1.0, 1.5]) == pytest.approx(0.0)  # below the upper floor
     assert grid.island_index(a) == grid.island_index(b)
@@ -413,7 +414,7 @@ def test_top_down_image(stairs_ok):
     assert set(np.unique(imgs[0])) <= {0, 128, 255}
     # every navigable cell is white in the image of its floor, at its (x, z)
     ix, iz = grid.grid.cell_of(grid.positions[:, 0], grid.positions[:, 2])
-    floor = np.array([grid.floor_index(p) for p in grid.positions])
+    floor = floor_index(grid.positions[:, 1], grid.floor_heights)
     for i, img in enumerate(imgs):
         expected = np.zeros_like(img, dtype=bool)
         expected[iz[floor == i], ix[floor == i]] = True

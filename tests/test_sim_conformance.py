@@ -130,6 +130,32 @@ def build_two_rooms(path) -> trimesh.Scene:
     return scene
 
 
+PLATFORM_H = 2.0  # top of the solid platform in build_platform_room
+
+
+def build_platform_room(path) -> trimesh.Scene:
+    """A 10 x 6 m room (x in [-5, 5], z in [-3, 3]), 4.5 m high, with a solid 3 x 3 m platform
+    (x in [1.5, 4.5], z in [-1.5, 1.5]) 2 m high standing on the floor: two floors (y = 0 and
+    y = 2 are more than an agent height apart), and the platform top is an island of its own,
+    smaller than the floor around it."""
+    tex = _noise_texture(6)
+    L, D, H = 5.0, 3.0, 4.5
+    boxes = [
+        ([2 * L + 2 * WALL, WALL, 2 * D + 2 * WALL], [0, -WALL / 2, 0]),  # floor
+        ([2 * L + 2 * WALL, WALL, 2 * D + 2 * WALL], [0, H + WALL / 2, 0]),  # ceiling
+        ([2 * L, H, WALL], [0, H / 2, D + WALL / 2]),
+        ([2 * L, H, WALL], [0, H / 2, -D - WALL / 2]),
+        ([WALL, H, 2 * D], [L + WALL / 2, H / 2, 0]),
+        ([WALL, H, 2 * D], [-L - WALL / 2, H / 2, 0]),
+        ([3.0, PLATFORM_H, 3.0], [3.0, PLATFORM_H / 2, 0.0]),  # the platform
+    ]
+    scene = trimesh.Scene()
+    for i, (ext, c) in enumerate(boxes):
+        scene.add_geometry(_planar_uv_box(ext, c, tex), geom_name=f"part{i}")
+    scene.export(str(path))
+    return scene
+
+
 def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
     """OpenCV cam2world (x right, y down, z forward) looking from eye to target, world Y-up."""
     eye, target, up = (np.asarray(a, np.float64) for a in (eye, target, up))
@@ -149,6 +175,13 @@ def box_room(tmp_path_factory):
     path = tmp_path_factory.mktemp("box_room") / "box_room.glb"
     scene = build_box_room(path)
     return SceneDescription(scene_id="test-box-room", mesh_path=path), scene.to_geometry()
+
+
+@pytest.fixture(scope="module")
+def platform_room(tmp_path_factory):
+    path = tmp_path_factory.mktemp("platform_room") / "platform_room.glb"
+    scene = build_platform_room(path)
+    return SceneDescription(scene_id="test-platform-room", mesh_path=path), scene.to_geometry()
 
 
 @pytest.fixture(scope="module")
@@ -193,6 +226,22 @@ def test_depth_facing_wall_is_exact(backend, box_room):
     on_wall = (np.abs(x) < 2 / 3 - 0.02) & (np.abs(y) < 1.25 / 3 - 0.02)
     assert on_wall.sum() > 0.5 * W * H
     np.testing.assert_allclose(depth[on_wall], ROOM_Z, atol=DEPTH_ATOL[backend])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_resolution_changes_between_renders(backend, box_room):
+    """Consecutive renders at different sizes and fields of view (habitat fixes sensors at
+    configuration time): each has its own shape and the analytic wall depth."""
+    sim = _room_sim(backend, box_room)
+    cam2world = look_at([0.0, 1.25, 0.0], [0.0, 1.25, 1.0])
+    for W, H, f in [(128, 128, 80.0), (224, 224, 140.0), (96, 64, 40.0), (128, 128, 80.0)]:
+        K = make_intrinsics(f, f, (W - 1) / 2, (H - 1) / 2)
+        rgb, depth = sim.render(K, W, H, cam2world)
+        assert rgb.shape == (H, W, 3) and depth.shape == (H, W)
+        u, v = np.meshgrid(np.arange(W), np.arange(H))
+        on_wall = (np.abs(u - K[0, 2]) / f < 2 / 3 - 0.02) & (np.abs(v - K[1, 2]) / f < 1.25 / 3 - 0.02)
+        assert on_wall.mean() > 0.2
+        np.testing.assert_allclose(depth[on_wall], ROOM_Z, atol=DEPTH_ATOL[backend])
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -473,6 +522,41 @@ def test_geodesic_properties_random_pairs(backend, nav_sim):
         assert np.isfinite(geo)
         assert geo >= np.linalg.norm(b - a) - 1e-6
         assert geo == pytest.approx(_polyline_length(path), rel=1e-3, abs=1e-3)
+
+
+@needs_nav
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_floors_and_main_island(backend, platform_room):
+    """Floor heights, the floor index of points, and main-island sampling, against the scene's
+    known layout: the floor (about 45 m^2 after erosion) is the main island, the 2 m platform
+    (about 7 m^2) a second island and a second floor."""
+    with open_scene(platform_room[0], backend=backend, agent_radius=0.15, agent_height=1.5, cell_size=0.05) as sim:
+        np.testing.assert_allclose(sim.floor_heights(), [0.0, PLATFORM_H], atol=0.05)
+        on_floor, on_platform = np.array([-3.0, 0.0, 0.0]), np.array([3.0, PLATFORM_H, 0.0])
+        assert sim.floor_index(on_floor) == 0 and sim.floor_index(on_platform) == 1
+        assert sim.floor_index(on_floor + [0, 1.4, 0]) == 0  # a camera: the floor under it
+        main = sim.sample_navigable(300, np.random.default_rng(0), main_island=True)
+        anywhere = sim.sample_navigable(300, np.random.default_rng(1))
+        assert main.shape == anywhere.shape == (300, 3)
+        assert np.all(np.abs(main[:, 1]) < 0.05)
+        on_top = np.abs(anywhere[:, 1] - PLATFORM_H) < 0.05
+        assert np.all(np.abs(anywhere[~on_top, 1]) < 0.05)
+        assert 0.05 < on_top.mean() < 0.3  # the platform's share of the navigable area
+        assert all(np.isfinite(sim.geodesic_distance(main[0], p)) for p in main[:30])  # one island
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_collision_mesh_is_the_scene_geometry(backend, platform_room):
+    """The triangles a camera must keep clear of are the scene's: same bounds, same area."""
+    desc, mesh = platform_room
+    with open_scene(desc, backend=backend) as sim:
+        vertices, faces = sim.collision_mesh()
+    assert vertices.dtype == np.float32 and vertices.shape[1] == 3
+    assert faces.dtype == np.int32 and faces.shape == (len(mesh.faces), 3)
+    np.testing.assert_allclose([vertices.min(0), vertices.max(0)], mesh.bounds, atol=1e-5)
+    tri = vertices[faces].astype(np.float64)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+    assert area == pytest.approx(mesh.area, rel=1e-5)
 
 
 def test_builtin_mipmaps_filter_distant_texture(tmp_path):

@@ -1,9 +1,11 @@
 """The simulator interface and its factory. Torch-free.
 
 Every backend answers the same questions about one scene: where can an agent stand
-(navigability), how to walk from a to b (geodesic shortest paths), which floor and room a point
-is in, and what a pinhole camera sees (RGB + z-depth). Poses are camera-to-world 4x4 in OpenCV
-axes, world frame Y-up, metres.
+(navigability, the main island), how to walk from a to b (geodesic shortest paths), which floor
+and room a point is in (one floor rule for all: datagen.sim.floors), what geometry a camera
+must keep clear of, and what a pinhole camera sees (RGB + z-depth). Callers use only this
+interface, never a backend's internals. Poses are camera-to-world 4x4 in OpenCV axes, world
+frame Y-up, metres.
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ from typing import Optional
 import numpy as np
 
 from ..scenes.base import SceneDescription
+from .floors import floor_index
 
 
 class SimulatorError(RuntimeError):
@@ -41,8 +44,10 @@ class Simulator(abc.ABC):
     nav: NavSettings
 
     @abc.abstractmethod
-    def sample_navigable(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        """(n, 3) random navigable points (on the floor, world frame)."""
+    def sample_navigable(self, n: int, rng: np.random.Generator, main_island: bool = False) -> np.ndarray:
+        """(n, 3) random navigable points (on the floor, world frame), uniform over the navigable
+        area; with `main_island`, only on its largest connected part (furniture tops and other
+        small islands reach nothing, so start/goal sampling draws from the main island)."""
 
     @abc.abstractmethod
     def snap(self, point: np.ndarray) -> np.ndarray:
@@ -63,6 +68,21 @@ class Simulator(abc.ABC):
     @abc.abstractmethod
     def floor_height(self, point: np.ndarray) -> float:
         """Height (world y) of the walkable floor under `point`."""
+
+    @abc.abstractmethod
+    def floor_heights(self) -> np.ndarray:
+        """Heights (world y, ascending) of the scene's floors: datagen.sim.floors.floor_levels over
+        the navigable area with separation agent_height."""
+
+    def floor_index(self, point: np.ndarray) -> int:
+        """Index into floor_heights() of the floor under `point`: the level nearest to
+        floor_height(point) (datagen.sim.floors.floor_index)."""
+        return int(floor_index(self.floor_height(point), self.floor_heights()))
+
+    @abc.abstractmethod
+    def collision_mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """The scene's geometry as (vertices (V, 3) float32 world frame, faces (F, 3) int32), what
+        a camera must keep clear of (datagen.clearance)."""
 
     @abc.abstractmethod
     def region_of(self, point: np.ndarray) -> int:

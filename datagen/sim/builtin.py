@@ -52,8 +52,11 @@ class BuiltinSimulator(Simulator):
             self._navgrid = NavGrid.from_mesh(self.mesh.to_trimesh(), self.nav)
         return self._navgrid
 
-    def sample_navigable(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        return self.navgrid.sample_navigable(n, rng)
+    def sample_navigable(self, n: int, rng: np.random.Generator, main_island: bool = False) -> np.ndarray:
+        grid = self.navgrid
+        if grid.num_islands == 0:
+            raise SimulatorError(f"scene '{self.scene.scene_id}': no navigable area to sample")
+        return grid.sample_navigable(n, rng, island_index=0 if main_island else -1)  # island 0 is the largest
 
     def snap(self, point: np.ndarray) -> np.ndarray:
         return self.navgrid.snap(np.asarray(point, dtype=np.float64))
@@ -69,6 +72,12 @@ class BuiltinSimulator(Simulator):
 
     def floor_height(self, point: np.ndarray) -> float:
         return float(self.navgrid.floor_height(np.asarray(point, dtype=np.float64)))
+
+    def floor_heights(self) -> np.ndarray:
+        return np.asarray(self.navgrid.floor_heights, dtype=np.float64).copy()
+
+    def collision_mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.mesh.vertices, self.mesh.faces
 
     # ---- rooms ----
     def _region_lookup(self):

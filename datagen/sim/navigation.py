@@ -25,8 +25,8 @@ agent_max_climb, agent_max_slope, cell_size, cell_height):
    `geodesic_distance` is the length of that polyline, so the two always agree.
 
 Floors (`floor_heights`) are the heights of the largest flat navigable areas at least
-agent_height apart. Accuracy: the navigable boundary is within half a cell of the radius-inflated
-obstacles. Speed (2-core box, shared): a 1.7 M-triangle two-floor house at cell_size 0.05 builds
+agent_height apart (datagen.sim.floors, the rule every backend uses). Accuracy: the navigable
+boundary is within half a cell of the radius-inflated obstacles. Speed (2-core box, shared): a 1.7 M-triangle two-floor house at cell_size 0.05 builds
 in ~12 s and ~1 GB; a geodesic query is a Dijkstra from the start cell (cached per start) plus
 the shortening, tens of milliseconds. Must not import torch (or anything beyond numpy, scipy,
 numba and trimesh at the boundary).
@@ -49,6 +49,8 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from slamformer.core.io import atomic_path
 
 from .base import NavSettings
+from .floors import floor_index as _floor_index
+from .floors import floor_levels
 from .heightfield import GridSpec, SolidSpans, Surfaces, walkable_surfaces
 
 log = logging.getLogger(__name__)
@@ -65,8 +67,6 @@ for _d, (_dx, _dz) in enumerate(_DIRS):
 _DIAG_ORTHO = {_d: (int(_DIR_OF_STEP[(_DIRS[_d, 0] + 1) * 3 + 1]), int(_DIR_OF_STEP[3 + _DIRS[_d, 1] + 1]))
                for _d in range(4, 8)}
 _SSSP_CACHE = 8  # single-source results kept (trajectories query many goals from one start)
-_FLOOR_BIN = 0.1  # metres: height histogram bin for finding floors
-_MIN_FLOOR_AREA = 1.0  # m^2: a floor level is at least this large (or the largest flat area)
 
 
 class _Lookup:
@@ -230,24 +230,6 @@ def _eroded(surfaces: Surfaces, solid: SolidSpans, nb: np.ndarray, nav: NavSetti
     return dist >= radius - 1e-6
 
 
-def _floor_levels(y: np.ndarray, cell_area: float, separation: float) -> np.ndarray:
-    """Heights of the largest flat navigable areas at least `separation` apart, ascending."""
-    if len(y) == 0:
-        return np.zeros(0)
-    base = float(y.min())
-    b = np.floor((y - base) / _FLOOR_BIN).astype(np.int64)
-    area = np.bincount(b) * cell_area
-    min_area = min(max(_MIN_FLOOR_AREA, 0.05 * area.max()), area.max())
-    levels = []
-    for k in np.argsort(-area, kind="stable"):
-        if area[k] < min_area:
-            break
-        centre = base + (k + 0.5) * _FLOOR_BIN
-        if all(abs(centre - lv) >= separation for lv in levels):
-            levels.append(float(np.median(y[b == k])))
-    return np.sort(np.array(levels))
-
-
 class NavGrid:
     """Walkable cells of one scene and geodesic queries on them (see the module docstring).
 
@@ -258,7 +240,7 @@ class NavGrid:
 
     Build: `from_mesh(mesh, nav)`, `load(path)`; `save(path)`. Points: `sample_navigable`,
     `snap`, `is_navigable`, `floor_height`. Paths: `shortest_path`, `geodesic_distance`,
-    `grid_distance`. Structure: `num_floors`, `floor_heights`, `floor_index(p)`, `num_islands`,
+    `grid_distance`. Structure: `num_floors`, `floor_heights`, `num_islands`,
     `island_index(p)`, `island_area(i)` (island 0 is the largest), `navigable_area`, `stats()`,
     `top_down_image()`. Arrays: `positions` (N, 3) navigable cell centres on the floor,
     `island` (N,), `neighbours` (N, 8) linked cells (-1 none)."""
@@ -303,7 +285,7 @@ class NavGrid:
         )
         cx, cz = self.grid.centre_xz(self.col)
         self.positions = np.stack([cx, self.y, cz], axis=1) if len(sel) else np.zeros((0, 3))
-        self.floor_heights = _floor_levels(self.y, self.cell_area, nav.agent_height)
+        self.floor_heights = floor_levels(self.y, self.cell_area, nav.agent_height)
         self._kdtree = None
         self._sssp: OrderedDict = OrderedDict()
 
@@ -436,16 +418,6 @@ class NavGrid:
     @property
     def num_floors(self) -> int:
         return len(self.floor_heights)
-
-    def floor_index(self, point) -> int:
-        """Index into `floor_heights` of the floor level at or below point (within a climb)."""
-        if self.num_floors == 0:
-            return -1
-        return int(self._floor_of_heights(float(np.asarray(point, np.float64)[1])))
-
-    def _floor_of_heights(self, y):
-        """floor_index for heights y (vectorised); needs num_floors > 0."""
-        return np.maximum(np.searchsorted(self.floor_heights, y + self.nav.agent_max_climb, side="right") - 1, 0)
 
     def stats(self) -> dict:
         return {
@@ -619,12 +591,12 @@ class NavGrid:
     def top_down_image(self, floor_index: Optional[int] = None) -> np.ndarray:
         """uint8 (nz, nx) map, row = z cell, column = x cell: 255 navigable, 128 walkable but
         within the agent radius of an obstacle or on a dropped island, 0 elsewhere. With
-        floor_index, only surfaces assigned to that floor level (see floor_index())."""
+        floor_index, only surfaces assigned to that floor level (datagen.sim.floors.floor_index)."""
         img = np.zeros((self.grid.nz, self.grid.nx), dtype=np.uint8)
         s = self.surfaces
         sel = np.ones(len(s.col), dtype=bool)
         if floor_index is not None and self.num_floors:
-            sel = self._floor_of_heights(s.y) == floor_index
+            sel = _floor_index(s.y, self.floor_heights) == floor_index
         ix, iz = np.divmod(s.col, self.grid.nz)
         walk = sel & ~self.nav_mask
         img[iz[walk], ix[walk]] = 128
