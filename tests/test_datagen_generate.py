@@ -491,7 +491,8 @@ def test_fixing_an_unreadable_scene_keeps_every_sequence_identity(dataset, tmp_p
     glb.write_bytes(good[: len(good) // 2])
     out = tmp_path / "out"
     cfg = load_config(DatagenConfig, REPO / "configs" / "datagen" / "hm3d_224.yaml",
-                      [f"out={out}", f"scenes.root={root}", "num_trajectories=2", *TINY[3:], "sim.agent_radius=0.18"])
+                      [f"out={out}", f"scenes.root={root}", "num_trajectories=0", "trajectories_per_scene=1", *TINY[3:],
+                       "sim.agent_radius=0.18"])
     m1 = generate(cfg)
     assert [(s["index"], s["shard"]) for s in m1["sequences"]] == [(1, "train-000001.tar")]
     (skip,) = m1["skipped"]
@@ -504,6 +505,13 @@ def test_fixing_an_unreadable_scene_keeps_every_sequence_identity(dataset, tmp_p
     assert [(s["index"], s["id"]) for s in m2["sequences"]] == [(0, f"{sid}_000"), (1, m1["sequences"][0]["id"])]
     assert m2["sequences"][1] == m1["sequences"][0]
     assert (out / SHARD_DIR / "train-000001.tar").read_bytes() == other  # kept, not regenerated
+    assert validate_dataset(out) == []
+    # a scene added to the root sorts first and renumbers the others: the records at their old
+    # indices now belong to other sequences and count for nothing
+    write_scene_folder(load_description(sorted((dataset / "scenes").iterdir())[0]), root, "train", 9, "0000000000A")
+    m3 = generate(cfg)
+    assert m3["complete"] and [(s["index"], s["id"]) for s in m3["sequences"]] == \
+        [(0, "0000000000A_000"), (1, f"{sid}_000"), (2, m1["sequences"][0]["id"])]
     assert validate_dataset(out) == []
 
 
