@@ -10,8 +10,10 @@ Ratios are against the `none` run measured in the same invocation on the same in
     .venv/bin/python benchmarks/slam.py                                    # CPU: small, 112 px, 120 keyframes
     .venv/bin/python benchmarks/slam.py device=cuda size=large width=518 keyframes=400 dtype=bfloat16
 
-Each schedule runs in a fresh worker process (CPU peak memory = growth of the worker's RSS
-high-water mark over the run; CUDA: torch.cuda.max_memory_allocated). Writes
+On CPU the schedules run interleaved in one process (frame i goes to every schedule's run
+before frame i+1), so the load of a shared machine hits all of them alike; memory is then the
+KV cache size per schedule. On CUDA each schedule runs in a fresh worker process with its own
+torch.cuda.max_memory_allocated. Writes
 benchmarks/results/slam.json (entries keyed by device/size/width, updated in place),
 slam.md and slam_<device>_<size>.png.
 """
@@ -51,6 +53,10 @@ class SlamBenchConfig:
     dtype: str = "float32"
     threads: int = 1                  # CPU threads (1: timings immune to other load on a shared machine)
     detect_repeats: int = 5
+    # auto: on CPU feed each frame to every schedule's run in turn in one process, so the load
+    # of a shared machine hits all schedules alike; on CUDA run them one after another, each in
+    # a fresh process (clean peak-memory counters).
+    interleave: str = "auto"
     seed: int = 0
     out: str = "benchmarks/results/slam.json"
 
@@ -66,30 +72,70 @@ def _rss_hwm_bytes() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
-def run_schedule(cfg: SlamBenchConfig, schedule: str) -> dict:
-    """One SLAM run (in a worker process): latencies per keyframe and per backend pass."""
+def _setup(cfg: SlamBenchConfig):
     import torch
     from slamformer.model import SLAMFormer
-    from slamformer.slam import SLAM, SLAMConfig
-    from slamformer.slam import passes
-    from slamformer.slam.images import preprocess
-
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     device = torch.device(cfg.device)
-    model = SLAMFormer(cfg.size).eval().to(device)
-    frames = _frames(cfg)
+    return SLAMFormer(cfg.size).eval().to(device), device
+
+
+def _slam(model, cfg: SlamBenchConfig, schedule: str):
+    from slamformer.slam import SLAM, SLAMConfig
     scfg = SLAMConfig(image_width=cfg.width, device=cfg.device, dtype=cfg.dtype)
     scfg.keyframe.mode = "all"
     scfg.backend.every = cfg.backend_every
     scfg.pruning.schedule, scfg.pruning.gamma, scfg.pruning.pool_frames = schedule, cfg.gamma, cfg.pool_frames
-    slam = SLAM(model, scfg)
-    # warm-up (allocator, kernels) on a throwaway run
-    warm = SLAM(model, scfg)
+    return SLAM(model, scfg)
+
+
+def _warm_up(model, cfg, frames) -> None:
+    warm = _slam(model, cfg, "constant")
     for f in frames[:3]:
         warm.add_frame(f)
     warm.finish()
-    del warm
+
+
+def _detect_ms(model, slam, cfg, frame) -> float:
+    """The keyframe test's pair pass (per input frame; independent of the map)."""
+    import torch
+    from slamformer.slam import passes
+    from slamformer.slam.images import preprocess
+    pair = torch.stack([preprocess(frame, cfg.width, model.config.patch_size)] * 2)[None].to(slam.device)
+    times = []
+    with torch.inference_mode(), slam._context():
+        for _ in range(cfg.detect_repeats):
+            slam._sync()
+            t = time.perf_counter()
+            passes.pair_camera_poses(model, pair)
+            slam._sync()
+            times.append(time.perf_counter() - t)
+    return 1000 * min(times)
+
+
+def _record(slam, res, schedule: str, wall: float, detect_ms: float, peak: int | None, peak_kind: str) -> dict:
+    st = res.stats
+    cache = slam.cache
+    kv_bytes = sum(t.numel() * t.element_size() for t in cache.keys + cache.values)
+    return {"schedule": schedule, "frames": st["frames"], "keyframes": st["keyframes"], "wall_s": wall,
+            "fps": st["fps"], "seconds": st["seconds"],
+            # entry 0 is the 2-frame initialisation (at keyframe 2), then one per frontend step
+            "frontend": [{"keyframes": i + 2, "ms": 1000 * t} for i, t in enumerate(slam.frontend_latency)],
+            "backend": [{"keyframes": n, "ms": 1000 * t} for n, t in zip(slam.backend_keyframes, slam.backend_latency)],
+            "cache_tokens": [{"keyframes": n, "tokens": t} for n, t in slam.cache_tokens],
+            "cache_tokens_end": st["cache_tokens"], "kv_cache_bytes_end": int(kv_bytes),
+            "tokens_per_frame": slam.model.tokens_per_frame(res.image_size), "image_size": list(res.image_size),
+            "detect_ms": detect_ms, "peak_memory_bytes": peak, "peak_memory_kind": peak_kind}
+
+
+def run_schedule(cfg: SlamBenchConfig, schedule: str) -> dict:
+    """One schedule's run on its own (a worker process): peak memory is this run's."""
+    import torch
+    model, device = _setup(cfg)
+    frames = _frames(cfg)
+    _warm_up(model, cfg, frames)
+    slam = _slam(model, cfg, schedule)
     if device.type == "cuda":
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
@@ -99,27 +145,31 @@ def run_schedule(cfg: SlamBenchConfig, schedule: str) -> dict:
         slam.add_frame(f)
     res = slam.finish()
     wall = time.perf_counter() - t0
-    # keyframe test cost per frame: the 2-frame pass, independent of the map
-    pair = torch.stack([preprocess(frames[0], cfg.width, model.config.patch_size)] * 2)[None].to(device)
-    detect = []
-    with torch.inference_mode(), slam._context():
-        for _ in range(cfg.detect_repeats):
-            slam._sync()
+    cuda = device.type == "cuda"
+    peak = torch.cuda.max_memory_allocated() if cuda else _rss_hwm_bytes() - rss0
+    return _record(slam, res, schedule, wall, _detect_ms(model, slam, cfg, frames[0]), int(peak),
+                   "cuda_allocated" if cuda else "cpu_rss_growth")
+
+
+def run_interleaved(cfg: SlamBenchConfig) -> dict:
+    """All schedules in one process, each frame fed to every run in turn."""
+    model, _ = _setup(cfg)
+    frames = _frames(cfg)
+    _warm_up(model, cfg, frames)
+    slams = {s: _slam(model, cfg, s) for s in cfg.schedules}
+    wall = dict.fromkeys(slams, 0.0)
+    for f in frames:
+        for s, slam in slams.items():
             t = time.perf_counter()
-            passes.pair_camera_poses(model, pair)
-            slam._sync()
-            detect.append(time.perf_counter() - t)
-    st = res.stats
-    # frontend latency per keyframe: entry 0 is the 2-frame init (keyframe 2), then one per step
-    frontend = [{"keyframes": i + 2, "ms": 1000 * s} for i, s in enumerate(slam.frontend_latency)]
-    backend = [{"keyframes": n, "ms": 1000 * s} for n, s in zip(slam.backend_keyframes, slam.backend_latency)]
-    peak = (torch.cuda.max_memory_allocated() if device.type == "cuda" else _rss_hwm_bytes() - rss0)
-    return {"schedule": schedule, "frames": st["frames"], "keyframes": st["keyframes"], "wall_s": wall,
-            "fps": st["fps"], "seconds": st["seconds"], "frontend": frontend, "backend": backend,
-            "cache_tokens": [{"keyframes": n, "tokens": t} for n, t in slam.cache_tokens],
-            "cache_tokens_end": st["cache_tokens"], "tokens_per_frame": model.tokens_per_frame(res.image_size),
-            "image_size": list(res.image_size), "detect_ms": 1000 * min(detect),
-            "peak_memory_bytes": int(peak), "peak_memory_kind": "cuda_allocated" if device.type == "cuda" else "cpu_rss_growth"}
+            slam.add_frame(f)
+            wall[s] += time.perf_counter() - t
+    out = {}
+    for s, slam in slams.items():
+        t = time.perf_counter()
+        res = slam.finish()
+        wall[s] += time.perf_counter() - t
+        out[s] = _record(slam, res, s, wall[s], _detect_ms(model, slam, cfg, frames[0]), None, "not measured (interleaved)")
+    return out
 
 
 def _worker(args):
@@ -148,7 +198,7 @@ def summarise(runs: dict) -> dict:
             rows.append({"keyframes": n, "backend_ms": b, "backend_speedup": (b0 / b if b and b0 else None),
                          "frontend_ms": f, "frontend_speedup": (f0 / f if f and f0 else None)})
         out[s] = {"fps": r["fps"], "fps_ratio": r["fps"] / base["fps"], "peak_memory_bytes": r["peak_memory_bytes"],
-                  "cache_tokens_end": r["cache_tokens_end"], "at": rows}
+                  "kv_cache_bytes_end": r["kv_cache_bytes_end"], "cache_tokens_end": r["cache_tokens_end"], "at": rows}
     return out
 
 
@@ -181,7 +231,9 @@ def render_md(results: dict) -> str:
     lines = ["# SLAM runner benchmark (`benchmarks/slam.py`)", "",
              "Every frame a keyframe; the backend every T keyframes; latencies per frontend step and per backend "
              "pass; speedups against the `none` schedule of the same run at the same keyframe count. "
-             "Peak memory: CUDA max allocated, or the CPU worker's RSS growth.", ""]
+             "Peak memory: CUDA max allocated per schedule (each run in its own process); on CPU the schedules run "
+             "interleaved frame by frame in one process (so a shared machine's load hits all alike) and only the "
+             "KV cache size (exact, from the tensors) is given per schedule.", ""]
     if not any(k.startswith("cuda") for k in results):
         lines += ["The GPU run (`device=cuda size=large width=518 keyframes=400 dtype=bfloat16`, the issue's "
                   "30 FPS target on an H100) has not been measured: no GPU was available when these results "
@@ -191,9 +243,12 @@ def render_md(results: dict) -> str:
         lines += [f"## {key}", "", f"{e['device_name']}, {c['dtype']}, {c['keyframes']} keyframes, threads {c['threads']}, "
                   f"image {e['runs']['none']['image_size'][1]}x{e['runs']['none']['image_size'][0]}, "
                   f"keyframe test {e['runs']['none']['detect_ms']:.1f} ms/frame. {e.get('note', '')}", "",
-                  "| schedule | FPS | FPS ratio | cache tokens at end | peak memory (MB) |", "|---|---|---|---|---|"]
+                  "| schedule | FPS | FPS ratio | cache tokens at end | KV cache at end (MB) | peak memory (MB) |",
+                  "|---|---|---|---|---|---|"]
         for s, v in e["summary"].items():
-            lines.append(f"| {s} | {v['fps']:.2f} | {v['fps_ratio']:.2f} | {v['cache_tokens_end']} | {v['peak_memory_bytes'] / 2**20:.0f} |")
+            peak = "-" if v["peak_memory_bytes"] is None else f"{v['peak_memory_bytes'] / 2**20:.0f}"
+            lines.append(f"| {s} | {v['fps']:.2f} | {v['fps_ratio']:.2f} | {v['cache_tokens_end']} | "
+                         f"{v['kv_cache_bytes_end'] / 2**20:.1f} | {peak} |")
         lines += ["", "| schedule | keyframes | backend ms | backend speedup | frontend ms | frontend speedup |",
                   "|---|---|---|---|---|---|"]
         f = lambda x, p=".1f": "-" if x is None else format(x, p)  # noqa: E731
@@ -220,14 +275,21 @@ def main(argv=None) -> int:
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         log.error("device %s asked for, but CUDA is not available", cfg.device)
         return 2
-    runs = {}
-    ctx = mp.get_context("spawn")
-    for s in cfg.schedules:
-        log.info("schedule %s: %d keyframes, %s %s at %d px", s, cfg.keyframes, cfg.device, cfg.size, cfg.width)
-        with ctx.Pool(1) as pool:
-            runs[s] = pool.map(_worker, [(cfg, s)])[0]
-        log.info("  %s: %.2f FPS, last backend %.0f ms, cache %d tokens", s, runs[s]["fps"],
-                 runs[s]["backend"][-1]["ms"], runs[s]["cache_tokens_end"])
+    interleave = cfg.interleave == "true" or (cfg.interleave == "auto" and not cfg.device.startswith("cuda"))
+    if interleave:
+        log.info("schedules %s interleaved: %d keyframes, %s %s at %d px", cfg.schedules, cfg.keyframes, cfg.device,
+                 cfg.size, cfg.width)
+        runs = run_interleaved(cfg)
+    else:
+        runs = {}
+        ctx = mp.get_context("spawn")
+        for s in cfg.schedules:
+            log.info("schedule %s: %d keyframes, %s %s at %d px", s, cfg.keyframes, cfg.device, cfg.size, cfg.width)
+            with ctx.Pool(1) as pool:
+                runs[s] = pool.map(_worker, [(cfg, s)])[0]
+    for s, r in runs.items():
+        log.info("  %s: %.2f FPS, last backend %.0f ms, cache %d tokens", s, r["fps"], r["backend"][-1]["ms"],
+                 r["cache_tokens_end"])
     device_name = torch.cuda.get_device_name(0) if cfg.device.startswith("cuda") else (platform.processor() or platform.machine())
     key = f"{cfg.device.split(':')[0]}/{cfg.size}/{cfg.width}px"
     out = ROOT / cfg.out
