@@ -51,6 +51,9 @@ def test_evaluate_writes_matching_files(dataset, tmp_path):
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["mean"]["ate_rmse_m"] == pytest.approx(row["ate_rmse_m"]) and "seqA" in saved["sequences"]
     assert "| seqA |" in (tmp_path / "results.md").read_text()
+    import cv2
+    png = cv2.imread(str(tmp_path / "seqA" / "trajectory.png"))
+    assert png is not None and png.std() > 0
     exe = Path(sys.executable).parent / "evo_ape"
     if not exe.exists():
         pytest.skip("evo not installed (dev extra)")

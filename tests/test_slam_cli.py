@@ -110,6 +110,8 @@ def test_cli_outputs(tmp_path, checkpoint):
     ref_pts, ref_cols = confident_points(kf["points"], kf["conf"], kf["colors"], 50)
     np.testing.assert_allclose(pts, ref_pts, rtol=1e-6)
     assert np.array_equal(cols, ref_cols)
+    preview = cv2.imread(str(out / "preview.png"))
+    assert preview is not None and preview.std() > 0
 
 
 def test_voxel_downsample_means():

@@ -10,7 +10,7 @@ files with the same timestamps (`OUT/<sequence_id>/trajectory.txt`, `groundtruth
 (`slamformer.metrics`): ATE after Sim(3) Umeyama alignment with scale on the keyframes; RPE
 between consecutive keyframes; the frontend-only ATE (a second run with the backend off, the
 paper's Table 6 ablation); accuracy / completion / chamfer by the NICER-SLAM recipe against the
-keyframes' GT depth back-projected with the GT poses. Also FPS and the keyframe count. Writes
+keyframes' GT depth back-projected with the GT poses. Also FPS and the keyframe count; `trajectory.png` shows GT and aligned estimate from above. Writes
 `OUT/results.json` ({"sequences": {...}, "mean": {...}}), `OUT/results.md`, `OUT/config.yaml`.
 
 `evaluate_sequences(model, dataset_dir, sequence_ids, cfg)` is the same evaluation as a function
@@ -194,7 +194,26 @@ def evaluate_sequence(model, dataset_dir: Path, entry: dict, cfg: EvalConfig, ou
                 row["notes"].append(f"frontend ATE undefined: {e}")
     if out_dir is not None:
         atomic_write_json(out_dir / entry["id"] / "metrics.json", row)
+        if sim3 is not None:
+            write_trajectory_plot(out_dir / entry["id"] / "trajectory.png", ref, metrics.apply_sim3_to_poses(sim3, est),
+                                  gt["points"], f"{entry['id']}: ATE {row['ate_rmse_m']:.4f} m, {len(kf)} keyframes")
     return row
+
+
+def write_trajectory_plot(path: Path, gt_cam2world: np.ndarray, aligned_cam2world: np.ndarray, gt_points: np.ndarray,
+                          title: str) -> None:
+    """Top-down view (x-z, world Y-up) of the GT and the Sim(3)-aligned estimate over the GT points."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from slamformer.slam.outputs import plot_top_down, save_figure
+    fig, ax = plt.subplots(figsize=(7, 6))
+    plot_top_down(ax, gt_points, None, {"ground truth": (gt_cam2world[:, :3, 3], "k.-"),
+                                        "estimate (Sim(3)-aligned)": (aligned_cam2world[:, :3, 3], "r.-")})
+    ax.set_title(title)
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)
 
 
 def mean_row(rows: dict) -> dict:

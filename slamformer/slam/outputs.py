@@ -7,8 +7,9 @@
   optionally voxel-downsampled (mean position and colour per voxel);
 - `keyframes.npz`: frame_indices, timestamps, cam2world, K (estimated, network resolution),
   image_size, input_size (+ points, conf, colors with `dense_npz`);
-- `summary.json`: counts, timings, memory, cache size and the resolved config.
-Imports numpy only (and slamformer.core).
+- `summary.json`: counts, timings, memory, cache size and the resolved config;
+- `preview.png`: a top-down (x-z) view of the points and the keyframe trajectory.
+Imports numpy (matplotlib lazily for the PNG) and slamformer.core.
 """
 from __future__ import annotations
 
@@ -107,6 +108,42 @@ def write_npz(path: str | Path, arrays: dict) -> None:
             np.savez_compressed(f, **arrays)
 
 
+def plot_top_down(ax, points: np.ndarray | None, colors: np.ndarray | None, trajectories: dict, max_points: int = 40_000,
+                  seed: int = 0) -> None:
+    """Points and trajectories on the x-z plane (the ground plane of a Y-up world, and of an
+    OpenCV camera-0 frame). trajectories: {label: (positions (n, 3), matplotlib style)}."""
+    if points is not None and len(points):
+        idx = np.random.default_rng(seed).choice(len(points), min(len(points), max_points), replace=False)
+        ax.scatter(points[idx, 0], points[idx, 2], s=0.3, c=colors[idx] / 255.0 if colors is not None else "0.6",
+                   linewidths=0, rasterized=True)
+    for label, (xyz, style) in trajectories.items():
+        ax.plot(xyz[:, 0], xyz[:, 2], style, label=label, lw=1.2, ms=2.5)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set(xlabel="x", ylabel="z")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+
+
+def save_figure(fig, path: str | Path) -> None:
+    import io
+    from slamformer.core.io import atomic_write_bytes
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def write_preview(path: str | Path, points: np.ndarray, colors: np.ndarray, cam2world: np.ndarray, title: str = "") -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 6))
+    plot_top_down(ax, points, colors, {"keyframes": (cam2world[:, :3, 3], "r.-")})
+    ax.set_title(title or f"{len(cam2world)} keyframes, {len(points)} points (top-down, network frame)")
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)
+
+
 def write_outputs(out_dir: str | Path, result, cfg, config_dict: dict, extra: dict | None = None) -> dict:
     """All four outputs of a run into out_dir; returns the summary written."""
     out = Path(out_dir)
@@ -123,6 +160,7 @@ def write_outputs(out_dir: str | Path, result, cfg, config_dict: dict, extra: di
     if cfg.output.dense_npz:
         arrays.update(points=result.points, conf=result.conf, colors=result.colors)
     write_npz(out / "keyframes.npz", arrays)
+    write_preview(out / "preview.png", pts, cols, result.cam2world)
     summary = dict(result.stats)
     summary["points_written"] = int(len(pts))
     summary["image_size"] = list(result.image_size)
