@@ -127,3 +127,24 @@ def test_an_unchanged_manifest_is_not_rewritten(tmp_path):
     shutil.rmtree(src / "b")  # a different content: rewritten
     convert_dataset("folder", src, tmp_path / "out")
     assert path.stat().st_mtime_ns != stamp
+
+
+def test_a_finished_dataset_is_only_read(tmp_path):
+    """What read-only storage needs: a conversion rerun, merge, validate, inspect with --out
+    elsewhere, the source check and a training epoch change no file of the dataset."""
+    from training.data import BucketConfig, DataConfig, SourceConfig, build_train_loader, check_sources
+
+    generic.build_folder(tmp_path / "src", np.random.default_rng(43))
+    out = tmp_path / "out"
+    convert_dataset("folder", tmp_path / "src", out)
+    state = lambda: {p: (p.stat().st_mtime_ns, p.stat().st_size) for p in sorted(out.rglob("*"))}
+    before = state()
+    convert_dataset("folder", tmp_path / "src", out)
+    assert datagen_main(["merge", str(out)]) == 0
+    assert validate_dataset(out) == []
+    inspect_dataset(out, out_dir=tmp_path / "pictures")
+    cfg = DataConfig(sources=[SourceConfig(name="f", paths=[str(out)], samples_per_epoch=4, num_views=2)],
+                     buckets=BucketConfig(resolutions=[[16, 12]], weights=[1.0], zoom_px=0))
+    check_sources(cfg)
+    assert len(list(build_train_loader(cfg, batch_size=2))) == 2
+    assert state() == before
