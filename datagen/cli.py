@@ -4,7 +4,11 @@
                                [--workers N] [--shard-index i --num-shards n] [--retry-skipped]
     python -m datagen inspect DATASET [--max-sequences N]
     python -m datagen validate DATASET [--max-sequences N]
-    python -m datagen merge DATASET      # rebuild manifest.json from the sequence records
+    python -m datagen merge DATASET      # rebuild manifest.json from the records (generated or converted)
+
+Exit codes: 0 done; 1 an incomplete or empty result (the log says what and why; a rerun
+retries what can be retried); 2 a config, environment or usage problem (one line, nothing
+written); 130 interrupted (generate: a rerun resumes).
 """
 from __future__ import annotations
 

@@ -11,8 +11,10 @@ Output layout of a dataset folder:
     config.yaml, run.json         the resolved config and its hash (a rerun must match)
     shards/<split>-NNNNNN.tar     one sequence per shard, NNNNNN = global sequence index
     shards/<split>-NNNNNN.json    its record: written last; a sequence is finished only when
-                                  its tar and a "done" record exist ("skipped" records too
-                                  are final, "error" records are retried)
+                                  its tar and a "done" record for this job (index and id) exist
+                                  and the tar has the size and sha256 the record holds;
+                                  "skipped" records (a property of the scene) are final too,
+                                  "unavailable" (unreadable scene files) and "error" are retried
     trajectories/<id>.npz         dense planned poses, keyframe indices and perturbed poses
     scenes/<key>/                 cached procedural scenes
 
