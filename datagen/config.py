@@ -84,9 +84,16 @@ class TrajectoryConfig:
     of path; pitch_deg is the base tilt (negative = down) plus pitch_jitter_deg smooth noise,
     and on stairs stair_pitch_gain times the slope angle. Look-around: on average every
     look_around_every_m metres (0 = never) the camera stops and sweeps its heading by up to
-    look_around_yaw_deg and back, look_around_step_deg per dense pose.
+    look_around_yaw_deg and back, look_around_step_deg per dense pose, towards the side with free
+    space and only as far as look_around_min_free_m of it stays in front of the camera.
     Keyframes: a new keyframe when the camera moved keyframe_translation_m (tau) or turned
     keyframe_rotation_deg since the last one.
+    Path shaping (datagen.path_shaping, before any of this): the planner's shortest path is
+    moved sideways to keep path_clearance_m from walls and furniture where the free space allows
+    (centred where it is narrower), its corners widened; its end is cut back (at most
+    end_max_trim_m) until the last view along the path has end_free_view_m of free space.
+    path_shaping false: the planner's path as it is, and look-around sweeps that ignore the
+    scene.
     """
 
     step_m: float = 0.02
@@ -102,31 +109,59 @@ class TrajectoryConfig:
     look_around_every_m: float = 0.0
     look_around_yaw_deg: float = 60.0
     look_around_step_deg: float = 2.0
+    look_around_min_free_m: float = 1.0
     keyframe_translation_m: float = 0.1
     keyframe_rotation_deg: float = 10.0
+    path_shaping: bool = True
+    path_clearance_m: float = 0.4
+    end_free_view_m: float = 1.0
+    end_max_trim_m: float = 2.0
 
 
 @dataclass
 class PerturbConfig:
-    """Random keyframe perturbations (the paper's rotational and translational noise).
+    """Keyframe perturbations (the paper's rotational and translational noise, "to better
+    simulate real-world camera motion"; datagen.perturb).
 
     Angles are camera-frame yaw (about the camera's vertical axis), pitch (about its x axis),
-    roll (about its optical axis); translation is world-frame (x, y = up, z). distribution:
-    "gaussian" (std = the magnitude) or "uniform" (in [-magnitude, magnitude]).
-    A drawn pose is rejected and redrawn (up to max_tries) if the camera centre is within
-    min_clearance_m of geometry (or inside it), or if fewer than min_valid_depth_fraction of its
-    pixels have a depth in [min_depth_m, max_depth_m]. If every draw fails the unperturbed pose
-    is used when it passes; otherwise the keyframe is dropped (counted in the record).
+    roll (about its optical axis); translation is world-frame (x, y = up, z). rotation_deg and
+    translation_m are each channel's std.
+    mode "smooth" (default): a smooth random process along the dense trajectory, applied to every
+      dense pose before keyframes are chosen: per channel sqrt(1 - j^2) * slow + j * fast noise
+      (j = jitter_fraction), slow with a 1/e autocorrelation length of correlation_length_m of
+      path (a dense step of the trajectory counts as step_m of path, in look-around sweeps too),
+      fast (head/hand jitter) of jitter_length_m. Consecutive keyframes then differ by about
+      1 degree and tau metres instead of independent draws. A rejected keyframe is re-tried with
+      its perturbation halved, then at the planned pose.
+    mode "independent": one draw per keyframe from `distribution` ("gaussian": std = the
+      magnitude; "uniform": in [-magnitude, magnitude]), redrawn up to max_tries (the old
+      behaviour).
+    A pose is rejected if the camera centre is within min_clearance_m of geometry (or inside it),
+    if fewer than min_valid_depth_fraction of its pixels have a depth in [min_depth_m,
+    max_depth_m] (pixels that hit nothing, e.g. holes and windows of a scan, are invalid), if
+    the median valid depth is under min_median_depth_m (0 = off), if more than max_near_share
+    of its pixels are nearer than near_depth_m (1 = off), or if its grey-level std is under
+    min_grey_std (a blank wall; 0 = off). If every candidate fails the unperturbed pose is used
+    when it passes; otherwise the keyframe is dropped. Rejections and drops are counted by
+    reason in the sequence's manifest entry.
     """
 
     enabled: bool = True
+    mode: str = "smooth"
     distribution: str = "gaussian"
     rotation_deg: List[float] = field(default_factory=lambda: [3.0, 2.0, 1.0])
     translation_m: List[float] = field(default_factory=lambda: [0.03, 0.02, 0.03])
+    correlation_length_m: float = 0.75
+    jitter_fraction: float = 0.15
+    jitter_length_m: float = 0.1
     min_clearance_m: float = 0.1
     min_valid_depth_fraction: float = 0.9
     min_depth_m: float = 0.05
     max_depth_m: float = 30.0
+    min_median_depth_m: float = 0.5
+    near_depth_m: float = 0.5
+    max_near_share: float = 0.5
+    min_grey_std: float = 10.0
     max_tries: int = 20
 
 
@@ -187,6 +222,14 @@ def check_config(cfg: DatagenConfig) -> None:
     if t.step_m > t.keyframe_translation_m:
         bad("trajectory.step_m", "must not exceed trajectory.keyframe_translation_m")
     p = cfg.perturb
+    if p.mode not in ("smooth", "independent"):
+        bad("perturb.mode", f"must be 'smooth' or 'independent', got '{p.mode}'")
+    if p.correlation_length_m <= 0 or p.jitter_length_m <= 0:
+        bad("perturb.correlation_length_m", "correlation_length_m and jitter_length_m must be > 0")
+    if not 0.0 <= p.jitter_fraction <= 1.0:
+        bad("perturb.jitter_fraction", "must be in [0, 1]")
+    if not 0.0 <= p.max_near_share <= 1.0:
+        bad("perturb.max_near_share", "must be in [0, 1]")
     if p.distribution not in ("gaussian", "uniform"):
         bad("perturb.distribution", f"must be 'gaussian' or 'uniform', got '{p.distribution}'")
     if len(p.rotation_deg) != 3 or len(p.translation_m) != 3:

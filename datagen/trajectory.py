@@ -15,6 +15,7 @@ Must not import torch or any simulator.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable, Optional
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
@@ -97,8 +98,14 @@ def _rate_limit(angles: np.ndarray, max_step: float) -> np.ndarray:
     return out
 
 
-def plan_camera_trajectory(waypoints: np.ndarray, cfg: TrajectoryConfig, rng: np.random.Generator) -> CameraTrajectory:
-    """Dense camera poses along floor-level `waypoints` (M, 3) (see the module docstring)."""
+def plan_camera_trajectory(waypoints: np.ndarray, cfg: TrajectoryConfig, rng: np.random.Generator,
+                           free_view: Optional[Callable[[np.ndarray, float], float]] = None) -> CameraTrajectory:
+    """Dense camera poses along floor-level `waypoints` (M, 3) (see the module docstring).
+
+    free_view(eye (3,), yaw) -> metres of free space in front of a level camera at `eye` looking
+    at heading `yaw` (radians): with it, look-around sweeps turn towards open space and only as
+    far as cfg.look_around_min_free_m stays free (none where no side is open); without it they
+    ignore the scene."""
     step = cfg.step_m
     floor, s = resample_polyline(waypoints, step)
     n = len(floor)
@@ -133,7 +140,8 @@ def plan_camera_trajectory(waypoints: np.ndarray, cfg: TrajectoryConfig, rng: np
     look = np.zeros(n, bool)
 
     if cfg.look_around_every_m > 0:
-        eye, floor, s, yaw, pitch, roll, look = _insert_look_arounds(eye, floor, s, yaw, pitch, roll, cfg, rng)
+        eye, floor, s, yaw, pitch, roll, look = _insert_look_arounds(eye, floor, s, yaw, pitch, roll, cfg, rng,
+                                                                     free_view)
 
     T = np.tile(np.eye(4), (len(eye), 1, 1))
     T[:, :3, :3] = look_rotation(yaw, pitch, roll)
@@ -141,7 +149,25 @@ def plan_camera_trajectory(waypoints: np.ndarray, cfg: TrajectoryConfig, rng: np
     return CameraTrajectory(T, floor, s, look)
 
 
-def _insert_look_arounds(eye, floor, s, yaw, pitch, roll, cfg: TrajectoryConfig, rng):
+def _sweep_amplitude(amp: float, eye: np.ndarray, yaw0: float, free_view, min_free_m: float, step_deg: float) -> float:
+    """The sweep amplitude (signed, radians) to use at `eye`: the drawn `amp` turned towards
+    the side with free space and cut where the view would come nearer than min_free_m; 0 when
+    neither side has a free view beyond one step."""
+    best = 0.0
+    for sign in (np.sign(amp), -np.sign(amp)):
+        reach = 0.0
+        for a in np.append(np.radians(np.arange(step_deg, np.degrees(abs(amp)), step_deg)), abs(amp)):
+            if free_view(eye, yaw0 + sign * a) < min_free_m:
+                break
+            reach = a
+        if reach >= abs(amp) - 1e-9:
+            return float(sign * abs(amp))
+        if reach > abs(best):
+            best = float(sign * reach)
+    return best if abs(best) >= np.radians(2 * step_deg) else 0.0
+
+
+def _insert_look_arounds(eye, floor, s, yaw, pitch, roll, cfg: TrajectoryConfig, rng, free_view=None):
     """Insert in-place heading sweeps (0 -> +-A -> 0) at Poisson-spaced path positions."""
     total = s[-1]
     positions = []
@@ -161,6 +187,11 @@ def _insert_look_arounds(eye, floor, s, yaw, pitch, roll, cfg: TrajectoryConfig,
             pieces[k].append(a[prev:i + 1])
         pieces["look"].append(np.zeros(i + 1 - prev, bool))
         amp = np.radians(cfg.look_around_yaw_deg) * rng.uniform(0.5, 1.0) * rng.choice([-1.0, 1.0])
+        if free_view is not None:  # the draws above are made either way: one random stream
+            amp = _sweep_amplitude(amp, eye[i], yaw[i], free_view, cfg.look_around_min_free_m, 10.0)
+            if amp == 0.0:
+                prev = i + 1
+                continue
         m = max(2, int(np.ceil(abs(np.degrees(amp)) / cfg.look_around_step_deg)))
         sweep = amp * np.concatenate([np.arange(1, m + 1), np.arange(m - 1, 0, -1)]) / m
         # the camera stands still at pose i (position, floor point, arc length, pitch) and turns

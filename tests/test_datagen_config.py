@@ -36,7 +36,11 @@ def test_bad_values_name_the_key():
                           ("trajectory.step_m=0.5", "trajectory.step_m"),
                           ("scenes.source=nowhere", "scenes.source"),
                           ("start_goal.max_geodesic_m=5", "start_goal.max_geodesic_m"),
-                          ("perturb.rotation_deg=[1,2]", "perturb.rotation_deg")):
+                          ("perturb.rotation_deg=[1,2]", "perturb.rotation_deg"),
+                          ("perturb.mode=brownian", "perturb.mode"),
+                          ("perturb.jitter_fraction=1.5", "perturb.jitter_fraction"),
+                          ("perturb.correlation_length_m=0", "perturb.correlation_length_m"),
+                          ("perturb.max_near_share=2", "perturb.max_near_share")):
         with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
             check_config(load_config(DatagenConfig, CONFIGS / "procedural.yaml", ["out=/x", override]))
 

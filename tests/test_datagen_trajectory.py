@@ -146,3 +146,32 @@ def test_select_keyframes_exact_indices_at_the_threshold():
     # the last pose is always kept, a single pose is one keyframe
     assert select_keyframes(walk[:5], tau, rot).tolist() == [0, 3, 4]
     assert select_keyframes(walk[:1], tau, rot).tolist() == [0]
+
+
+def test_look_around_turns_towards_open_space_only_as_far_as_it_stays_free():
+    # walking along +z with a wall 0.6 m to the camera's left (x = +0.6: positive yaw turns
+    # towards +x) and open space to its right; free view computed analytically
+    def free_view(eye, yaw):
+        s = np.sin(yaw)
+        return (0.6 - eye[0]) / s if s > 1e-12 else np.inf
+
+    way = np.array([[0, 0, 0], [0, 0, 30]], float)
+    cfg = _cfg(look_around_every_m=2.0, look_around_yaw_deg=80.0, look_around_min_free_m=1.0, height_jitter_m=0.0)
+    blind = plan_camera_trajectory(way, cfg, np.random.default_rng(2))
+    aware = plan_camera_trajectory(way, cfg, np.random.default_rng(2), free_view=free_view)
+
+    def sweep_views(tr):
+        idx = np.flatnonzero(tr.look_around)
+        return np.array([free_view(tr.cam2world[i, :3, 3], _yaw(tr.cam2world)[i]) for i in idx]), _yaw(tr.cam2world)[idx]
+
+    views_blind, _ = sweep_views(blind)
+    views, yaws = sweep_views(aware)
+    assert (views_blind < 1.0).any()  # blind sweeps look at the wall from 0.6 m
+    assert len(views) and views.min() >= 1.0 - 1e-9
+    # towards the wall at most asin(0.6 / 1.0) = 36.9 degrees; the open side is used fully
+    assert np.degrees(yaws.max()) <= 36.87 + 1e-6 and np.degrees(yaws.min()) < -36.87
+    # the same random stream: the walking poses are the same with and without the scene
+    assert np.allclose(blind.cam2world[~blind.look_around], aware.cam2world[~aware.look_around])
+    # a corridor with no free side: no sweeps at all
+    boxed = plan_camera_trajectory(way, cfg, np.random.default_rng(2), free_view=lambda eye, yaw: 0.5)
+    assert not boxed.look_around.any() and np.allclose(boxed.cam2world, blind.cam2world[~blind.look_around])

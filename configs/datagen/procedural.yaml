@@ -33,13 +33,26 @@ trajectory:
   look_around_yaw_deg: 60.0
   keyframe_translation_m: 0.1  # tau
   keyframe_rotation_deg: 10.0
+  look_around_min_free_m: 1.0  # sweeps turn towards open space, only as far as 1 m stays free
+  path_shaping: true           # datagen.path_shaping: walk like a person, not along the walls
+  path_clearance_m: 0.4        # keep this far from walls/furniture where the space allows
+  end_free_view_m: 1.0         # the last view has this much free space ahead (end cut back ...)
+  end_max_trim_m: 2.0          # ... by at most this much)
 perturb:
   enabled: true
-  distribution: gaussian
+  mode: smooth                 # smooth: camera motion along the path; independent: a draw per keyframe (old)
+  distribution: gaussian       # (mode independent only)
   rotation_deg: [3.0, 2.0, 1.0]      # yaw, pitch, roll std
   translation_m: [0.03, 0.02, 0.03]  # world x, y (up), z std
+  correlation_length_m: 0.75   # 1/e autocorrelation length of the slow part, metres of path
+  jitter_fraction: 0.15        # relative std of the fast part (hand/head jitter) ...
+  jitter_length_m: 0.1         # ... and its correlation length
   min_clearance_m: 0.1
   min_valid_depth_fraction: 0.9
+  min_median_depth_m: 0.5      # reject views of something nearer than this (median valid depth)
+  near_depth_m: 0.5
+  max_near_share: 0.5          # ... or with more than half of the pixels nearer than near_depth_m
+  min_grey_std: 10.0           # ... or blank (grey-level std, 0-255)
   max_tries: 20
 render:
   width: 160
