@@ -137,8 +137,10 @@ def test_every_manifest_field_against_recomputation(dataset, sims):
             assert np.array_equal(s["start"], z["start"]) and np.array_equal(s["goal"], z["goal"])
             dense = z["planned_cam2world"]
         assert [fr.info["dense_index"] for fr in frames] == kept.tolist()
-        # the length of the planned path's polyline (the camera walks it; look-arounds add none)
-        assert abs(np.linalg.norm(np.diff(path, axis=0), axis=1).sum() - s["path_length_m"]) < 1e-6
+        # the length the camera walks: its dense floor points (look-arounds add none; the
+        # resampling at tau-sized steps cuts corners by well under 2 %)
+        walked = np.linalg.norm(np.diff(floor_pts, axis=0), axis=1).sum()
+        assert abs(walked - s["path_length_m"]) < 0.02 * s["path_length_m"], (walked, s["path_length_m"])
         assert all(np.allclose(fr.info["planned_cam2world"], dense[k]) for fr, k in zip(frames, kept))
         assert abs(sim.geodesic_distance(np.array(s["start"]), np.array(s["goal"])) - s["start_goal_geodesic_m"]) < 1e-6
         assert s["start_region"] == lookup.region_of(s["start"]) >= 0
