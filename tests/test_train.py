@@ -30,6 +30,13 @@ def dataset(tmp_path_factory):
     return make_dataset(tmp_path_factory.mktemp("train_data") / "ds", ids, seqs_per_shard=2, H=48, W=64)
 
 
+@pytest.fixture(scope="module")
+def overfit_dataset(tmp_path_factory):
+    """Two sequences of exactly 4 frames: with 4 views, no zoom and no jitter every sample of a
+    sequence is the same, so a tiny model can memorise them."""
+    return make_dataset(tmp_path_factory.mktemp("overfit_data") / "ds", {"x_000": 4, "y_000": 4}, H=48, W=64)
+
+
 def write_config(path: Path, dataset: Path, validation: bool = True, **top) -> Path:
     """A trainer config for the small dataset (held-out *_001 sequences as validation)."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -172,27 +179,33 @@ def test_non_finite_steps_are_skipped_then_stop_the_run(tmp_path, dataset):
     assert "2 consecutive steps" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_two_processes_equal_one_with_twice_the_batch_and_overfit(tmp_path, dataset):
+def test_two_processes_equal_one_with_twice_the_batch_and_overfit(tmp_path, overfit_dataset):
     """accelerate launch --multi_gpu --num_processes 2 (gloo on CPU): the first step's averaged
     gradients equal a 1-process run with batch 2 on the same draws; the loss falls by half;
     a NaN on rank 0 alone makes both ranks skip (no hang)."""
-    common = ["fault.save_first_step_grads=true", "data.sources.0.samples_per_epoch=2",
-              "optim.lr=3e-3", "save_every=100"]
-    one = run(train_cmd(write_config(tmp_path / "one" / "cfg.yaml", dataset, validation=False, max_steps=1),
-                        *common, "batch_size=2"))
+    data = {"sources": [{"name": "syn", "paths": [str(overfit_dataset)], "samples_per_epoch": 2, "num_views": 4,
+                         "max_interval": 1}],
+            "buckets": {"resolutions": [[56, 42]], "weights": [1.0], "zoom_px": 0}, "jitter": {"prob": 0.0}}
+    common = ["fault.save_first_step_grads=true", "optim.lr=3e-3", "optim.min_lr=1e-4", "save_every=100"]
+    one = run(train_cmd(write_config(tmp_path / "one" / "cfg.yaml", overfit_dataset, validation=False, max_steps=1,
+                                     data=data), *common, "batch_size=2"))
     assert one.returncode == 0, one.stderr[-3000:]
-    two = run(train_cmd(write_config(tmp_path / "two" / "cfg.yaml", dataset, validation=False, max_steps=40),
-                        *common, "fault.nan_loss_steps=[20]", "logging.log_every=2", processes=2), timeout=900)
+    two = run(train_cmd(write_config(tmp_path / "two" / "cfg.yaml", overfit_dataset, validation=False, max_steps=40,
+                                     data=data), *common, "fault.nan_loss_steps=[20]", "logging.log_every=2",
+                        processes=2), timeout=900)
     assert two.returncode == 0, two.stderr[-4000:]
     g1 = weights(tmp_path / "one" / "run" / "first_step_grads.safetensors")
     g2 = weights(tmp_path / "two" / "run" / "first_step_grads.safetensors")
     assert g1.keys() == g2.keys() and len(g1) > 50
+    # float32 sums in another order: each tensor within 1e-3 of its own norm, plus a floor of
+    # 1e-6 of the whole gradient's norm for tiny, cancellation-dominated ones (a bias or two)
+    total = torch.sqrt(sum((g ** 2).sum() for g in g1.values()))
     for k in g1:
-        torch.testing.assert_close(g2[k], g1[k], rtol=1e-4, atol=1e-7, msg=k)
+        assert (g2[k] - g1[k]).norm() <= 1e-3 * g1[k].norm() + 1e-6 * total, k
     summary = json.loads((tmp_path / "two" / "run" / "summary.json").read_text())
-    assert summary["processes"] == 2 and summary["skipped_steps"] == 1
-    losses = [m["loss/total"] for m in metrics(tmp_path / "two" / "run")]
-    assert min(losses[-3:]) <= 0.5 * losses[0], losses
+    assert summary["processes"] == 2 and summary["skipped_steps"] == 1 and summary["samples_seen"] == 80
+    losses = [m["loss/total"] for m in metrics(tmp_path / "two" / "run") if "loss/total" in m]
+    assert max(losses[-3:]) <= 0.5 * losses[0], losses
 
 
 def test_cli_errors_are_one_line_with_exit_2(tmp_path, dataset):

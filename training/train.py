@@ -250,7 +250,11 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
         if diffs:
             log.warning("resuming with a changed config (--allow-config-change): %s", "; ".join(diffs))
 
+    # Launched as several processes on a machine without an accelerator (e.g. `accelerate launch
+    # --multi_gpu --num_processes 2` on a CPU box): accelerate only forms the gloo group with cpu=True.
+    cpu_group = not torch.cuda.is_available() and int(os.environ.get("WORLD_SIZE", "1")) > 1
     accelerator = Accelerator(
+        cpu=cpu_group,
         mixed_precision=cfg.mixed_precision or None,
         gradient_accumulation_steps=cfg.optim.grad_accum,
         log_with="tensorboard" if cfg.logging.tensorboard else None,
