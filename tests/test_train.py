@@ -64,13 +64,13 @@ def write_config(path: Path, dataset: Path, validation: bool = True, **top) -> P
     return path
 
 
-def train_cmd(config: Path, *overrides: str, processes: int = 1) -> list[str]:
+def train_cmd(config: Path, *overrides: str, processes: int = 1, quiet: bool = True) -> list[str]:
     if processes == 1:
         head = [sys.executable, "-m", "training.train"]
     else:
         head = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", str(processes),
                 "--main_process_port", str(29500 + os.getpid() % 1000), "-m", "training.train"]
-    return head + ["--config", str(config), "--quiet", *overrides]
+    return head + ["--config", str(config), *(["--quiet"] if quiet else []), *overrides]
 
 
 def run(cmd, timeout=600):
@@ -87,7 +87,7 @@ def weights(path: Path) -> dict[str, torch.Tensor]:
 
 def test_a_run_writes_its_folder_and_its_weights_load_by_path(tmp_path, dataset):
     cfg = write_config(tmp_path / "cfg.yaml", dataset, logging={"log_every": 1, "tensorboard": True}, eval_every=3)
-    r = run(train_cmd(cfg))
+    r = run(train_cmd(cfg, "val.slam_sequences=1"))
     assert r.returncode == 0, r.stderr[-4000:]
     out = tmp_path / "run"
     for name in ("config.yaml", "metrics.jsonl", "model.safetensors", "loss_curve.png", "summary.json"):
@@ -103,6 +103,8 @@ def test_a_run_writes_its_folder_and_its_weights_load_by_path(tmp_path, dataset)
     assert {"val/total", "val/full/abs_rel", "val/full/delta1", "val/causal/rot_err_deg",
             "val/mixed/trans_dir_err_deg"} <= set(val[0])
     assert val[0]["val/sequences"] == 2
+    # the SLAM evaluation of a held-out sequence (ATE after Sim(3), reconstruction) beside the losses
+    assert val[0]["val/slam/ate_rmse_m"] >= 0 and val[0]["val/slam/chamfer_m"] > 0
     # Checkpoints every 2 steps, the newest `keep_last` (2) kept, each marked complete.
     ckpts = sorted(p.name for p in (out / "checkpoints").iterdir())
     assert ckpts == ["step-00000004", "step-00000006"]
@@ -116,7 +118,7 @@ def test_a_run_writes_its_folder_and_its_weights_load_by_path(tmp_path, dataset)
     final = weights(out / "model.safetensors")
     assert all(torch.equal(final[k], ckpt["model." + k]) for k in final)
     # The rerun of a finished run does nothing (and says so).
-    again = run(train_cmd(cfg)[:-1])  # without --quiet: the message is logged
+    again = run(train_cmd(cfg, "val.slam_sequences=1", quiet=False))  # the message is logged
     assert again.returncode == 0, again.stderr[-2000:]
     assert "already complete" in again.stderr
     assert weights(out / "model.safetensors").keys() == final.keys()

@@ -230,7 +230,7 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     from training.data import build_train_loader, index_sources
     from training.losses import MODE_NAMES, three_mode_loss
     from training.step import ThreeModeStep, learning_rate, param_groups
-    from training.validation import build_val_loader, validate
+    from training.validation import build_val_loader, slam_validation, validate
 
     check_train_config(cfg)
     out = Path(cfg.out)
@@ -322,14 +322,17 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     def run_validation() -> dict:
         t0 = time.perf_counter()
         result = validate(accelerator.unwrap_model(step_module), val_loader, cfg, accelerator)
+        if cfg.val.slam_sequences:
+            result.update(slam_validation(accelerator.unwrap_model(step_module).model, cfg, accelerator))
         record = {"kind": "val", "step": state.step, "epoch": state.step / steps_per_epoch, **result,
                   "time_s": time.perf_counter() - t0}
         metrics.write(record)
         if cfg.logging.tensorboard:
             accelerator.log({k: v for k, v in result.items() if isinstance(v, (int, float))}, step=state.step)
-        log.info("validation at step %d: total %.4g, full-mode AbsRel %.3f, delta1 %.3f, rot %.2f deg, trans dir %.2f deg",
+        log.info("validation at step %d: total %.4g, full-mode AbsRel %.3f, delta1 %.3f, rot %.2f deg, trans dir %.2f deg%s",
                  state.step, result["val/total"], result["val/full/abs_rel"], result["val/full/delta1"],
-                 result["val/full/rot_err_deg"], result["val/full/trans_dir_err_deg"])
+                 result["val/full/rot_err_deg"], result["val/full/trans_dir_err_deg"],
+                 f"; SLAM ATE {result['val/slam/ate_rmse_m']:.4f}" if "val/slam/ate_rmse_m" in result else "")
         return result
 
     if val_loader is not None and cfg.val.at_start and state.step == 0:

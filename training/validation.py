@@ -93,3 +93,26 @@ def validate(step_module, loader, cfg, accelerator) -> dict[str, float]:
     totals = accelerator.reduce(totals, reduction="sum")
     n = max(float(totals[-1]), 1.0)
     return {f"val/{k}": float(totals[i]) / n for i, k in enumerate(keys)} | {"val/sequences": int(totals[-1])}
+
+
+def slam_validation(model, cfg, accelerator) -> dict[str, float]:
+    """The SLAM evaluation (`training.evaluate`: ATE, Chamfer, ...) on the first
+    `val.slam_sequences` held-out sequences of the first validation source, on the main process
+    (the runner is sequential); the others wait. Keyframes are the dataset's (a young model's
+    own keyframe test may accept none), at the validation width."""
+    from training.data.reader import index_source
+    from training.evaluate import EvalConfig, evaluate_sequences
+
+    result: dict[str, float] = {}
+    if accelerator.is_main_process:
+        source = cfg.val.sources[0]
+        ids = [r.sequence_id for r in index_source(source)][: cfg.val.slam_sequences]
+        eval_cfg = EvalConfig(keyframes="dataset", frontend_only=False, num_points=20_000,
+                              gt_points_per_keyframe=2_000)
+        eval_cfg.slam.image_width = int((cfg.val.resolution or cfg.data.buckets.resolutions[0])[0])
+        was_training = model.training
+        mean = evaluate_sequences(model.eval(), source.paths[0], ids, eval_cfg)["mean"]
+        model.train(was_training)
+        result = {f"val/slam/{k}": float(v) for k, v in mean.items() if isinstance(v, (int, float)) and v is not None}
+    accelerator.wait_for_everyone()
+    return result
