@@ -141,6 +141,10 @@ def test_user_mistakes_end_without_a_traceback(tmp_path):
     for out in (afile, afile / "sub"):
         r = _cli("--dataset", "folder", "--root", tmp_path / "src", "--out", out)
         assert r.returncode == 2 and str(afile) in r.stderr and "Traceback" not in r.stderr, r.stderr
+    unwritable = Path("/sys/kernel/slamformer_test_out")  # refused even to root (tests here run as root)
+    if Path("/sys/kernel").is_dir():
+        r = _cli("--dataset", "folder", "--root", tmp_path / "src", "--out", unwritable)
+        assert r.returncode == 2 and str(unwritable) in r.stderr and "Traceback" not in r.stderr, r.stderr
     r = _cli("--dataset", "folder", "--root", tmp_path / "missing", "--out", tmp_path / "o")
     assert r.returncode == 2 and str(tmp_path / "missing") in r.stderr and "Traceback" not in r.stderr
     r = _cli("--dataset", "folder", "--out", tmp_path / "o")

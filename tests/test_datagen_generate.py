@@ -559,10 +559,13 @@ def test_user_mistakes_end_without_a_traceback(dataset, tmp_path):
                  [sys.executable, "-m", "datagen", "validate", str(tmp_path / "missing")],
                  [sys.executable, "-m", "datagen", "inspect", str(tmp_path / "missing")],
                  [sys.executable, "-m", "datagen", "inspect", str(dataset), "--out", str(afile)],
-                 [sys.executable, "-m", "datagen", "merge", str(tmp_path)]):
+                 [sys.executable, "-m", "datagen", "merge", str(tmp_path)],
+                 *([_cli(Path("/sys/kernel/slamformer_test_out")),  # a folder nobody may write in, root included
+                    [sys.executable, "-m", "datagen", "inspect", str(dataset), "--out", "/sys/kernel/slamformer_test_out"]]
+                   if Path("/sys/kernel").is_dir() else [])):
         r = _run(args)
         assert r.returncode in (1, 2) and "Traceback" not in r.stderr, (args, r.stderr)
-        assert str(afile) in r.stderr or str(tmp_path) in r.stderr, (args, r.stderr)
+        assert str(afile) in r.stderr or str(tmp_path) in r.stderr or "/sys/kernel" in r.stderr, (args, r.stderr)
 
 
 def test_ctrl_c_says_interrupted_and_exits_130(dataset, tmp_path):
