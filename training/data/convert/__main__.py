@@ -66,13 +66,14 @@ def _config_settings(path: str | None, overrides: list[str]) -> dict:
 def _apply(parser: argparse.ArgumentParser, settings: dict, where: str) -> None:
     """Make `settings` the parser's defaults (so flags on the command line win), checking each
     key and typing each value as its flag would."""
+    # argparse lists its actions only in this attribute (stable since Python 3.2)
     actions = {a.dest: a for a in parser._actions if a.dest not in ("help", "config", "overrides")}
     defaults = {}
     for key, value in settings.items():
         action = actions.get(key)
         if action is None:
             raise ConfigError(f"{where}: unknown key '{key}'; known: {', '.join(sorted(actions))}")
-        if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
+        if action.nargs == 0:  # a switch (store_true / store_false)
             if not isinstance(value, bool):
                 raise ConfigError(f"{where}: key '{key}' must be true or false, got {value!r}")
         elif value is not None and action.type is not None:
