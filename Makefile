@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= outputs/demo
 
-.PHONY: setup demo test clean-venv
+.PHONY: setup demo test test-habitat clean-venv
 
 setup: $(STAMP)
 
@@ -24,6 +24,19 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# The habitat backend's tests (every test named or parametrised "habitat", and the simulator
+# conformance suite with both backends side by side) in an environment where habitat-sim imports
+# and the project is installed (`pip install -e ".[dev]"`; torch is not needed: these test
+# files import only datagen), e.g. the CPU one that ../shared/tools/habitat-cpu builds:
+#   make test-habitat HABITAT_PY=~/.cache/habitat-cpu/venv/bin/python HABITAT_ENV=HSIM_DISABLE_CUDA_DEVICE=1
+# It fails when habitat_sim does not import there instead of skipping everything. CI does not run it.
+HABITAT_PY ?= python
+HABITAT_ENV ?=
+HABITAT_TESTS := tests/test_sim_*.py tests/test_scenes_hm3d.py
+test-habitat:
+	@$(HABITAT_ENV) $(HABITAT_PY) -c "import habitat_sim" || { echo "make test-habitat: habitat_sim does not import in $(HABITAT_PY)" >&2; exit 1; }
+	$(HABITAT_ENV) OPENBLAS_NUM_THREADS=1 $(HABITAT_PY) -m pytest -q -k "habitat or conformance" $(HABITAT_TESTS)
 
 clean-venv:
 	rm -rf $(VENV)

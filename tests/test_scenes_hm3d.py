@@ -110,11 +110,11 @@ def test_region_lookup_on_discovered_scene(tree):
         RegionLookup.from_scene({s.scene_id: s for s in discover(tree["root"], "minival")}["plainScene1"])
 
 
-
 @pytest.mark.parametrize("semantic_only,backend", [(True, "builtin"), (False, "builtin"), (False, "habitat")])
 def test_run_scene_list_from_hm3d(tree, semantic_only, backend):
     """The generator's scene list: annotated scenes only when asked, .glb only for the builtin
-    renderer, sorted by scene id, indexed in that order."""
+    renderer, unreadable scenes kept with their problem (the run records them as skipped), sorted
+    by scene id, indexed in that order."""
     from datagen.config import DatagenConfig
     from datagen.sources import list_scenes
 
@@ -126,10 +126,16 @@ def test_run_scene_list_from_hm3d(tree, semantic_only, backend):
     expected = set(good) if semantic_only else good | {"plainScene1", "halfSemanti"}
     if backend == "habitat" and not semantic_only:
         expected.add("basisOnly01")
-    assert [e.key for e in entries] == sorted(expected)
-    assert [e.index for e in entries] == list(range(len(expected)))
-    assert all(e.description.scene_id == e.key for e in entries)
-    assert all(e.description.semantic_txt_path is not None for e in entries) or not semantic_only
+    usable = [e for e in entries if e.problem is None]
+    broken = {e.key: e.problem for e in entries if e.problem is not None}
+    assert [e.key for e in usable] == sorted(expected)
+    assert set(broken) == {"noMeshHere1", "badSemantic", "truncatedGl"}
+    assert "noMeshHere1.glb" in broken["noMeshHere1"] and "ZZZZZZ" in broken["badSemantic"]
+    assert [e.key for e in entries] == sorted(e.key for e in entries)
+    assert [e.index for e in entries] == list(range(len(entries)))
+    assert all(e.description.scene_id == e.key for e in usable)
+    assert all(e.description.semantic_txt_path is not None for e in usable) or not semantic_only
+
 
 def test_textured_semantic_mesh(tmp_path):
     """A semantic GLB coloured through a texture (as some HM3D releases): colours read at UVs."""

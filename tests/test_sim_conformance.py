@@ -29,6 +29,9 @@ BACKENDS = [
 # z-depth tolerance: the builtin ray caster is exact to float32 rounding; habitat reads a
 # rasterised depth buffer.
 DEPTH_ATOL = {"builtin": 1e-5, "habitat": 2e-3}
+# Height of navigable points above the true floor: the builtin grid puts them on the surface;
+# habitat's Recast navmesh quantises heights to cell_height (0.2 m), up to half of it above.
+NAV_Y_ATOL = {"builtin": 0.05, "habitat": 0.15}
 needs_nav = pytest.mark.skipif(not NAVIGATION, reason="datagen.sim.navigation (NavGrid) is not in the tree yet")
 
 # Room interior: x in [-2, 2], y (up) in [0, 2.5], z in [-3, 3]; walls 0.1 m thick outside it.
@@ -465,13 +468,13 @@ def test_navigable_samples_on_floor(backend, nav_sim):
     sim = nav_sim(backend)
     pts = sim.sample_navigable(200, np.random.default_rng(0))
     assert pts.shape == (200, 3)
-    assert np.all(np.abs(pts[:, 1]) < 0.05)  # the floor is y = 0
+    assert np.all(np.abs(pts[:, 1]) < NAV_Y_ATOL[backend])  # the floor is y = 0 (not the roof)
     assert np.all(np.abs(pts[:, 0]) <= 4.0) and np.all(np.abs(pts[:, 2]) <= 2.0)
     # none inside the dividing wall's footprint (x in [-0.05, 0.05] outside the doorway)
     in_wall = (np.abs(pts[:, 0]) < 0.05) & ~((pts[:, 2] > -1.5) & (pts[:, 2] < -0.5))
     assert not in_wall.any()
     assert all(sim.is_navigable(p) for p in pts[:20])
-    assert sim.floor_height(pts[0] + [0, 1.0, 0]) == pytest.approx(0.0, abs=0.05)
+    assert sim.floor_height(pts[0] + [0, 1.0, 0]) == pytest.approx(0.0, abs=NAV_Y_ATOL[backend])
 
 
 @needs_nav
@@ -531,16 +534,16 @@ def test_floors_and_main_island(backend, platform_room):
     known layout: the floor (about 45 m^2 after erosion) is the main island, the 2 m platform
     (about 7 m^2) a second island and a second floor."""
     with open_scene(platform_room[0], backend=backend, agent_radius=0.15, agent_height=1.5, cell_size=0.05) as sim:
-        np.testing.assert_allclose(sim.floor_heights(), [0.0, PLATFORM_H], atol=0.05)
+        np.testing.assert_allclose(sim.floor_heights(), [0.0, PLATFORM_H], atol=NAV_Y_ATOL[backend])
         on_floor, on_platform = np.array([-3.0, 0.0, 0.0]), np.array([3.0, PLATFORM_H, 0.0])
         assert sim.floor_index(on_floor) == 0 and sim.floor_index(on_platform) == 1
         assert sim.floor_index(on_floor + [0, 1.4, 0]) == 0  # a camera: the floor under it
         main = sim.sample_navigable(300, np.random.default_rng(0), main_island=True)
         anywhere = sim.sample_navigable(300, np.random.default_rng(1))
         assert main.shape == anywhere.shape == (300, 3)
-        assert np.all(np.abs(main[:, 1]) < 0.05)
-        on_top = np.abs(anywhere[:, 1] - PLATFORM_H) < 0.05
-        assert np.all(np.abs(anywhere[~on_top, 1]) < 0.05)
+        assert np.all(np.abs(main[:, 1]) < NAV_Y_ATOL[backend])
+        on_top = np.abs(anywhere[:, 1] - PLATFORM_H) < NAV_Y_ATOL[backend]
+        assert np.all(np.abs(anywhere[~on_top, 1]) < NAV_Y_ATOL[backend])  # nothing on the roof
         assert 0.05 < on_top.mean() < 0.3  # the platform's share of the navigable area
         assert all(np.isfinite(sim.geodesic_distance(main[0], p)) for p in main[:30])  # one island
 

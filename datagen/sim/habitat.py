@@ -15,6 +15,13 @@ What it converts:
   defaults say Y-up / -Z front (glTF's frame, which is also ours), unlit.
 - Devices: with no CUDA EGL device, any gpu_device_id other than -1 makes habitat exit the
   process, so the default is -1 unless an NVIDIA EGL device is visible.
+- Sensors: one colour + depth pair per camera geometry, added to the agent on first use (see
+  _PLACEHOLDER for why the simulator starts with a 1x1 pair).
+- Navigation: habitat's navmesh, with the builtin grid's rules on top: unroofed islands are
+  dropped, islands are told apart by island_radius (habitat 0.2.2 numbers none), floors are
+  datagen.sim.floors over the kept area. Navmesh heights are Recast's, quantised to
+  cell_height (points up to half of it above the floor).
+- Rooms and collision geometry come from the scene files, as in the builtin backend.
 """
 from __future__ import annotations
 
@@ -22,8 +29,8 @@ import json
 import logging
 import math
 import os
-import re
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
@@ -78,6 +85,14 @@ def _sensor_geometry(crop: CenteredCrop) -> tuple:
 _PLACEHOLDER = CenteredCrop(1, 1, 90.0, 0, 0, 1, 1)
 
 
+@dataclass(frozen=True)
+class _IslandSurvey:
+    kept: set  # island_radius of each kept island
+    main: float  # island_radius of the largest kept island
+    points: np.ndarray  # (N, 3) uniform samples on the kept islands
+    area_per_point: float  # m^2 each sample stands for
+
+
 class HabitatSimulator(Simulator):
     """habitat-sim behind the Simulator interface.
 
@@ -108,8 +123,9 @@ class HabitatSimulator(Simulator):
         self._sim = self._hs.Simulator(self._make_config())
         self._ensure_navmesh()
         self._regions = None
+        self._regions_loaded = False
         self._floor_heights: Optional[np.ndarray] = None
-        self._main_radius: Optional[float] = None
+        self._islands: Optional[_IslandSurvey] = None
         self._collision: Optional[tuple[np.ndarray, np.ndarray]] = None
 
     # ---- configuration ----
@@ -120,7 +136,7 @@ class HabitatSimulator(Simulator):
         sim_cfg.scene_dataset_config_file = str(self._dataset_config)
         sim_cfg.gpu_device_id = self._gpu_device_id
         sim_cfg.enable_physics = False
-        sim_cfg.load_semantic_mesh = self.scene.semantic_mesh_path is not None
+        sim_cfg.load_semantic_mesh = False  # rooms come from the semantic files (region_of)
         agent_cfg = hs.agent.AgentConfiguration()
         agent_cfg.height = self.nav.agent_height
         agent_cfg.radius = self.nav.agent_radius
@@ -189,18 +205,17 @@ class HabitatSimulator(Simulator):
         return np.asarray(p, dtype=np.float32).reshape(3)
 
     def sample_navigable(self, n: int, rng: np.random.Generator, main_island: bool = False) -> np.ndarray:
-        radius = self._main_island_radius() if main_island else None  # (reseeds habitat's sampler)
+        islands = self._island_survey()  # (draws from habitat's sampler with its own seed)
+        keep = {islands.main} if main_island else islands.kept
         pf = self._sim.pathfinder
         pf.seed(int(rng.integers(0, 2**31 - 1)))  # habitat samples with its own generator
-        if radius is None:
-            return self._random_points(int(n))
         kept: list[np.ndarray] = []
-        for _ in range(1000):  # rejection sampling; the main island holds the largest share
+        for _ in range(1000):  # rejection sampling; the kept islands hold most of the area
             pts = self._random_points(max(int(n), 64))
-            kept += [p for p in pts if pf.island_radius(self._vec(p)) == radius]
+            kept += [p for p in pts if pf.island_radius(self._vec(p)) in keep]
             if len(kept) >= n:
                 return np.asarray(kept[:n], dtype=np.float64).reshape(-1, 3)
-        raise SimulatorError(f"scene '{self.scene.scene_id}': could not sample {n} points on the main island")
+        raise SimulatorError(f"scene '{self.scene.scene_id}': could not sample {n} points on the kept islands")
 
     def _random_points(self, n: int) -> np.ndarray:
         """(n, 3) points from habitat's sampler (uniform over the navmesh area, Detour's rule)."""
@@ -210,18 +225,45 @@ class HabitatSimulator(Simulator):
             raise SimulatorError(f"scene '{self.scene.scene_id}': the navmesh has no navigable area to sample")
         return pts
 
-    def _main_island_radius(self) -> float:
-        """island_radius of the largest island by area. habitat 0.2.2's pathfinder numbers no
-        islands but gives each one's radius (`island_radius`, the same for every point of an
-        island), so islands are told apart by it; their areas are counted from 2000 uniform
-        samples drawn from a fixed seed (the answer is a property of the scene)."""
-        if self._main_radius is None:
+    def _island_survey(self) -> "_IslandSurvey":
+        """Which navmesh islands count, the builtin grid's rule: islands mostly open to the sky
+        (the top of a ceiling slab, ground outside the building) are dropped when some island is
+        mostly roofed; the main island is the largest kept one.
+
+        habitat 0.2.2's pathfinder numbers no islands but gives each one's radius (`island_radius`,
+        the same for every point of an island), so islands are told apart by it. Areas and roofs
+        are counted on uniform samples (one per cell_size^2, 2,000 to 20,000) from a fixed seed,
+        so the answer is a property of the scene; a sample is roofed when a ray straight up from
+        it hits the collision mesh."""
+        if self._islands is None:
             pf = self._sim.pathfinder
             pf.seed(0)
-            radii = np.array([pf.island_radius(self._vec(p)) for p in self._random_points(2000)])
-            values, counts = np.unique(radii, return_counts=True)
-            self._main_radius = float(values[np.argmax(counts)])
-        return self._main_radius
+            n = int(np.clip(pf.navigable_area / self.nav.cell_size**2, 2000, 20000))
+            pts = self._random_points(n)
+            radii = np.array([pf.island_radius(self._vec(p)) for p in pts])
+            roofed = self._hits_above(pts)
+            values, inverse = np.unique(radii, return_inverse=True)
+            count = np.bincount(inverse, minlength=len(values))
+            roofed_share = np.bincount(inverse, weights=roofed, minlength=len(values)) / count
+            kept = roofed_share >= 0.5 if (roofed_share >= 0.5).any() else np.ones(len(values), bool)
+            main = float(values[kept][np.argmax(count[kept])])
+            in_kept = kept[inverse]
+            self._islands = _IslandSurvey({float(v) for v in values[kept]}, main, pts[in_kept],
+                                          float(pf.navigable_area) / n)
+            if not kept.all():
+                log.debug("scene '%s': dropped %d unroofed navmesh island(s)", self.scene.scene_id, int((~kept).sum()))
+        return self._islands
+
+    def _hits_above(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: a ray straight up from each point hits the scene geometry."""
+        from embreex import mesh_construction, rtcore_scene
+
+        vertices, faces = self.collision_mesh()
+        scene = rtcore_scene.EmbreeScene()
+        mesh_construction.TriangleMesh(scene, vertices, faces)
+        origins = np.ascontiguousarray(points + [0.0, 0.05, 0.0], dtype=np.float32)
+        up = np.ascontiguousarray(np.broadcast_to([0.0, 1.0, 0.0], origins.shape), dtype=np.float32)
+        return np.asarray(scene.run(origins, up)) >= 0
 
     def snap(self, point: np.ndarray) -> np.ndarray:
         return np.asarray(self._sim.pathfinder.snap_point(self._vec(point)), dtype=np.float64)
@@ -251,33 +293,12 @@ class HabitatSimulator(Simulator):
         return float(self.snap(point)[1])
 
     def floor_heights(self) -> np.ndarray:
-        """datagen.sim.floors.floor_levels over the navmesh: points spread uniformly over its
-        triangles (one per cell_size^2 of horizontal area, as the builtin grid's cells, from a
-        fixed seed, so the floors are a property of the scene alone)."""
+        """datagen.sim.floors.floor_levels over the kept islands' area, from the island survey's
+        uniform samples (each stands for navigable_area / n square metres)."""
         if self._floor_heights is None:
-            tri = self._navmesh_triangles()
-            e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-            horizontal = 0.5 * np.abs(e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2])  # area projected on XZ
-            total = float(horizontal.sum())
-            if total <= 0:
-                self._floor_heights = np.zeros(0)
-                return self._floor_heights.copy()
-            n = int(np.clip(total / self.nav.cell_size**2, 1000, 200_000))
-            rng = np.random.default_rng(0)
-            pick = rng.choice(len(tri), size=n, p=horizontal / total)
-            a, b = rng.random(n), rng.random(n)
-            flip = a + b > 1
-            a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
-            y = tri[pick, 0, 1] + a * e1[pick, 1] + b * e2[pick, 1]
-            self._floor_heights = floor_levels(y, total / n, self.nav.agent_height)
+            survey = self._island_survey()
+            self._floor_heights = floor_levels(survey.points[:, 1], survey.area_per_point, self.nav.agent_height)
         return self._floor_heights.copy()
-
-    def _navmesh_triangles(self) -> np.ndarray:
-        """(T, 3, 3) triangles of habitat's navmesh (its polygons triangulated)."""
-        pf = self._sim.pathfinder
-        verts = np.asarray(pf.build_navmesh_vertices(), dtype=np.float64).reshape(-1, 3)
-        idx = np.asarray(pf.build_navmesh_vertex_indices(), dtype=np.int64).reshape(-1, 3)
-        return verts[idx]
 
     def collision_mesh(self) -> tuple[np.ndarray, np.ndarray]:
         """The scene file's triangles (habitat keeps its render geometry on the GPU side)."""
@@ -288,36 +309,20 @@ class HabitatSimulator(Simulator):
                 raise SimulatorError(f"scene '{self.scene.scene_id}': {exc}") from exc
         return self._collision
 
-    # ---- rooms (from habitat's semantic scene) ----
-    def _region_index(self):
-        """(object centres (N, 3), their region ids (N,)) from the semantic scene, built once."""
-        if self._regions is None:
-            centres, ids = [], []
-            semantic = getattr(self._sim, "semantic_scene", None)
-            for obj in (getattr(semantic, "objects", None) or []):
-                region = getattr(obj, "region", None) if obj is not None else None
-                if region is None:
-                    continue
-                m = re.search(r"(\d+)$", str(region.id))
-                if m is None:
-                    continue
-                centres.append(np.asarray(obj.aabb.center, dtype=np.float64))
-                ids.append(int(m.group(1)))
-            self._regions = (np.array(centres).reshape(-1, 3), np.array(ids, dtype=np.int64))
-        return self._regions
-
+    # ---- rooms (from the scene's semantic files, as the builtin backend) ----
     def region_of(self, point: np.ndarray) -> int:
-        """Region of the nearest annotated object on the same floor (|dy| < 1.5 m), as HM3D has
-        objects labelled with rooms but no room outlines; -1 without annotations."""
-        centres, ids = self._region_index()
-        if len(ids) == 0:
+        """datagen.scenes.semantic.RegionLookup over the scene's .semantic.glb/.txt (the same
+        answer as the builtin backend's; habitat's own semantic scene needs a dataset config with
+        a semantic descriptor, which procedural scenes do not have); -1 without annotations."""
+        if not self._regions_loaded:
+            self._regions_loaded = True
+            if self.scene.semantic_txt_path is not None and self.scene.semantic_mesh_path is not None:
+                from ..scenes.semantic import RegionLookup
+
+                self._regions = RegionLookup.from_scene(self.scene)
+        if self._regions is None:
             return -1
-        p = np.asarray(point, dtype=np.float64)
-        same_floor = np.abs(centres[:, 1] - p[1]) < 1.5
-        if not same_floor.any():
-            return -1
-        d = np.linalg.norm((centres[same_floor] - p)[:, [0, 2]], axis=1)
-        return int(ids[same_floor][np.argmin(d)])
+        return int(self._regions.region_of(np.asarray(point, dtype=np.float64)))
 
     # ---- rendering ----
     def render(self, K: np.ndarray, width: int, height: int, cam2world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
