@@ -39,8 +39,9 @@ HM3D_SETTINGS = ["sim.agent_radius=0.1", "start_goal.max_geodesic_m=0.0", "start
                  "trajectory.look_around_every_m=8.0"]
 # the behaviour before issue 14: independent per-keyframe perturbation draws, the shortest path
 # as the planner gives it, no image checks, single start/goal pairs
-BEFORE = ["perturb.mode=independent", "trajectory.path_shaping=false", "perturb.min_median_depth_m=0.0",
-          "perturb.max_near_share=1.0", "perturb.min_grey_std=0.0", "start_goal.chain_goals=0"]
+BEFORE = ["perturb.mode=independent", "trajectory.path_shaping=false", "trajectory.max_yaw_deg_per_m=90.0",
+          "trajectory.heading_smoothing_m=0.5", "perturb.min_median_depth_m=0.0",
+          "perturb.max_near_share=1.0", "perturb.min_grey_std=0.0", "start_goal.min_regions=0"]
 NEAR_CLEARANCE_M = 0.3
 
 
@@ -89,13 +90,14 @@ def main() -> int:
     ap.add_argument("--variants", nargs="+", default=["procedural", "hm3d_settings"])
     ap.add_argument("--only", choices=["before", "after"], help="measure one side only")
     ap.add_argument("--keep", help="keep the generated datasets in this folder")
+    ap.add_argument("--set", nargs="*", default=[], help="extra config overrides for both sides (key=value)")
     args = ap.parse_args()
     tmp = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_quality_"))
     results = {}
     try:
         cache = tmp / "scenes"
         for variant in args.variants:
-            base = [f"render.width={args.width}", f"render.height={args.height}"]
+            base = [f"render.width={args.width}", f"render.height={args.height}", *args.set]
             base += HM3D_SETTINGS if variant == "hm3d_settings" else []
             for side in (["before", "after"] if args.only is None else [args.only]):
                 overrides = base + (BEFORE if side == "before" else [])

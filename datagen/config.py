@@ -63,6 +63,9 @@ class StartGoalConfig:
     then cannot give a pair and are skipped with that reason);
     floor_change_fraction: otherwise, this share of each multi-floor scene's trajectories must
     change floor (trajectory k does when floor((k + 1) f) > floor(k f): exact and deterministic).
+    min_regions > 0 (datagen.route): after the pair's path, further goals are chained on (up to
+    max_extra_goals legs, each leg_min_geodesic_m to leg_max_geodesic_m, to a region not yet
+    visited, on any floor) until the route has visited min_regions regions; 0 = one pair.
     """
 
     min_geodesic_m: float = 10.0
@@ -72,6 +75,10 @@ class StartGoalConfig:
     floor_change_fraction: float = 0.0
     candidates: int = 400
     max_tries: int = 200
+    min_regions: int = 0
+    max_extra_goals: int = 3
+    leg_min_geodesic_m: float = 3.0
+    leg_max_geodesic_m: float = 10.0
 
 
 @dataclass
@@ -86,6 +93,8 @@ class TrajectoryConfig:
     look_around_every_m metres (0 = never) the camera stops and sweeps its heading by up to
     look_around_yaw_deg and back, look_around_step_deg per dense pose, towards the side with free
     space and only as far as look_around_min_free_m of it stays in front of the camera.
+    Where the view along the path would meet a wall nearer than avoid_wall_view_m (0 = off), the
+    heading turns up to 30 degrees towards the freer side (both need path_shaping).
     Keyframes: a new keyframe when the camera moved keyframe_translation_m (tau) or turned
     keyframe_rotation_deg since the last one.
     Path shaping (datagen.path_shaping, before any of this): the planner's shortest path is
@@ -110,6 +119,7 @@ class TrajectoryConfig:
     look_around_yaw_deg: float = 60.0
     look_around_step_deg: float = 2.0
     look_around_min_free_m: float = 1.0
+    avoid_wall_view_m: float = 0.8
     keyframe_translation_m: float = 0.1
     keyframe_rotation_deg: float = 10.0
     path_shaping: bool = True

@@ -75,13 +75,14 @@ class WallDistance:
         return self.ray_distances(points).min(axis=1) * self.cos_gap
 
     def free_view(self, point: np.ndarray, direction_xz: np.ndarray, height: float,
-                  spread_deg: tuple = (-30.0, 0.0, 30.0)) -> float:
+                  spread_deg: tuple = (-40.0, -20.0, 0.0, 20.0, 40.0)) -> float:
         """Free distance in front of a camera at `height` above the floor point looking along a
-        horizontal direction: the nearest hit of horizontal rays at `spread_deg` about it (the
-        middle of a 90 degree field of view and either side)."""
+        horizontal direction: the nearest hit of horizontal rays at `spread_deg` about it (across
+        a 90 degree field of view)."""
         return self.free_view_from(np.asarray(point, float) + [0.0, height, 0.0], direction_xz, spread_deg)
 
-    def free_view_from(self, origin: np.ndarray, direction_xz: np.ndarray, spread_deg: tuple = (-30.0, 0.0, 30.0)) -> float:
+    def free_view_from(self, origin: np.ndarray, direction_xz: np.ndarray,
+                       spread_deg: tuple = (-40.0, -20.0, 0.0, 20.0, 40.0)) -> float:
         """As free_view, from a camera centre `origin` (3,)."""
         d = np.asarray(direction_xz, float)
         base = np.arctan2(d[0], d[1])  # yaw: 0 along +z, positive towards +x

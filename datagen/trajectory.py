@@ -103,9 +103,10 @@ def plan_camera_trajectory(waypoints: np.ndarray, cfg: TrajectoryConfig, rng: np
     """Dense camera poses along floor-level `waypoints` (M, 3) (see the module docstring).
 
     free_view(eye (3,), yaw) -> metres of free space in front of a level camera at `eye` looking
-    at heading `yaw` (radians): with it, look-around sweeps turn towards open space and only as
-    far as cfg.look_around_min_free_m stays free (none where no side is open); without it they
-    ignore the scene."""
+    at heading `yaw` (radians): with it, the heading turns away (up to 30 degrees) from walls
+    nearer than cfg.avoid_wall_view_m, and look-around sweeps turn towards open space and only as
+    far as cfg.look_around_min_free_m stays free (none where no side is open); without it the
+    camera ignores the scene."""
     step = cfg.step_m
     floor, s = resample_polyline(waypoints, step)
     n = len(floor)
@@ -129,6 +130,8 @@ def plan_camera_trajectory(waypoints: np.ndarray, cfg: TrajectoryConfig, rng: np
         idx[idx < 0] = np.argmax(valid)
         target = target[idx]
     target = np.unwrap(target)
+    if free_view is not None and cfg.avoid_wall_view_m > 0:
+        target = target + _open_view_offsets(eye, target, free_view, cfg, step)
     target = gaussian_filter1d(target, max(cfg.heading_smoothing_m / step, 0.5), mode="nearest")
     yaw = _rate_limit(target, np.radians(cfg.max_yaw_deg_per_m) * step)
 
@@ -147,6 +150,35 @@ def plan_camera_trajectory(waypoints: np.ndarray, cfg: TrajectoryConfig, rng: np
     T[:, :3, :3] = look_rotation(yaw, pitch, roll)
     T[:, :3, 3] = eye
     return CameraTrajectory(T, floor, s, look)
+
+
+_VIEW_OFFSETS_DEG = (0.0, -10.0, 10.0, -20.0, 20.0, -30.0, 30.0)
+
+
+def _open_view_offsets(eye: np.ndarray, target: np.ndarray, free_view, cfg: TrajectoryConfig, step: float) -> np.ndarray:
+    """Heading offsets (radians, per dense pose) that turn the view away from a wall closer than
+    cfg.avoid_wall_view_m: where the view along the path is that close (passing a door at an
+    angle, turning round a wall end), the smallest offset of up to 30 degrees whose view is
+    free enough (or the freest one). Evaluated every 0.1 m of path and interpolated; smoothed
+    and rate-limited with the heading afterwards."""
+    n = len(target)
+    every = max(1, int(round(0.1 / step)))
+    at = np.unique(np.append(np.arange(0, n, every), n - 1))
+    off = np.zeros(len(at))
+    for k, i in enumerate(at):
+        ahead = free_view(eye[i], target[i])
+        if ahead >= cfg.avoid_wall_view_m:
+            continue
+        best = (ahead, 0.0)  # an offset only where it is freer
+        for d in _VIEW_OFFSETS_DEG[1:]:
+            f = free_view(eye[i], target[i] + np.radians(d))
+            if f >= cfg.avoid_wall_view_m:
+                best = (np.inf, d)
+                break
+            if f > best[0]:
+                best = (f, d)
+        off[k] = np.radians(best[1])
+    return np.interp(np.arange(n), at, off)
 
 
 def _sweep_amplitude(amp: float, eye: np.ndarray, yaw0: float, free_view, min_free_m: float, step_deg: float) -> float:

@@ -156,7 +156,8 @@ def test_look_around_turns_towards_open_space_only_as_far_as_it_stays_free():
         return (0.6 - eye[0]) / s if s > 1e-12 else np.inf
 
     way = np.array([[0, 0, 0], [0, 0, 30]], float)
-    cfg = _cfg(look_around_every_m=2.0, look_around_yaw_deg=80.0, look_around_min_free_m=1.0, height_jitter_m=0.0)
+    cfg = _cfg(look_around_every_m=2.0, look_around_yaw_deg=80.0, look_around_min_free_m=1.0, height_jitter_m=0.0,
+               avoid_wall_view_m=0.0)  # the walking heading ignores the wall here (tested below)
     blind = plan_camera_trajectory(way, cfg, np.random.default_rng(2))
     aware = plan_camera_trajectory(way, cfg, np.random.default_rng(2), free_view=free_view)
 
@@ -175,3 +176,25 @@ def test_look_around_turns_towards_open_space_only_as_far_as_it_stays_free():
     # a corridor with no free side: no sweeps at all
     boxed = plan_camera_trajectory(way, cfg, np.random.default_rng(2), free_view=lambda eye, yaw: 0.5)
     assert not boxed.look_around.any() and np.allclose(boxed.cam2world, blind.cam2world[~blind.look_around])
+
+
+def test_heading_turns_away_from_a_near_wall_view():
+    # walking straight at a heading of 20 degrees; views turned more than 15 degrees towards +x
+    # meet a wall 0.6 m away (a stylised door jamb), the others are free
+    def free_view(eye, yaw):
+        return 0.6 if yaw > np.radians(15.0) else np.inf
+
+    yaw_path = np.radians(20.0)
+    way = np.array([[0, 0, 0], [10 * np.sin(yaw_path), 0, 10 * np.cos(yaw_path)]])
+    cfg = _cfg(avoid_wall_view_m=0.8, pitch_jitter_deg=0.0)
+    blind = _yaw(plan_camera_trajectory(way, cfg, np.random.default_rng(0)).cam2world)
+    aware = _yaw(plan_camera_trajectory(way, cfg, np.random.default_rng(0), free_view=free_view).cam2world)
+    mid = slice(len(blind) // 4, 3 * len(blind) // 4)
+    assert np.allclose(np.degrees(blind[mid]), 20.0, atol=0.5)
+    # the smallest offset that frees the view: -10 degrees
+    assert np.allclose(np.degrees(aware[mid]), 10.0, atol=0.5)
+    assert all(free_view(None, y) >= 0.8 for y in aware[mid])
+    # off: the scene is ignored
+    off = _yaw(plan_camera_trajectory(way, _cfg(avoid_wall_view_m=0.0, pitch_jitter_deg=0.0), np.random.default_rng(0),
+                                      free_view=free_view).cam2world)
+    assert np.allclose(off, blind)

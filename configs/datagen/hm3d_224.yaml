@@ -22,14 +22,21 @@ start_goal:
   floor_change_fraction: 0.3   # part of the multi-floor scenes' trajectories take the stairs
   candidates: 1000
   max_tries: 400
+  min_regions: 4               # chain further goals on until the route crossed 4 rooms (datagen.route)
+  max_extra_goals: 3
+  leg_min_geodesic_m: 3.0
+  leg_max_geodesic_m: 15.0
 trajectory:
   step_m: 0.02
   camera_height_m: 1.4
   height_jitter_m: 0.05
+  max_yaw_deg_per_m: 60.0     # heading rate limit: at most 6 degrees per tau while walking
+  heading_smoothing_m: 1.0
   look_around_every_m: 8.0
   keyframe_translation_m: 0.1
   keyframe_rotation_deg: 10.0
   look_around_min_free_m: 1.0  # sweeps turn towards open space, only as far as 1 m stays free
+  avoid_wall_view_m: 0.8       # turn the view up to 30 deg away from a wall nearer than this
   path_shaping: true           # datagen.path_shaping: walk like a person, not along the walls
   path_clearance_m: 0.4        # keep this far from walls/furniture where the space allows
   end_free_view_m: 1.0         # the last view has this much free space ahead (end cut back ...)
