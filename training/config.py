@@ -84,6 +84,7 @@ class TrainConfig:
     save_every: int = 1000         # steps between checkpoints (and one at the end)
     eval_every: int = 0            # steps between validations (0 = only at the end); needs val.sources
     init: str = ""                 # checkpoint loaded with slamformer.load_pretrained ("" = random init)
+    init_required: bool = False    # configs that fine-tune a published model refuse to start from random
     mixed_precision: str = ""      # "" = accelerate's setting (launch flag / config), else no / bf16 / fp16
     max_consecutive_skips: int = 5  # non-finite steps in a row before the run stops
     find_unused_parameters: bool = False  # DDP; needed only if some trainable parameter gets no gradient
@@ -106,6 +107,9 @@ def check_train_config(cfg: TrainConfig) -> None:
 
     if not cfg.out:
         bad("out", "the run folder must be set")
+    if cfg.init_required and not cfg.init:
+        bad("init", "this config starts from a published or own checkpoint: set init=PATH "
+                    "(SLAM-Former .pth, Pi3 model.safetensors, or a run's model.safetensors)")
     if cfg.model.size not in (*SIZES, "auto"):
         bad("model.size", f"{cfg.model.size!r} is not one of {list(SIZES) + ['auto']}")
     if cfg.model.size == "auto" and not cfg.init:

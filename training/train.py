@@ -227,10 +227,10 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
 
     from slamformer.checkpoint import save_model
     from training.curves import write_loss_curve
-    from training.data import build_train_loader, index_sources
+    from training.data import build_train_loader, check_sources, index_sources
     from training.losses import MODE_NAMES, three_mode_loss
     from training.step import ThreeModeStep, learning_rate, param_groups
-    from training.validation import build_val_loader, slam_validation, validate
+    from training.validation import build_val_loader, slam_validation, val_data_config, validate
 
     check_train_config(cfg)
     out = Path(cfg.out)
@@ -269,6 +269,11 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
              accelerator.mixed_precision)
 
     # ------------------------------------------------------------ data
+    # Up front (manifests, tar indexes, one decode per folder), not hours in when a bad frame is drawn.
+    report = check_sources(cfg.data)
+    log.info("data check: %s", report.summary())
+    if cfg.val.sources:
+        check_sources(val_data_config(cfg))
     records = index_sources(cfg.data)
     log.info("data: %s", ", ".join(f"{s.name} ({len(r)} sequences)" for s, r in zip(cfg.data.sources, records)))
 
@@ -358,6 +363,8 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
                 t_wait = time.perf_counter()
                 batch = to_device(next(batches), accelerator.device)
                 window["wait"] += time.perf_counter() - t_wait
+                if "bad_frames" in batch:  # frames replaced because they did not decode (data.skip_bad_frames)
+                    window["bad_frames"] = window.get("bad_frames", 0) + int(batch["bad_frames"].sum())
                 state.micro_batches_in_epoch += 1
                 with accelerator.accumulate(step_module):
                     outputs = step_module(batch["images"])
@@ -416,7 +423,7 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
                           "grad_norm": window["grad_norm"] / max(window["updates"], 1),
                           "samples_per_s": window["samples"] / elapsed, "frames_per_s": window["samples"] * views / elapsed,
                           "data_wait_share": window["wait"] / elapsed, "peak_memory_mb": peak_memory_mb(accelerator.device),
-                          "skipped_steps": state.skipped_steps}
+                          "skipped_steps": state.skipped_steps, "bad_frames": window.get("bad_frames", 0)}
                 metrics.write(record)
                 if cfg.logging.tensorboard:
                     accelerator.log({k: v for k, v in record.items() if k != "kind"}, step=state.step)
@@ -476,6 +483,7 @@ def main(argv: list[str] | None = None) -> None:
     # Other processes log warnings only (every message would appear once per process).
     setup_logging(args.quiet or rank != 0, args.verbose and rank == 0)
     from slamformer.checkpoint import CheckpointError
+    from training.data.reader import BadFrameLimit
 
     try:
         cfg = load_config(TrainConfig, args.config, args.overrides)
@@ -483,7 +491,7 @@ def main(argv: list[str] | None = None) -> None:
     except (ConfigError, CheckpointError) as exc:
         print(f"train: {exc}", file=sys.stderr)
         sys.exit(2)
-    except TrainingError as exc:
+    except (TrainingError, BadFrameLimit) as exc:
         print(f"train: {exc}", file=sys.stderr)
         sys.exit(1)
     except KeyboardInterrupt:

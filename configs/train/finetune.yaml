@@ -6,7 +6,8 @@
 #   python -m training.train --config configs/train/finetune.yaml data_root=/data init=/runs/paper/model.safetensors out=/runs/ft
 out: outputs/train/finetune
 data_root: /data
-init: ???
+init: ""                     # required: set init=PATH
+init_required: true
 seed: 0
 max_steps: 2000
 batch_size: 1

@@ -7,7 +7,8 @@
 #       data_root=/data init=/weights/slamformer/V1.1.pth out=/runs/hm3d_long
 out: outputs/train/hm3d_long
 data_root: /data
-init: ???
+init: ""                     # required: set init=PATH
+init_required: true
 seed: 0
 epochs: 3
 batch_size: 1

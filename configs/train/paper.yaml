@@ -10,7 +10,8 @@
 # into ${data_root}/<name>.
 out: outputs/train/paper
 data_root: /data
-init: ???
+init: ""                     # required: set init=PATH
+init_required: true
 seed: 0
 epochs: 10
 batch_size: 1
