@@ -18,6 +18,8 @@ _LAZY = {
     "Frontend": "slamformer.streaming",
     "Backend": "slamformer.streaming",
     "KVCache": "slamformer.streaming",
+    "SLAM": "slamformer.slam",
+    "save_model": "slamformer.checkpoint",
 }
 
 
