@@ -24,6 +24,12 @@ class ScenesConfig:
     hm3d: root is the folder holding the HM3D release, split "train" | "val" | ...;
       semantic_only keeps scenes with semantic annotations (the paper's 216-scene subset).
     limit: use only the first `limit` scenes of the (sorted) list; 0 = all.
+    Generated data is metric (the manifest's `metric: true`) for both sources, by decision: HM3D
+    meshes are in metres (glTF) and depth and poses are rendered from them, so nothing makes the
+    scale uncertain. The published loader marks HM3D `not metric`, but there `is_metric` only
+    feeds a log line (reference/OFFICIAL_TRAINING.md 2.6, mytrain.py:525) and its HM3D frames
+    were the authors' own renders; a training config can still override it per source
+    (training.data: `metric`).
     """
 
     source: str = "procedural"

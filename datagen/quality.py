@@ -66,18 +66,29 @@ class SequenceQuality:
     extra: dict = field(default_factory=dict)  # what the manifest records about rejections
 
 
-def sequence_quality(dataset: Path, seq: dict) -> SequenceQuality:
-    frames = []
+def sequence_quality(dataset: Path, seq: dict, max_image_frames: int = 0) -> SequenceQuality:
+    """The numbers of one sequence. Poses come from every frame; images are decoded for all of
+    them, or for `max_image_frames` evenly spaced ones (> 0) where a summary need not read a
+    whole long dataset."""
+    n = int(seq["num_frames"])
+    picked = None if max_image_frames <= 0 else \
+        set(np.linspace(0, max(n - 1, 0), min(max_image_frames, n)).round().astype(int).tolist())
+    infos, images = [], []
     for raw in iter_shard(Path(dataset) / SHARD_DIR / seq["shard"]):
         sid, idx = split_key(raw["__key__"])
-        if sid == seq["id"]:
-            frames.append((idx, decode_sample(raw)))
-    frames.sort(key=lambda f: f[0])
-    stats = np.array([frame_depth_stats(f.depth_m) for _, f in frames]).reshape(-1, 3)
-    greys = np.array([grey_std(f.rgb) for _, f in frames])
-    T = np.array([f.cam2world for _, f in frames]).reshape(-1, 4, 4)
-    planned = np.array([np.asarray(f.info.get("planned_cam2world", f.cam2world), float) for _, f in frames]).reshape(-1, 4, 4)
-    look = np.array([bool(f.info.get("look_around", False)) for _, f in frames])
+        if sid != seq["id"]:
+            continue
+        infos.append((idx, json.loads(raw["json"])))
+        if picked is None or idx in picked:
+            f = decode_sample(raw)
+            images.append((idx, frame_depth_stats(f.depth_m), grey_std(f.rgb)))
+    infos.sort(key=lambda f: f[0])
+    images.sort(key=lambda f: f[0])
+    stats = np.array([st for _, st, _ in images]).reshape(-1, 3)
+    greys = np.array([g for _, _, g in images])
+    T = np.array([np.asarray(i["cam2world"], float) for _, i in infos]).reshape(-1, 4, 4)
+    planned = np.array([np.asarray(i.get("planned_cam2world", i["cam2world"]), float) for _, i in infos]).reshape(-1, 4, 4)
+    look = np.array([bool(i.get("look_around", False)) for _, i in infos])
     if len(T) >= 2:
         rot, step, back = pair_motion(T, planned)
         walking = ~look[:-1] & ~look[1:]
@@ -138,7 +149,7 @@ def summarize_quality(seqs: list[SequenceQuality]) -> dict:
 def format_quality(summary: dict) -> str:
     r, s = summary["walk_rotation_deg"], summary["walk_step_m"]
     lines = [
-        f"keyframes {summary['keyframes']} in {summary['sequences']} sequences",
+        f"keyframes with images checked: {summary['keyframes']} in {summary['sequences']} sequences",
         f"median depth < 0.5 m: {100 * summary['median_depth_under_0.5m_share']:.1f} % of keyframes; "
         f">= 25 % of pixels nearer than 0.5 m: {100 * summary['quarter_pixels_under_0.5m_share']:.1f} %; "
         f"blank (grey std < {BLANK_GREY_STD:g}): {summary['blank_frames']}",
@@ -169,8 +180,8 @@ def plot_quality(seqs: list[SequenceQuality], out_path) -> None:
     panels = [("median depth (m)", np.nan_to_num(cat("median_depth_m")), NEAR_M),
               ("share of pixels < 0.5 m", cat("near_share"), NEAR_SHARE),
               ("grey-level std", cat("grey_std"), BLANK_GREY_STD),
-              ("walking: rotation between keyframes (deg)", cat("walk_rotation_deg"), None),
-              ("walking: step between keyframes (m)", cat("walk_step_m"), None),
+              ("walking: rotation between keyframes (deg, > 20 at 20)", np.minimum(cat("walk_rotation_deg"), 20.0), 6.0),
+              ("walking: step between keyframes (m, > 0.3 at 0.3)", np.minimum(cat("walk_step_m"), 0.3), None),
               ("regions per sequence", np.array([s.regions for s in seqs], float), None)]
     fig, axes = plt.subplots(2, 3, figsize=(13, 6.5))
     for ax, (title, values, mark) in zip(axes.ravel(), panels):
