@@ -582,6 +582,31 @@ def test_builtin_mipmaps_filter_distant_texture(tmp_path):
     assert aliased.astype(float).std() > 25 and np.ptp(aliased) > 150  # moire between black and white
 
 
+@pytest.mark.parametrize("scene", ["box_room", "two_rooms", "platform_room"])
+def test_builtin_rasteriser_matches_ray_casting(scene, request):
+    """The z-buffer rasteriser (the builtin default for small meshes) finds the surfaces Embree's
+    rays find: the same depth to float32 rounding and the same colours, except where a pixel
+    centre lies on an edge between two triangles; cameras inside the rooms, so triangles reach
+    behind the camera; skew, fx != fy and an off-centre principal point."""
+    from datagen.sim.raycast import RayCaster
+    from datagen.sim.render_mesh import load_render_mesh
+
+    mesh = load_render_mesh(request.getfixturevalue(scene)[0].mesh_path)
+    raster, rays = RayCaster(mesh, engine="raster"), RayCaster(mesh, engine="packets")
+    K = np.array([[150.0, 2.5, 80.3], [0.0, 140.0, 61.7], [0.0, 0.0, 1.0]])
+    rng = np.random.default_rng(11)
+    poses = _random_room_poses(4, rng) + [look_at([0.0, 1.2, 0.0], [0.0, -5.0, 0.1])]  # floor under the camera
+    for cam2world in poses:
+        rgb_r, depth_r = raster.render(K, 161, 121, cam2world)
+        rgb_e, depth_e = rays.render(K, 161, 121, cam2world)
+        same = np.abs(depth_r - depth_e) <= 1e-5 * np.maximum(depth_e, 1.0)
+        assert same.mean() > 0.999
+        assert ((depth_r > 0) == (depth_e > 0)).mean() > 0.999
+        assert np.abs(rgb_r.astype(int) - rgb_e.astype(int))[same].mean() < 0.5
+    raster.close()
+    rays.close()
+
+
 def test_builtin_ray_engines_agree(box_room):
     """Embree 4 packets (the default) and embreex's single rays find the same surfaces: depth
     equal to float32 rounding except where a ray grazes an edge between two parts."""

@@ -10,8 +10,11 @@ Why this design (see reference/RENDERING.md, measured on the 2-core target machi
   one fused nogil numba kernel.
 - Ray directions are rotated inside a numba kernel rather than with a numpy matmul: a small
   BLAS call wakes OpenBLAS worker threads that then spin on the other core.
-- Camera rays are coherent: by default they are traced in 4x2-pixel packets through Embree 4's
-  C API (datagen.sim.embree4, ~1.5x faster); embreex's single-ray `run` is the fallback.
+- Camera rays are coherent: on large meshes they are traced in 4x2-pixel packets through
+  Embree 4's C API (datagen.sim.embree4, ~1.5x faster than single rays); embreex's single-ray
+  `run` is the fallback. Small meshes (procedural scenes) are rasterised instead
+  (datagen.sim.raster: the same rays, depths and barycentrics from a z-buffer, 1.5-2x faster
+  there than the packets).
 - Threads split the image into row bands (both Embree and the kernels drop the GIL). For the
   highest throughput run one single-threaded renderer per process instead.
 """
@@ -25,7 +28,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numba
 import numpy as np
 
-from . import embree4
+from . import embree4, raster
 from .camera import check_intrinsics, check_pose
 from .render_mesh import KIND_TEXTURE, KIND_VERTEX_COLOR, RenderMesh
 
@@ -156,21 +159,30 @@ def _shade(prim, bu, bv, tfar, dirs, normals, pixel_angle, faces, vertex_colors,
 
 assert KIND_TEXTURE == 1 and KIND_VERTEX_COLOR == 2  # the kernel's literal branches
 
+# Up to this many triangles, rasterising is faster than ray casting (measured on the 2-core
+# target machine, benchmarks/render.py): its cost grows with the triangles' screen area, a
+# ray caster's with the pixel count times a BVH traversal that hardly shrinks with the mesh.
+RASTER_MAX_FACES = 20_000
+
 
 class RayCaster:
     """Renders a RenderMesh: `rgb, depth = caster.render(K, width, height, cam2world)`.
 
     threads: row bands rendered in parallel (1 = the calling thread only).
     mipmaps: pick the texture level from the pixel footprint (False: always full resolution).
-    engine: "packets" (Embree 4 ray packets), "embreex" (single rays) or "auto" (packets where
-    the Embree 4 library is found).
+    engine: "raster" (z-buffer rasterisation of the same rays, datagen.sim.raster), "packets"
+    (Embree 4 ray packets), "embreex" (single rays) or "auto" (raster up to RASTER_MAX_FACES
+    triangles, else packets where the Embree 4 library is found).
     """
 
     def __init__(self, mesh: RenderMesh, threads: int = 1, mipmaps: bool = True, engine: str = "auto"):
-        if engine not in ("auto", "packets", "embreex"):
-            raise ValueError(f"unknown ray engine '{engine}'; choose auto, packets or embreex")
+        if engine not in ("auto", "raster", "packets", "embreex"):
+            raise ValueError(f"unknown ray engine '{engine}'; choose auto, raster, packets or embreex")
         if engine == "auto":
-            engine = "packets" if embree4.available() else "embreex"
+            if mesh.num_faces <= RASTER_MAX_FACES:
+                engine = "raster"
+            else:
+                engine = "packets" if embree4.available() else "embreex"
         self.mesh = mesh
         self.engine = engine
         self.threads = max(1, int(threads))
@@ -178,7 +190,7 @@ class RayCaster:
         self._scene = self._geometry = self._packets = None
         if engine == "packets":
             self._packets = embree4.PacketScene(mesh.vertices, mesh.faces)
-        else:
+        elif engine == "embreex":
             from embreex import mesh_construction, rtcore_scene
 
             # robust=False: about 5-10 % faster; primary rays from inside a room rarely graze
@@ -204,7 +216,12 @@ class RayCaster:
     def _render_band(self, band, row0, row1, width, K, cam2world, rgb, depth):
         buf = self._band_buffers(band, row1 - row0, width)
         dirs = buf["dirs"]
-        if self._packets is not None:
+        if self.engine == "raster":
+            raster.rasterize(self.mesh.vertices, self.mesh.faces, np.ascontiguousarray(cam2world[:3, :3]),
+                             np.ascontiguousarray(cam2world[:3, 3]), K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1],
+                             width, row0, row1, buf["primID"], buf["u"], buf["v"], buf["tfar"], buf["Ng"], dirs)
+            hit = buf
+        elif self._packets is not None:
             embree4.trace_camera(self._packets, K, width, row0, row1, cam2world[:3, :3], cam2world[:3, 3], buf)
             hit = buf
         else:
