@@ -5,6 +5,7 @@ user types (`python -m training.train`, `accelerate launch -m training.train`)."
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -221,3 +222,27 @@ def test_cli_errors_are_one_line_with_exit_2(tmp_path, dataset):
     assert r.returncode == 2 and "not a folder" in r.stderr
     r = run(train_cmd(cfg, "model.size=huge"))
     assert r.returncode == 2 and "model.size" in r.stderr
+
+
+def test_accumulation_bf16_and_checkpointing(tmp_path, overfit_dataset):
+    """optim.grad_accum=2 x batch 1 (accelerator.accumulate) gives the first-step gradients of
+    batch 2; bf16 autocast with gradient checkpointing trains with finite losses."""
+    data = {"sources": [{"name": "syn", "paths": [str(overfit_dataset)], "samples_per_epoch": 2, "num_views": 4,
+                         "max_interval": 1}],
+            "buckets": {"resolutions": [[56, 42]], "weights": [1.0], "zoom_px": 0}, "jitter": {"prob": 0.0}}
+    grads = {}
+    for name, extra in (("batch2", ["batch_size=2"]), ("accum2", ["optim.grad_accum=2"])):
+        cfg = write_config(tmp_path / name / "cfg.yaml", overfit_dataset, validation=False, max_steps=1, data=data)
+        r = run(train_cmd(cfg, "fault.save_first_step_grads=true", *extra))
+        assert r.returncode == 0, r.stderr[-3000:]
+        grads[name] = weights(tmp_path / name / "run" / "first_step_grads.safetensors")
+    total = torch.sqrt(sum((g ** 2).sum() for g in grads["batch2"].values()))
+    for k, g in grads["batch2"].items():
+        assert (grads["accum2"][k] - g).norm() <= 1e-3 * g.norm() + 1e-6 * total, k
+    cfg = write_config(tmp_path / "bf16" / "cfg.yaml", overfit_dataset, validation=False, max_steps=3, data=data)
+    r = run(train_cmd(cfg, "mixed_precision=bf16", "model.grad_checkpointing=true"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "mixed precision bf16" in run(train_cmd(cfg, "mixed_precision=bf16", "model.grad_checkpointing=true",
+                                                   quiet=False)).stderr
+    losses = [m["loss/total"] for m in metrics(tmp_path / "bf16" / "run")]
+    assert len(losses) == 3 and all(math.isfinite(x) for x in losses)
