@@ -279,3 +279,24 @@ def test_builtin_simulator_sees_closed_rooms(scenes):
                 rgb, depth = sim.render(K, 64, 48, cam2world)
                 assert (depth > 0).all(), (r["name"], yaw)
                 assert rgb.reshape(-1, 3).std(axis=0).max() > 2  # textured, not flat
+
+
+def test_texture_palettes_are_natural_and_keep_contrast():
+    """Interior colours: no saturated purple/magenta (the old random hues gave purple damask and
+    magenta tiles), saturation at most that of terracotta; patterns keep enough grey-level
+    contrast to be tracked. HSV from matplotlib, grey level as BT.601 luma."""
+    from matplotlib.colors import rgb_to_hsv
+
+    from datagen.scenes.textures import KINDS, make_texture
+
+    for kind in KINDS:
+        sat, purple, grey_std = [], [], []
+        for seed in range(12):
+            img = make_texture(kind, np.random.default_rng(seed), 64).astype(float) / 255
+            hsv = rgb_to_hsv(img)
+            sat.append(hsv[..., 1].mean())
+            purple.append(np.mean((hsv[..., 0] > 0.72) & (hsv[..., 0] < 0.95) & (hsv[..., 1] > 0.3)))
+            grey_std.append((255 * img @ [0.299, 0.587, 0.114]).std())
+        assert max(sat) < 0.6 and max(purple) < 0.01, kind
+        if kind in ("tiles", "wood", "wallpaper_stripes", "wallpaper_damask", "brick"):
+            assert np.mean(grey_std) > 12.0, (kind, np.mean(grey_std))
