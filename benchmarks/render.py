@@ -1,31 +1,33 @@
-"""Builtin-backend RGB + z-depth rendering speed (frames per second) on CPU.
+"""RGB + z-depth rendering speed of the builtin backend and habitat-sim, side by side.
 
-Scenes: a procedural multi-room scene (datagen.scenes.procedural), a 128k-triangle textured
-multi-room scene built here, and dense textured meshes of ~1 M and ~2 M triangles (tessellated
-rooms with many textured parts, like HM3D's glb release). Resolutions 224x224 and 518x392,
-random camera poses inside the rooms, an off-centre principal point with fx != fy.
+Both backends render the same scenes, poses and K in the same run, each in its own process with
+one thread (NUMBA_NUM_THREADS=1 and builtin render_threads=1; LP_NUM_THREADS=1 for habitat's
+llvmpipe), through `Simulator.render` (what datagen runs). Trials alternate between the
+backends (best of trials: other work on a shared machine only ever slows a run down), and each
+ratio divides two numbers measured here. Where habitat_sim does not import, only the builtin
+numbers are written and the ratios are missing (the run says so).
 
-Throughput is measured with both cores used as RENDERING.md recommends: P processes, each with
-its own single-threaded simulator, rendering their share of the frames at the same time
-(fps = all frames / wall time). One process alone is reported too.
+Scenes: procedural scenes (datagen.scenes.procedural: small, textured) and dense textured meshes
+of >= 1 M triangles built here (tessellated rooms with many textured parts, like HM3D's glb
+release). Resolutions 224x224 and 518x392; a centred square-pixel K (habitat renders no other
+without a crop), ~70 degree horizontal field of view. A few frames of both backends are also
+compared (median z-depth difference where both hit) so the ratio is known to compare the same
+work.
 
-Reference points (habitat-sim 0.2.2 on llvmpipe, same 2-core machine, RGB + depth):
-72 fps (224x224) and 36 fps (518x392) on a 128k-triangle scene; 7.0 and 6.6 fps on 2 M.
-Ratios are printed against the 128k reference for the procedural scene and against the 2 M
-reference for the dense meshes (no 1 M reference was measured: the 2 M one is the closest).
+    OPENBLAS_NUM_THREADS=1 python benchmarks/render.py [--frames 30] [--trials 3] [--sizes 1000000]
 
-    OPENBLAS_NUM_THREADS=1 python benchmarks/render.py [--frames 25] [--trials 5] [--processes 2]
-
-Writes benchmarks/results/render.json and render.md.
+Targets (issue 12): builtin >= 1.5x habitat-sim on the procedural scenes, >= 4x on meshes of
+1 M triangles or more. Writes benchmarks/results/render.json and render.md.
 """
 from __future__ import annotations
 
 import os
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # spinning BLAS threads steal the other core
+for _var in ("OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS", "LP_NUM_THREADS", "OMP_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # one thread each; spawned workers inherit it
 
 import argparse
-import dataclasses
+import importlib.util
 import logging
 import multiprocessing as mp
 import platform
@@ -45,10 +47,9 @@ from slamformer.core.logs import add_logging_args, setup_logging  # noqa: E402
 log = logging.getLogger("benchmarks.render")
 
 RESOLUTIONS = [(224, 224), (518, 392)]
-REFERENCE_FPS = {  # habitat-sim 0.2.2, llvmpipe, this machine
-    "128k": {"224x224": 72.0, "518x392": 36.0},
-    "2M": {"224x224": 7.0, "518x392": 6.6},
-}
+HFOV_DEG = 70.0
+PROCEDURAL_PRESETS = ["apartment", "house"]
+TARGET_PROCEDURAL, TARGET_DENSE = 1.5, 4.0
 
 
 # ------------------------------------------------------------------ scenes
@@ -145,16 +146,10 @@ def _look(eye, fwd):
     return T
 
 
-def scene_poses(sim, n: int, seed: int) -> list[np.ndarray]:
-    """Poses for a scene we did not build: navigable points + 1.5 m, else points in the bounds."""
+def procedural_poses(sim, n: int, seed: int) -> list[np.ndarray]:
+    """Cameras 1.4 m above navigable points of the main island, random yaw, slight pitch."""
     rng = np.random.default_rng(seed)
-    try:
-        floor = sim.sample_navigable(n, rng)
-        eyes = floor + [0.0, 1.5, 0.0]
-    except Exception as exc:  # navigation missing or failing: fall back to the bounding box
-        log.warning("no navigable points (%s); sampling poses in the mesh bounds", exc)
-        lo, hi = sim.mesh.vertices.min(0), sim.mesh.vertices.max(0)
-        eyes = rng.uniform(lo + 0.3 * (hi - lo), hi - 0.3 * (hi - lo), (n, 3))
+    eyes = sim.sample_navigable(n, rng, main_island=True) + [0.0, 1.4, 0.0]
     poses = []
     for eye in eyes:
         yaw, pitch = rng.uniform(0, 2 * np.pi), rng.uniform(-0.4, 0.2)
@@ -163,161 +158,197 @@ def scene_poses(sim, n: int, seed: int) -> list[np.ndarray]:
 
 
 def intrinsics(width: int, height: int) -> np.ndarray:
-    # ~70 degree horizontal FoV, off-centre principal point, fx != fy: the general case.
-    fx = width / (2 * np.tan(np.radians(35)))
-    return np.array([[fx, 0, width * 0.47], [0, fx * 1.02, height * 0.53], [0, 0, 1.0]])
+    from datagen.sim.camera import centered_pinhole
+
+    return centered_pinhole(width, height, HFOV_DEG)
 
 
 # ------------------------------------------------------------------ timing
-def _worker(mesh_npz, poses_bytes, jobs, frames, barrier, queue):
-    """Render `frames` frames for each (width, height, trial) job, starting each job together
-    with the other workers; report (job, start, end, frames, hit fraction, CPU seconds)."""
-    os.environ["OPENBLAS_NUM_THREADS"] = "1"
-    from datagen.sim.raycast import RayCaster
-    from datagen.sim.render_mesh import RenderMesh
+def _worker(backend: str, mesh_path: str, conn) -> None:
+    """Open the scene with one backend (one thread) and answer ("measure", w, h, frames, poses)
+    with (fps, hit fraction) and ("render", w, h, poses) with the depth maps, until "stop"."""
+    from datagen.scenes.base import SceneDescription
+    from datagen.sim import open_scene
 
-    with np.load(mesh_npz) as z:
-        mesh = RenderMesh(**{k: z[k] for k in z.files})
-    caster = RayCaster(mesh)  # what BuiltinSimulator.render runs
-    poses = np.frombuffer(poses_bytes).reshape(-1, 4, 4)
-    for job, (width, height, _trial) in enumerate(jobs):
-        K = intrinsics(width, height)
-        for T in poses[:3]:  # warm-up: BVH build, kernel load, buffers
-            caster.render(K, width, height, T)
-        barrier.wait()
-        t0, c0 = time.perf_counter(), time.process_time()
-        hits = 0.0
-        for i in range(frames):
-            _, depth = caster.render(K, width, height, poses[i % len(poses)])
-            hits += float((depth > 0).mean())
-        t1, c1 = time.perf_counter(), time.process_time()
-        queue.put((job, t0, t1, frames, hits / frames, c1 - c0))
-    caster.close()
+    try:
+        t0 = time.perf_counter()
+        options = {"render_threads": 1} if backend == "builtin" else None
+        sim = open_scene(SceneDescription(f"bench-{backend}", Path(mesh_path)), backend=backend, backend_options=options)
+        conn.send(("ready", time.perf_counter() - t0))
+    except Exception as exc:  # reported to the parent, which records it
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+    with sim:
+        while True:
+            msg = conn.recv()
+            if msg[0] == "stop":
+                break
+            _, width, height, frames, poses = msg
+            K = intrinsics(width, height)
+            for T in poses[:3]:  # warm-up: BVH / shaders / sensors at this geometry
+                sim.render(K, width, height, T)
+            if msg[0] == "render":
+                conn.send([sim.render(K, width, height, T)[1] for T in poses])
+                continue
+            hits = 0.0
+            t0 = time.perf_counter()
+            for i in range(frames):
+                _, depth = sim.render(K, width, height, poses[i % len(poses)])
+                hits += float((depth > 0).mean())
+            conn.send((frames / (time.perf_counter() - t0), hits / frames))
 
 
-def measure_scene(mesh_npz: Path, poses, resolutions, frames_per_proc, processes, trials) -> dict:
-    """{(width, height): best-of-trials result} with `processes` workers rendering at once.
-    Best of trials: other work on a shared machine only ever slows a run down."""
-    ctx = mp.get_context("spawn")  # fresh interpreters: no inherited Embree/numba threads
-    barrier = ctx.Barrier(processes)
-    queue = ctx.Queue()
-    jobs = [(w, h, t) for (w, h) in resolutions for t in range(trials)]
-    poses_bytes = np.ascontiguousarray(np.stack(poses), dtype=np.float64).tobytes()
-    procs = [ctx.Process(target=_worker, args=(str(mesh_npz), poses_bytes, jobs, frames_per_proc, barrier, queue))
-             for _ in range(processes)]
-    for p in procs:
-        p.start()
-    reports = [queue.get() for _ in range(processes * len(jobs))]
-    for p in procs:
-        p.join()
-    best: dict = {}
-    for job, (w, h, _t) in enumerate(jobs):
-        rs = [r for r in reports if r[0] == job]
-        start, end = min(r[1] for r in rs), max(r[2] for r in rs)
-        frames = sum(r[3] for r in rs)
-        # cpu_fps: frames per CPU-second of each process, summed: what the processes would
-        # reach with a core each to themselves (a check on numbers taken on a loaded machine).
-        res = {"fps": frames / (end - start), "frames": frames, "processes": processes,
-               "cpu_fps": float(sum(r[3] / r[5] for r in rs)), "hit_fraction": float(np.mean([r[4] for r in rs]))}
-        if (w, h) not in best or res["fps"] > best[(w, h)]["fps"]:
-            best[(w, h)] = res
-    return best
+class Backend:
+    """A worker process holding one backend's simulator for one scene."""
+
+    def __init__(self, ctx, backend: str, mesh_path: Path):
+        self.name = backend
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker, args=(backend, str(mesh_path), child), daemon=True)
+        self.proc.start()
+        status, value = self.conn.recv()
+        if status == "error":
+            self.proc.join()
+            raise RuntimeError(f"{backend}: {value}")
+        self.load_s = value
+
+    def ask(self, *msg):
+        self.conn.send(msg)
+        return self.conn.recv()
+
+    def close(self) -> None:
+        self.conn.send(("stop",))
+        self.proc.join()
+
+
+def measure_scene(mesh_path: Path, poses, backends: list[str], frames: int, trials: int) -> dict:
+    """{backend: {"load_s", "WxH": {"fps", "hit_fraction"}}, "depth_median_diff_mm": {...}}."""
+    ctx = mp.get_context("spawn")  # fresh interpreters: no inherited threads or GL contexts
+    workers = [Backend(ctx, b, mesh_path) for b in backends]
+    out: dict = {w.name: {"load_s": round(w.load_s, 2)} for w in workers}
+    try:
+        for width, height in RESOLUTIONS:
+            key = f"{width}x{height}"
+            best = {w.name: (0.0, 0.0) for w in workers}
+            for _trial in range(trials):
+                for w in workers:  # alternate: load changes hit both backends alike
+                    fps, hit = w.ask("measure", width, height, frames, poses)
+                    if fps > best[w.name][0]:
+                        best[w.name] = (fps, hit)
+            for w in workers:
+                out[w.name][key] = {"fps": round(best[w.name][0], 1), "hit_fraction": round(best[w.name][1], 3)}
+            if len(workers) == 2:  # the same frames from both: same work, same answers
+                a, b = (np.stack(w.ask("render", width, height, 0, poses[:5])) for w in workers)
+                both = (a > 0) & (b > 0)
+                out.setdefault("depth_median_diff_mm", {})[key] = round(float(np.median(np.abs(a - b)[both])) * 1e3, 3)
+                out.setdefault("hit_mask_agreement", {})[key] = round(float(np.mean((a > 0) == (b > 0))), 4)
+    finally:
+        for w in workers:
+            w.close()
+    return out
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--frames", type=int, default=25, help="frames per process per measurement")
-    parser.add_argument("--processes", type=int, default=2)
-    parser.add_argument("--trials", type=int, default=5, help="repeat each measurement, keep the best")
-    parser.add_argument("--sizes", default="1000000,2000000", help="dense mesh triangle counts")
+    parser.add_argument("--frames", type=int, default=30, help="frames per measurement")
+    parser.add_argument("--trials", type=int, default=3, help="repeat each measurement, keep the best")
+    parser.add_argument("--sizes", default="1000000", help="dense mesh triangle counts (comma-separated)")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     add_logging_args(parser)
     args = parser.parse_args(argv)
     setup_logging(args.quiet, args.verbose)
 
-    from datagen.scenes.base import SceneDescription
     from datagen.scenes.procedural import generate
     from datagen.sim import open_scene
 
+    backends = ["builtin"]
+    if importlib.util.find_spec("habitat_sim") is not None:
+        backends.append("habitat")
+    else:
+        print("habitat_sim does not import here: builtin numbers only, no ratios", flush=True)
     results = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                            "load_average_at_start": list(os.getloadavg())},
-               "backend": "builtin", "processes": args.processes, "frames_per_process": args.frames,
-               "reference_fps_habitat_0.2.2_llvmpipe": REFERENCE_FPS, "scenes": []}
+               "backends": backends, "threads_per_backend": 1, "frames": args.frames, "trials": args.trials,
+               "hfov_deg": HFOV_DEG, "scenes": []}
+    if "habitat" in backends:
+        import habitat_sim
+
+        results["habitat_sim_version"] = habitat_sim.__version__
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        # (name, mesh, triangles, poses, reference); None: taken from the opened scene (the
-        # procedural scene's poses come from its navigation, so it is loaded once for both)
-        scenes = [("procedural", generate(0, tmp / "procedural").mesh_path, None, None, "128k")]
-        # The habitat reference's small scene had 128k triangles: measure one of that size too.
-        path = tmp / "multiroom-128k.glb"
-        n_faces = build_dense_scene(path, 128_000, seed=1)
-        scenes.append(("multiroom-128k", path, n_faces, dense_poses(20, seed=1), "128k"))
-        for target in (int(s) for s in args.sizes.split(",")):
+        scenes = []  # (name, kind, mesh path, triangles, poses)
+        for i, preset in enumerate(PROCEDURAL_PRESETS):
+            desc = generate(i, tmp / "procedural", preset=preset)
+            with open_scene(desc) as sim:  # builtin: triangle count and navigable poses
+                scenes.append((f"procedural-{preset}", "procedural", desc.mesh_path, sim.mesh.num_faces,
+                               procedural_poses(sim, 20, seed=1)))
+        for target in (int(s) for s in args.sizes.split(",") if s):
             path = tmp / f"dense-{target}.glb"
             t0 = time.perf_counter()
             n_faces = build_dense_scene(path, target, seed=2)
             log.info("built %s (%d triangles) in %.1f s", path.name, n_faces, time.perf_counter() - t0)
-            scenes.append((f"dense-{n_faces / 1e6:.1f}M", path, n_faces, dense_poses(20, seed=2), "2M"))
+            scenes.append((f"dense-{n_faces / 1e6:.1f}M", "dense", path, n_faces, dense_poses(20, seed=2)))
 
-        for name, path, n_faces, poses, ref_key in scenes:
-            t0 = time.perf_counter()
-            with open_scene(SceneDescription(name, path)) as sim:
-                load_s = time.perf_counter() - t0
-                n_faces = sim.mesh.num_faces if n_faces is None else n_faces
-                poses = scene_poses(sim, 20, seed=1) if poses is None else poses
-                npz = tmp / f"{name}.npz"
-                np.savez(npz, **dataclasses.asdict(sim.mesh))  # workers skip the GLB decode
-            entry = {"scene": name, "triangles": n_faces, "load_s": round(load_s, 2), "reference": ref_key, "results": {}}
-            multi = measure_scene(npz, poses, RESOLUTIONS, args.frames, args.processes, args.trials)
-            single = measure_scene(npz, poses, RESOLUTIONS, args.frames, 1, args.trials)
+        for name, kind, path, n_faces, poses in scenes:
+            measured = measure_scene(path, poses, backends, args.frames, args.trials)
+            entry = {"scene": name, "kind": kind, "triangles": int(n_faces), "backends": measured, "results": {}}
             for width, height in RESOLUTIONS:
                 key = f"{width}x{height}"
-                m, s1 = multi[(width, height)], single[(width, height)]
-                ref = REFERENCE_FPS[ref_key][key]
-                entry["results"][key] = {"fps": round(m["fps"], 1), "fps_1_process": round(s1["fps"], 1),
-                                         "cpu_fps": round(m["cpu_fps"], 1),
-                                         "reference_fps": ref, "ratio": round(m["fps"] / ref, 2),
-                                         "hit_fraction": round(m["hit_fraction"], 3)}
-                print(f"{name:>16s} ({n_faces:>9,d} tris) {key:>8s}: {m['fps']:7.1f} fps "
-                      f"({args.processes} proc), {s1['fps']:6.1f} fps (1 proc), cpu_fps {m['cpu_fps']:6.1f}; "
-                      f"habitat ref {ref:5.1f} -> x{m['fps'] / ref:.2f}", flush=True)
+                r = {b: measured[b][key]["fps"] for b in backends}
+                if "habitat" in backends:
+                    r["ratio"] = round(r["builtin"] / r["habitat"], 2)
+                    r["depth_median_diff_mm"] = measured["depth_median_diff_mm"][key]
+                    r["hit_mask_agreement"] = measured["hit_mask_agreement"][key]
+                entry["results"][key] = r
+                hab = f", habitat {r['habitat']:6.1f} fps -> builtin x{r['ratio']:.2f}" if "ratio" in r else ""
+                print(f"{name:>22s} ({n_faces:>9,d} tris) {key:>8s}: builtin {r['builtin']:6.1f} fps{hab}", flush=True)
             results["scenes"].append(entry)
 
-    # The targets: beat habitat at every size, and by 4x on the 2 M-triangle scene.
     checks = []
-    for e in results["scenes"]:
-        for key, r in e["results"].items():
-            need = 4.0 if e["reference"] == "2M" and e["triangles"] >= 1_900_000 else 1.0
-            checks.append({"scene": e["scene"], "resolution": key, "ratio": r["ratio"], "required": need,
-                           "ok": r["ratio"] >= need})
+    if "habitat" in backends:
+        for e in results["scenes"]:
+            need = TARGET_PROCEDURAL if e["kind"] == "procedural" else TARGET_DENSE
+            for key, r in e["results"].items():
+                checks.append({"scene": e["scene"], "resolution": key, "ratio": r["ratio"], "required": need,
+                               "ok": r["ratio"] >= need})
     results["targets"] = checks
     for c in checks:
-        print(f"{'PASS' if c['ok'] else 'FAIL'}: {c['scene']} {c['resolution']} x{c['ratio']:.2f} (need x{c['required']:.0f})")
+        print(f"{'PASS' if c['ok'] else 'FAIL'}: {c['scene']} {c['resolution']} x{c['ratio']:.2f} (need x{c['required']:g})")
 
     results["machine"]["load_average_at_end"] = list(os.getloadavg())
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out / "render.json", results)
-    lines = ["# Builtin backend render speed (RGB + z-depth)", "",
-             f"{args.processes} processes x 1 thread, {args.frames} frames each, on {os.cpu_count()} CPUs; "
-             "reference: habitat-sim 0.2.2 on llvmpipe, same machine (128k reference for the procedural "
-             "scene, 2M reference for the dense meshes).", "",
-             f"Load average (1, 5, 15 min) at start: {', '.join(f'{x:.2f}' for x in results['machine']['load_average_at_start'])}, "
-             f"at end: {', '.join(f'{x:.2f}' for x in results['machine']['load_average_at_end'])}; a load above 2 means other "
-             "jobs shared the two cores and wall-clock fps understate the renderer. Best of "
-             f"{args.trials} trials; cpu_fps = frames per CPU-second of each process, summed (the rate with a core "
-             "per process).", "",
-             "| scene | triangles | resolution | fps | fps (1 process) | cpu_fps | habitat ref | ratio |",
-             "|---|---|---|---|---|---|---|---|"]
-    for e in results["scenes"]:
-        for key, r in e["results"].items():
-            lines.append(f"| {e['scene']} | {e['triangles']:,} | {key} | {r['fps']} | {r['fps_1_process']} | {r['cpu_fps']} | "
-                         f"{r['reference_fps']} | {r['ratio']}x |")
-    lines += ["", "Targets (beat the reference everywhere, 4x on 2 M triangles): "
-              + ("all met" if all(c["ok"] for c in checks) else
-                 "NOT met: " + ", ".join(f"{c['scene']} {c['resolution']}" for c in checks if not c["ok"]))]
-    atomic_write_text(args.out / "render.md", "\n".join(lines) + "\n")
+    atomic_write_text(args.out / "render.md", _markdown(results))
     print(f"wrote {args.out / 'render.json'} and render.md")
     return 0
+
+
+def _markdown(results: dict) -> str:
+    m = results["machine"]
+    has_habitat = "habitat" in results["backends"]
+    lines = ["# Render speed: builtin backend vs habitat-sim (RGB + z-depth), side by side", "",
+             f"One process and one thread per backend, {results['frames']} frames per measurement, best of "
+             f"{results['trials']} alternating trials, on {m['cpus']} CPUs (Python {m['python']}"
+             + (f", habitat-sim {results.get('habitat_sim_version')} on llvmpipe" if has_habitat else "") + "). "
+             f"Centred K, {results['hfov_deg']:g} degree horizontal field of view.", "",
+             f"Load average (1, 5, 15 min) at start: {', '.join(f'{x:.2f}' for x in m['load_average_at_start'])}, "
+             f"at end: {', '.join(f'{x:.2f}' for x in m['load_average_at_end'])}; above 2, other jobs shared the two "
+             "cores (both backends alike, as trials alternate).", ""]
+    if not has_habitat:
+        lines += ["habitat_sim did not import in this run: builtin numbers only, no ratios.", ""]
+    lines += ["| scene | triangles | resolution | builtin fps | habitat fps | builtin / habitat | depth diff (median, mm) |",
+              "|---|---|---|---|---|---|---|"]
+    for e in results["scenes"]:
+        for key, r in e["results"].items():
+            lines.append(f"| {e['scene']} | {e['triangles']:,} | {key} | {r['builtin']} | {r.get('habitat', '-')} | "
+                         f"{str(r['ratio']) + 'x' if 'ratio' in r else '-'} | {r.get('depth_median_diff_mm', '-')} |")
+    checks = results["targets"]
+    if checks:
+        lines += ["", f"Targets (builtin >= {TARGET_PROCEDURAL:g}x habitat on procedural scenes, >= {TARGET_DENSE:g}x on "
+                  ">= 1 M triangles): " + ("all met" if all(c["ok"] for c in checks) else
+                                           "NOT met: " + ", ".join(f"{c['scene']} {c['resolution']} "
+                                                                   f"(x{c['ratio']:.2f})" for c in checks if not c["ok"]))]
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

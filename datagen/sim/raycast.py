@@ -159,9 +159,11 @@ def _shade(prim, bu, bv, tfar, dirs, normals, pixel_angle, faces, vertex_colors,
 
 assert KIND_TEXTURE == 1 and KIND_VERTEX_COLOR == 2  # the kernel's literal branches
 
-# Up to this many triangles, rasterising is faster than ray casting (measured on the 2-core
-# target machine, benchmarks/render.py): its cost grows with the triangles' screen area, a
-# ray caster's with the pixel count times a BVH traversal that hardly shrinks with the mesh.
+# Up to this many triangles the builtin rasterises instead of casting rays: a rasteriser's cost
+# grows with the triangles' total screen area, a ray caster's with the pixel count times a BVH
+# traversal that hardly shrinks with the mesh. Measured: 1.5-2x faster on the 1.2k-triangle
+# procedural house (benchmarks/render.py); the crossover itself was not measured, so the limit
+# stays well below the 1 M-triangle meshes where Embree wins by far.
 RASTER_MAX_FACES = 20_000
 
 
