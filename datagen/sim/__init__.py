@@ -4,6 +4,6 @@ the habitat-sim backend.
     sim = datagen.sim.open_scene(scene, backend="builtin", agent_radius=0.18)
     rgb, depth = sim.render(K, width, height, cam2world)   # OpenCV cam2world, z-depth metres
 """
-from .base import NavSettings, Simulator, SimulatorError, open_scene
+from .base import NavSettings, NoNavigableArea, Simulator, SimulatorError, open_scene
 
-__all__ = ["NavSettings", "Simulator", "SimulatorError", "open_scene"]
+__all__ = ["NavSettings", "NoNavigableArea", "Simulator", "SimulatorError", "open_scene"]

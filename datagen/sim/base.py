@@ -25,6 +25,11 @@ class SimulatorError(RuntimeError):
     """A scene that cannot be opened or a request a backend cannot honour."""
 
 
+class NoNavigableArea(SimulatorError):
+    """The scene has no navigable floor for the agent: a property of the scene itself (a
+    generator skips it for good instead of retrying)."""
+
+
 @dataclass(frozen=True)
 class NavSettings:
     """Navigation settings, named as habitat-sim's NavMeshSettings."""

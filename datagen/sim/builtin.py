@@ -15,7 +15,7 @@ from typing import Optional
 import numpy as np
 
 from ..scenes.base import SceneDescription
-from .base import NavSettings, Simulator, SimulatorError
+from .base import NavSettings, NoNavigableArea, Simulator, SimulatorError
 from .raycast import RayCaster
 from .render_mesh import RenderMesh, load_render_mesh
 
@@ -55,7 +55,7 @@ class BuiltinSimulator(Simulator):
     def sample_navigable(self, n: int, rng: np.random.Generator, main_island: bool = False) -> np.ndarray:
         grid = self.navgrid
         if grid.num_islands == 0:
-            raise SimulatorError(f"scene '{self.scene.scene_id}': no navigable area to sample")
+            raise NoNavigableArea(f"scene '{self.scene.scene_id}': no navigable area to sample")
         return grid.sample_navigable(n, rng, island_index=0 if main_island else -1)  # island 0 is the largest
 
     def snap(self, point: np.ndarray) -> np.ndarray:

@@ -37,7 +37,7 @@ from typing import Optional
 import numpy as np
 
 from ..scenes.base import SceneDescription
-from .base import NavSettings, Simulator, SimulatorError
+from .base import NavSettings, NoNavigableArea, Simulator, SimulatorError
 from .camera import CenteredCrop, centered_crop_for, check_pose, habitat_agent_pose
 from .floors import floor_levels
 from .scene_geometry import load_scene_geometry
@@ -222,7 +222,7 @@ class HabitatSimulator(Simulator):
         pf = self._sim.pathfinder
         pts = np.array([pf.get_random_navigable_point() for _ in range(n)], dtype=np.float64).reshape(-1, 3)
         if not np.all(np.isfinite(pts)):
-            raise SimulatorError(f"scene '{self.scene.scene_id}': the navmesh has no navigable area to sample")
+            raise NoNavigableArea(f"scene '{self.scene.scene_id}': the navmesh has no navigable area to sample")
         return pts
 
     def _island_survey(self) -> "_IslandSurvey":
