@@ -9,3 +9,12 @@ model_size: tiny
 num_views: 8
 resolution: [224, 168]
 seed: 0
+# stage 5: a short training run (configs/train/tiny.yaml at a smaller size), then stage 6: SLAM
+# evaluation of held-out sequences with the initial and the trained weights
+train_config: configs/train/tiny.yaml
+train_steps: 100
+train_resolution: [112, 84]
+train_views: 6
+train_overrides: []
+eval_sequences: 1
+eval_frames: 80

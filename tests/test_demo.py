@@ -9,20 +9,33 @@ REPO = Path(__file__).resolve().parents[1]
 
 def test_demo_runs_every_stage_and_resumes(tmp_path):
     cmd = [sys.executable, "-m", "training.demo", "--config", "configs/demo.yaml", f"out={tmp_path}", "--quiet",
-           "datagen_overrides=[render.width=64,render.height=48,scenes.count=2,trajectories_per_scene=1]"]
+           "datagen_overrides=[render.width=64,render.height=48,scenes.count=2,trajectories_per_scene=2]",
+           "train_steps=4", "train_resolution=[56,42]", "train_views=4", "eval_frames=20", "train_overrides=[eval_every=0]"]
     first = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
     assert first.returncode == 0, first.stderr[-3000:]
     assert "validate passed" in first.stdout
     manifest = json.loads((tmp_path / "dataset" / "manifest.json").read_text())
-    assert manifest["totals"]["sequences"] == 2 and manifest["totals"]["frames"] > 50
+    assert manifest["totals"]["sequences"] == 4 and manifest["totals"]["frames"] > 100
     assert all(s["start_goal_geodesic_m"] >= 10.0 for s in manifest["sequences"])
     assert len(list((tmp_path / "dataset" / "inspect").glob("*.png"))) >= 2
     assert (tmp_path / "demo_config.yaml").is_file()
+    # stage 5: a training run on the generated data, its curve next to the inspect pictures
+    summary = json.loads((tmp_path / "train" / "summary.json").read_text())
+    assert summary["steps"] == 4 and summary["validation"]["val/sequences"] >= 1
+    assert (tmp_path / "dataset" / "inspect" / "loss_curve.png").is_file()
+    # stage 6: SLAM on a held-out sequence with the initial and the trained weights
+    for name in ("eval_before", "eval_after"):
+        results = json.loads((tmp_path / name / "results.json").read_text())
+        (sid,) = results["sequences"]
+        assert sid.endswith("_001") and results["mean"]["ate_rmse_m"] is not None
+    assert "ATE" in first.stdout and "Chamfer" in first.stdout
+    weights_mtime = (tmp_path / "train" / "model.safetensors").stat().st_mtime_ns
     shards = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "dataset" / "shards").glob("*.tar")}
     # A rerun resumes: finished shards are kept as they are.
     second = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
     assert second.returncode == 0, second.stderr[-3000:]
     assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "dataset" / "shards").glob("*.tar")} == shards
+    assert (tmp_path / "train" / "model.safetensors").stat().st_mtime_ns == weights_mtime  # not trained again
 
 
 def test_demo_rejects_unknown_key(tmp_path):

@@ -7,13 +7,19 @@ Stages, each the CLI a user would type (so the demo exercises exactly those):
   3. `python -m datagen inspect`: manifest summary, top-down maps and contact sheets (PNG);
   4. one training batch from the shard reader (views, one resolution bucket, augmentation) fed
      through the tiny SLAM-Former's three modes chained as a training iteration does, and the
-     streaming frontend/backend over the same views, checked against the batched passes.
-The model has random weights here: stage 4 shows the data and model fit together, not accuracy.
+     streaming frontend/backend over the same views, checked against the batched passes;
+  5. `python -m training.train --config configs/train/tiny.yaml`: a short run from random
+     weights on the generated sequences, whole sequences (*_001) held out for validation; the
+     loss curve is copied next to the inspect pictures;
+  6. `python -m training.evaluate` on a held-out sequence, with the run's initial (random)
+     weights and with the trained ones: ATE and Chamfer before and after training.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import shutil
 import subprocess
 import sys
 import time
@@ -37,6 +43,14 @@ class DemoConfig:
     num_views: int = 8
     resolution: List[int] = field(default_factory=lambda: [224, 168])  # W, H (multiples of 14)
     seed: int = 0
+    # the training stage: configs/train/tiny.yaml shrunk to a demo (the dataset paths are set here)
+    train_config: str = "configs/train/tiny.yaml"
+    train_steps: int = 100
+    train_resolution: List[int] = field(default_factory=lambda: [112, 84])  # W, H
+    train_views: int = 6
+    train_overrides: List[str] = field(default_factory=list)
+    eval_sequences: int = 1          # held-out sequences scored by SLAM before and after training
+    eval_frames: int = 80            # their first frames (0 = all): the demo stays short
 
 
 def _run(stage: str, args: list[str], quiet: bool) -> float:
@@ -105,6 +119,29 @@ def model_stage(cfg: DemoConfig, dataset: Path) -> dict:
     return {"shapes": shapes, "frontend_vs_causal": frontend_vs_causal, "backend_vs_full": backend_vs_full, **timings}
 
 
+def train_stage_args(cfg: DemoConfig, dataset: Path, run_dir: Path) -> list[str]:
+    """`python -m training.train` arguments of the demo's training stage."""
+    W, H = cfg.train_resolution
+    return ["training.train", "--config", cfg.train_config, f"out={run_dir}", f"seed={cfg.seed}",
+            f"data.sources.0.paths=[{dataset}]", f"val.sources.0.paths=[{dataset}]", f"max_steps={cfg.train_steps}",
+            f"model.size={cfg.model_size}", f"data.buckets.resolutions=[[{W},{H}]]", "data.buckets.weights=[1.0]",
+            f"val.resolution=[{W},{H}]", f"data.sources.0.num_views={cfg.train_views}",
+            f"val.sources.0.num_views={cfg.train_views}", *cfg.train_overrides]
+
+
+def write_initial_weights(train_args: list[str], path: Path) -> Path:
+    """The training run's initial weights (the trainer's own `build_model` on its config), so
+    the 'before' evaluation scores exactly what training started from."""
+    from slamformer.checkpoint import save_model
+    from training.config import TrainConfig
+    from training.train import build_model
+
+    i = train_args.index("--config")
+    train_cfg = load_config(TrainConfig, train_args[i + 1], train_args[i + 2:])
+    save_model(build_model(train_cfg), path)
+    return path
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m training.demo", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -133,14 +170,44 @@ def main(argv: list[str] | None = None) -> None:
     from datagen.shards import read_manifest
 
     manifest = read_manifest(dataset)
+    run_dir = out / "train"
+    train_args = train_stage_args(cfg, dataset, run_dir)
+    took["train"] = _run("train", train_args, args.quiet)
+    curve = dataset / "inspect" / "loss_curve.png"
+    shutil.copyfile(run_dir / "loss_curve.png", curve)
+    train_summary = json.loads((run_dir / "summary.json").read_text())
+
+    held_out = [s["id"] for s in manifest["sequences"] if s["id"].endswith("_001")][: cfg.eval_sequences]
+    if not held_out:
+        raise SystemExit("demo: no held-out sequence (*_001) to evaluate: generate 2 trajectories per scene")
+    init = write_initial_weights(train_args, run_dir / "init.safetensors")
+    evals = {}
+    t0 = time.perf_counter()
+    for name, ckpt in (("before", init), ("after", run_dir / "model.safetensors")):
+        eval_dir = out / f"eval_{name}"
+        _run(f"evaluate {name}", ["training.evaluate", "--checkpoint", str(ckpt), "--dataset", str(dataset),
+                                   "--out", str(eval_dir), "keyframes=dataset", f"slam.image_width={cfg.train_resolution[0]}",
+                                   f"slam.max_frames={cfg.eval_frames}", "frontend_only=false",
+                                   "num_points=20000", "gt_points_per_keyframe=2000",  # not NICER-SLAM's 200k: a demo
+                                   f"sequences=[{','.join(held_out)}]"], args.quiet)
+        evals[name] = json.loads((eval_dir / "results.json").read_text())["mean"]
+    took["evaluate"] = time.perf_counter() - t0
     pngs = sorted(p.relative_to(out) for p in (dataset / "inspect").glob("*.png")) if (dataset / "inspect").is_dir() else []
     print(f"\ndemo: done in {time.perf_counter() - t_start:.0f} s "
           f"({', '.join(f'{k} {v:.0f} s' for k, v in took.items())})")
     print(f"  dataset   {dataset}: {manifest['totals']['sequences']} sequences, {manifest['totals']['frames']} keyframes, "
-          f"{manifest['totals']['shards']} shards, {len(manifest.get('skipped', []))} scenes skipped; validate passed")
+          f"{manifest['totals']['shards']} shards, {len(manifest.get('skipped', []))} sequences skipped; validate passed")
     print(f"  pictures  {len(pngs)} PNGs under {dataset / 'inspect'} (maps of trajectories, RGB/depth contact sheets)")
     print(f"  model     {cfg.model_size} SLAM-Former ran causal -> mixed -> full on a reader batch, and the streaming "
           "frontend/backend matched the batched passes")
+    print(f"  training  {train_summary['steps']} steps of the tiny model: loss {train_summary['first_loss']:.4g} -> "
+          f"{train_summary['last_loss']:.4g}; weights {run_dir / 'model.safetensors'}, curve {curve}")
+    fmt = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
+    print(f"  SLAM      held-out {', '.join(held_out)}: ATE {fmt(evals['before']['ate_rmse_m'])} -> "
+          f"{fmt(evals['after']['ate_rmse_m'])} m, Chamfer {fmt(evals['before']['chamfer_m'])} -> "
+          f"{fmt(evals['after']['chamfer_m'])} m (random weights -> trained; {out / 'eval_after' / 'results.md'})")
+    print("            (a tiny model after a CPU minute of training does not track yet: these numbers show that the "
+          "trainer's weights go through SLAM and its scoring; train longer or larger for accuracy)")
     print(f"  config    {out / 'demo_config.yaml'}")
 
 
