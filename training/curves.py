@@ -21,6 +21,16 @@ def read_metrics(path: str | Path) -> list[dict]:
     return records
 
 
+def ema(values: list[float], decay: float) -> list[float]:
+    """Exponential moving average with bias correction (the first value is not pulled to 0)."""
+    out, acc, weight = [], 0.0, 0.0
+    for v in values:
+        acc = decay * acc + (1 - decay) * v
+        weight = decay * weight + (1 - decay)
+        out.append(acc / weight)
+    return out
+
+
 def write_loss_curve(metrics_path: str | Path, png_path: str | Path, title: str = "") -> Path | None:
     """Training total and per-mode losses against the step (log scale), validation totals as
     markers. Returns the PNG path, or None when there is nothing to draw."""
@@ -37,7 +47,10 @@ def write_loss_curve(metrics_path: str | Path, png_path: str | Path, title: str 
         return None
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     steps = [r["step"] for r in train]
-    axes[0].plot(steps, [r["loss/total"] for r in train], label="total (train)", color="k")
+    total = [r["loss/total"] for r in train]
+    axes[0].plot(steps, total, label="total (train)", color="k", alpha=0.35)
+    if len(total) >= 5:  # the trend through the batch-to-batch noise
+        axes[0].plot(steps, ema(total, 0.8), label="total (train, moving average)", color="k")
     for mode, colour in (("causal", "tab:blue"), ("mixed", "tab:orange"), ("full", "tab:green")):
         key = f"loss/{mode}/loss"
         if key in train[0]:
