@@ -126,13 +126,16 @@ def test_a_run_writes_its_folder_and_its_weights_load_by_path(tmp_path, dataset)
 
 
 def test_kill_9_then_resume_gives_the_uninterrupted_weights(tmp_path, dataset):
+    """A run killed (SIGKILL) past its step-4 checkpoint and rerun ends bit-identical to an
+    uninterrupted run without validation."""
     steps = 8
     ref_cfg = write_config(tmp_path / "ref" / "cfg.yaml", dataset, validation=False, max_steps=steps)
     r = run(train_cmd(ref_cfg))
     assert r.returncode == 0, r.stderr[-4000:]
     reference = weights(tmp_path / "ref" / "run" / "model.safetensors")
 
-    cfg = write_config(tmp_path / "cut" / "cfg.yaml", dataset, validation=False, max_steps=steps)
+    # The interrupted run also validates every 3 steps: validation must not change training either.
+    cfg = write_config(tmp_path / "cut" / "cfg.yaml", dataset, max_steps=steps, eval_every=3)
     out = tmp_path / "cut" / "run"
     cmd = train_cmd(cfg)
     proc = subprocess.Popen(cmd, cwd=REPO, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
