@@ -109,9 +109,14 @@ def smooth_perturbation(planned_cam2world: np.ndarray, step_m: float, cfg: Pertu
     mode "independent": keyframes are then chosen on the planned poses)."""
     if not cfg.enabled or cfg.mode != "smooth":
         return None
-    planned = np.asarray(planned_cam2world, np.float64)
+    planned = np.asarray(planned_cam2world, np.float64).reshape(-1, 4, 4)
     angles, dt = perturbation_track(len(planned), step_m, cfg, rng)
-    T = np.array([apply_perturbation(P, a, t) for P, a, t in zip(planned, angles, dt)]).reshape(-1, 4, 4)
+    # apply_perturbation for every pose at once (R' = R @ R_delta, t' = t + dt)
+    R_delta = Rotation.from_euler(_EULER, np.column_stack([-angles[:, 0], angles[:, 1], angles[:, 2]]),
+                                  degrees=True).as_matrix().reshape(-1, 3, 3)
+    T = planned.copy()
+    T[:, :3, :3] = planned[:, :3, :3] @ R_delta
+    T[:, :3, 3] += dt
     return SmoothPerturbation(T, angles, dt)
 
 

@@ -22,6 +22,7 @@ REGION_STEP_M = 0.25
 # first metre and the reversed last metre must be at least acos(0.5) = 60 degrees (turns up to
 # 120 degrees)
 MAX_TURN_COS = 0.5
+TRIES_PER_REGION = 8  # candidate goals tried per unvisited region
 
 
 def _direction(path: np.ndarray, length_m: float) -> np.ndarray:
@@ -75,12 +76,14 @@ def extend_route(sim, rng: np.random.Generator, path: np.ndarray, goal: np.ndarr
         leg, fallback = None, (np.inf, None)
         for r in rng.permutation(fresh):
             idx = np.flatnonzero(regions == r)
-            for j in rng.permutation(idx)[:8]:
-                d = sim.geodesic_distance(end, pts[j])
-                if not cfg.leg_min_geodesic_m <= d <= cfg.leg_max_geodesic_m:
-                    continue
+            for j in rng.permutation(idx)[:TRIES_PER_REGION]:
+                if np.linalg.norm(pts[j] - end) > cfg.leg_max_geodesic_m:
+                    continue  # a path is never shorter than the straight line: no query needed
                 cand = np.asarray(sim.shortest_path(end, pts[j]), float)
                 if len(cand) < 2:
+                    continue
+                d = float(np.linalg.norm(np.diff(cand, axis=0), axis=1).sum())  # the geodesic distance
+                if not cfg.leg_min_geodesic_m <= d <= cfg.leg_max_geodesic_m:
                     continue
                 # no turning back on the spot where the scene allows: a person walks on
                 back = float(_direction(cand, 1.0) @ arrival)

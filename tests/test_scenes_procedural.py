@@ -300,3 +300,28 @@ def test_texture_palettes_are_natural_and_keep_contrast():
         assert max(sat) < 0.6 and max(purple) < 0.01, kind
         if kind in ("tiles", "wood", "wallpaper_stripes", "wallpaper_damask", "brick"):
             assert np.mean(grey_std) > 12.0, (kind, np.mean(grey_std))
+
+
+@pytest.mark.parametrize("facing", ["-z", "+z", "-x", "+x"])
+def test_shelf_is_an_open_unit_with_boards(facing):
+    from datagen.scenes.layout import _furniture_boxes
+
+    x0, z0 = 1.0, 2.0
+    x1, z1 = (x0 + 1.2, z0 + 0.35) if facing in ("-z", "+z") else (x0 + 0.35, z0 + 1.2)
+    boxes = np.array(_furniture_boxes("shelf", x0, z0, x1, z1, 0.5, 1.8, facing))  # floor at y = 0.5
+    lo, hi = boxes[:, :3], boxes[:, 3:]
+    assert (lo >= [x0 - 1e-9, 0.5 - 1e-9, z0 - 1e-9]).all() and (hi <= [x1 + 1e-9, 2.3 + 1e-9, z1 + 1e-9]).all()
+    full = np.isclose(lo[:, 0], x0) & np.isclose(hi[:, 0], x1) & np.isclose(lo[:, 2], z0) & np.isclose(hi[:, 2], z1)
+    boards = np.sort(lo[full, 1])
+    assert len(boards) >= 5 and np.isclose(boards[0], 0.5) and np.isclose(hi[full, 1].max(), 2.3)
+    assert np.diff(boards).max() <= 0.4
+    # the middle of every compartment is empty (open front), the back panel is on the wall side
+    centre_xz = np.array([(x0 + x1) / 2, (z0 + z1) / 2])
+    for a, b in zip(boards[:-1], boards[1:]):
+        p = np.array([centre_xz[0], (a + b) / 2 + 0.01, centre_xz[1]])
+        assert not ((lo <= p) & (p <= hi)).all(axis=1).any()
+    axis, side = {"-z": (2, z0), "+z": (2, z1), "-x": (0, x0), "+x": (0, x1)}[facing]
+    back = [k for k in range(len(boxes)) if np.isclose(hi[k, 1] - lo[k, 1], 1.8)
+            and (np.isclose(lo[k, axis], side) or np.isclose(hi[k, axis], side)) and hi[k, axis] - lo[k, axis] < 0.05
+            and (hi[k, 2 - axis] - lo[k, 2 - axis]) > 1.0]
+    assert len(back) == 1

@@ -463,6 +463,22 @@ def _furniture_boxes(cat, x0, z0, x1, z1, y, height, facing):
         else:
             out.append(box(x1 - back_t, z0, x1, z1, seat, height))
         return out
+    if cat == "shelf":  # an open shelf unit: back and side panels, boards every ~0.36 m
+        t = 0.025
+        side = facing or "-z"
+        if side in ("-z", "+z"):
+            zb = (z0, z0 + t) if side == "-z" else (z1 - t, z1)
+            out = [box(x0, zb[0], x1, zb[1], 0.0, height),
+                   box(x0, z0, x0 + t, z1, 0.0, height), box(x1 - t, z0, x1, z1, 0.0, height)]
+        else:
+            xb = (x0, x0 + t) if side == "-x" else (x1 - t, x1)
+            out = [box(xb[0], z0, xb[1], z1, 0.0, height),
+                   box(x0, z0, x1, z0 + t, 0.0, height), box(x0, z1 - t, x1, z1, 0.0, height)]
+        n = max(2, int(round(height / 0.36)))
+        for k in range(n + 1):
+            h = min(k * height / n, height - t)
+            out.append(box(x0, z0, x1, z1, h, h + t))
+        return out
     return [box(x0, z0, x1, z1, 0.0, height)]
 
 
