@@ -50,7 +50,9 @@ from slamformer.core.logs import progress
 from . import __version__
 from .clearance import ClearanceChecker
 from .config import DatagenConfig, check_config
-from .perturb import perturb_and_render
+from .path_shaping import WallDistance, shape_path
+from .route import extend_route
+from .perturb import perturb_and_render, smooth_perturbation
 from . import manifest as manifest_mod
 from .manifest import ErrorEntry, Manifest, SequenceEntry, SkippedEntry
 from .shards import SHARD_DIR, Frame, read_manifest, shard_name, write_shard
@@ -64,7 +66,7 @@ log = logging.getLogger(__name__)
 TRAJ_DIR = "trajectories"
 # SeedSequence purposes (the last entropy word)
 _SCENE_STREAM = 2 ** 31 - 1  # per-scene draws (floors, candidates), "trajectory index" slot
-_START_GOAL, _TRAJECTORY, _PERTURB = 0, 1, 2
+_START_GOAL, _TRAJECTORY, _PERTURB, _ROUTE = 0, 1, 2, 3
 
 
 # ---------------------------------------------------------------- planning the run
@@ -243,9 +245,10 @@ def open_scene_context(entry: SceneEntry, cfg: DatagenConfig) -> SceneContext:
 
 
 def _frames(ctx: SceneContext, cfg: DatagenConfig, traj, keys: np.ndarray, rng: np.random.Generator,
-            stats: dict, report: Callable) -> Iterator[Frame]:
+            stats: dict, report: Callable, smooth=None) -> Iterator[Frame]:
     """Perturbed, rendered keyframes, produced lazily so a long sequence is encoded as it is
-    rendered instead of held in memory."""
+    rendered instead of held in memory. smooth: the perturbed dense trajectory (mode "smooth",
+    datagen.perturb.smooth_perturbation), None for independent draws."""
     K = intrinsics(cfg)
     r = cfg.render
     sim = ctx.sim
@@ -258,13 +261,13 @@ def _frames(ctx: SceneContext, cfg: DatagenConfig, traj, keys: np.ndarray, rng: 
 
     for k in keys:
         planned = traj.cam2world[k]
-        pk = perturb_and_render(planned, rng, cfg.perturb, ctx.clearance, render)
+        pk = perturb_and_render(planned, rng, cfg.perturb, ctx.clearance, render,
+                                smooth=None if smooth is None else smooth.at(k),
+                                rejections=stats["rejections"], dropped=stats["dropped_by_reason"])
         report(("advance", ctx.entry.key, 1))
         if pk is None:
             stats["dropped_keyframes"] += 1
             continue
-        for reason, c in pk.rejections.items():
-            stats["rejections"][reason] = stats["rejections"].get(reason, 0) + c
         stats["fallbacks"] += int(pk.fallback)
         floor_pt = traj.floor_points[k]
         region = int(sim.region_of(floor_pt))
@@ -305,15 +308,33 @@ def generate_sequence(ctx: SceneContext, job: SequenceJob, cfg: DatagenConfig, o
     path = np.asarray(ctx.sim.shortest_path(sg.start, sg.goal), dtype=np.float64)
     if len(path) < 2:
         raise NoValidPair(f"the planner found no path between the sampled start and goal ({sg.geodesic_m:.1f} m)")
-    traj = plan_camera_trajectory(path, cfg.trajectory, rng_for(cfg.seed, key, job.trajectory, _TRAJECTORY))
-    keys = select_keyframes(traj.cam2world, cfg.trajectory.keyframe_translation_m, cfg.trajectory.keyframe_rotation_deg)
+    # further goals chained on until the route has crossed start_goal.min_regions rooms
+    route = extend_route(ctx.sim, rng_for(cfg.seed, key, job.trajectory, _ROUTE), path, sg.goal, ctx.candidates,
+                         cfg.start_goal)
+    shaping = free_view = None
+    walk = route.path  # the path the camera walks: the route, shaped (the npz keeps all three)
+    if cfg.trajectory.path_shaping:  # walk like a person: away from walls, not ending at one
+        t = cfg.trajectory
+        walls = WallDistance.for_simulator(ctx.sim)
+        shaping = shape_path(route.path, ctx.sim, walls, target_clearance_m=t.path_clearance_m,
+                             end_free_view_m=t.end_free_view_m, max_trim_m=t.end_max_trim_m,
+                             camera_height_m=t.camera_height_m)
+        walk = shaping.points
+        free_view = lambda eye, yaw: walls.free_view_from(eye, (np.sin(yaw), np.cos(yaw)))  # noqa: E731
+    traj = plan_camera_trajectory(walk, cfg.trajectory, rng_for(cfg.seed, key, job.trajectory, _TRAJECTORY),
+                                  free_view)
+    perturb_rng = rng_for(cfg.seed, key, job.trajectory, _PERTURB)
+    # smooth mode: keyframes are chosen on the perturbed poses (steps stay near tau)
+    smooth = smooth_perturbation(traj.cam2world, cfg.trajectory.step_m, cfg.perturb, perturb_rng)
+    keys = select_keyframes(traj.cam2world if smooth is None else smooth.cam2world,
+                            cfg.trajectory.keyframe_translation_m, cfg.trajectory.keyframe_rotation_deg)
     report(("total", key, len(keys), job.sequence_id))
-    stats = {"dropped_keyframes": 0, "fallbacks": 0, "rejections": {}, "regions": set(), "floors": set(),
-             "kept": [], "keyframe_cam2world": []}
+    stats = {"dropped_keyframes": 0, "dropped_by_reason": {}, "fallbacks": 0, "rejections": {}, "regions": set(),
+             "floors": set(), "kept": [], "keyframe_cam2world": []}
     shards_dir = out / SHARD_DIR
     for stale in shards_dir.glob(f".{job.shard}.*.tmp"):  # left by a killed run
         stale.unlink(missing_ok=True)
-    frames = _frames(ctx, cfg, traj, keys, rng_for(cfg.seed, key, job.trajectory, _PERTURB), stats, report)
+    frames = _frames(ctx, cfg, traj, keys, perturb_rng, stats, report, smooth)
     summary = write_shard(shards_dir / job.shard, [(job.sequence_id, frames)], rgb_format=cfg.render.rgb_format,
                           depth_format=cfg.render.depth_format, jpeg_quality=cfg.render.jpeg_quality)
     num_frames = summary[0]["num_frames"]
@@ -324,7 +345,8 @@ def generate_sequence(ctx: SceneContext, job: SequenceJob, cfg: DatagenConfig, o
                                 arclength=traj.arclength, look_around=traj.look_around,
                                 keyframe_indices=np.asarray(stats["kept"], int),
                                 keyframe_cam2world=np.asarray(stats["keyframe_cam2world"]).reshape(-1, 4, 4),
-                                path=path, start=sg.start, goal=sg.goal)
+                                path=path, route_path=route.path, walked_path=walk, goals=np.asarray(route.goals),
+                                start=sg.start, goal=sg.goal)
     if num_frames < 2:
         (shards_dir / job.shard).unlink(missing_ok=True)
         traj_path.unlink(missing_ok=True)
@@ -349,6 +371,9 @@ def generate_sequence(ctx: SceneContext, job: SequenceJob, cfg: DatagenConfig, o
         "goal": sg.goal.tolist(),
         "start_region": sg.start_region,
         "goal_region": sg.goal_region,
+        # rejected candidate poses and dropped keyframes, by reason (datagen.perturb)
+        "rejections": dict(sorted(stats["rejections"].items())),
+        "dropped_keyframes": dict(sorted(stats["dropped_by_reason"].items())),
     }
     shard_bytes, shard_sha256 = file_digest(shards_dir / job.shard)
     record = {
@@ -365,6 +390,12 @@ def generate_sequence(ctx: SceneContext, job: SequenceJob, cfg: DatagenConfig, o
             "fallback_to_planned": stats["fallbacks"],
             "rejections": stats["rejections"],
             "start_goal_tries": sg.tries,
+            "chained_goals": len(route.goals) - 1,
+            "path_shaping": None if shaping is None else {
+                "shaped": shaping.shaped, "trimmed_end_m": round(shaping.trimmed_end_m, 3),
+                "min_clearance_before_m": round(shaping.min_clearance_before_m, 3),
+                "min_clearance_after_m": round(shaping.min_clearance_after_m, 3),
+                "end_free_view_m": round(min(shaping.end_free_view_m, 1e3), 3)},
             "seconds": round(time.perf_counter() - t0, 3),
         },
     }
@@ -647,7 +678,7 @@ def build_manifest(out: Path, cfg: DatagenConfig, chash: str, jobs: list[Sequenc
                 "root": cfg.scenes.root if cfg.scenes.source == "hm3d" else None,
                 "scene_split": cfg.scenes.split if cfg.scenes.source == "hm3d" else None,
                 "presets": list(cfg.scenes.presets) if cfg.scenes.source == "procedural" else None,
-                "metric": True},
+                "metric": True},  # metric for HM3D too, by decision: see datagen.config.ScenesConfig
         metric=True,
         sequences=[SequenceEntry.from_dict(s, f"{out / SHARD_DIR}: record of {s.get('id')}") for s in sequences],
         skipped=skipped,

@@ -7,6 +7,9 @@ Writes into DATASET/inspect/ (or --out):
                             height), each trajectory's planned dense path, its perturbed
                             keyframes with headings, start and goal
   contact_<sequence>.png    RGB and depth of evenly spaced keyframes
+  quality.txt, quality.png  median depth, near-pixel share, grey-level std, rotation and step
+                            between consecutive walking keyframes, regions per sequence
+                            (datagen.quality): numbers and histograms
 Needs only the dataset folder (not the scene files). Must not import torch.
 """
 from __future__ import annotations
@@ -23,6 +26,7 @@ import numpy as np
 
 from slamformer.core.geometry import depth_to_world_points
 from slamformer.core.io import atomic_write_text
+from slamformer.core.logs import progress
 
 from .shards import SHARD_DIR, decode_sample, iter_shard, read_manifest, split_key
 
@@ -31,6 +35,7 @@ log = logging.getLogger(__name__)
 CONTACT_FRAMES = 8
 MAP_FRAMES = 80  # frames per sequence whose depth is drawn into the map
 MAP_POINTS_PER_FRAME = 1500
+QUALITY_IMAGE_FRAMES = 200  # frames per sequence whose depth and image enter quality.txt (poses: all)
 
 
 def _scene_of(seq: dict) -> str:
@@ -239,5 +244,14 @@ def inspect_dataset(dataset_dir, out_dir=None, max_sequences: int = 0) -> Path:
         draw_scene_map(dataset, scene_id, scene_seqs, frames, out / f"map_{_file_stem(scene_id)}.png", cam_h)
         for s in scene_seqs:
             draw_contact_sheet(s, frames[s["id"]], out / f"contact_{_file_stem(s['id'])}.png")
+    # the distributions of issue 14's targets (datagen.quality): quality.txt and quality.png
+    from .quality import format_quality, plot_quality, sequence_quality, summarize_quality
+
+    quality = [sequence_quality(dataset, s, max_image_frames=QUALITY_IMAGE_FRAMES)
+               for s in progress(seqs, desc="quality")]
+    qtext = format_quality(summarize_quality(quality))
+    print(qtext)
+    atomic_write_text(out / "quality.txt", qtext + "\n")
+    plot_quality(quality, out / "quality.png")
     log.info("pictures in %s", out)
     return out
