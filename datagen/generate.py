@@ -411,11 +411,13 @@ def _skip_record(out: Path, job: SequenceJob, chash: str, reason: str, status: s
 
 
 def _scene_property_errors() -> tuple[type[BaseException], ...]:
-    """Exceptions that state a property of the scene itself (final skips); the procedural
+    """Exceptions that state a property of the scene itself (final skips: no valid start/goal,
+    no navigable floor, a layout that cannot be built); the procedural
     generator's errors about the config are caught at start-up by check_environment."""
     from .scenes.procedural import SceneGenerationError
+    from .sim import NoNavigableArea
 
-    return (NoValidPair, SceneGenerationError)
+    return (NoValidPair, SceneGenerationError, NoNavigableArea)
 
 
 def run_scene(entry: SceneEntry, jobs: list[SequenceJob], cfg: DatagenConfig, chash: str,
