@@ -425,7 +425,8 @@ def test_inspect_writes_summary_and_pictures(dataset, tmp_path):
     assert "sequences: 2, frames:" in r.stdout and "skipped: 0" in r.stdout
     names = sorted(p.name for p in out.glob("*.png"))
     assert names == ["contact_proc-apartment-0_000.png", "contact_proc-multi-floor-1_000.png",
-                     "map_proc-apartment-0.png", "map_proc-multi-floor-1.png"]
+                     "map_proc-apartment-0.png", "map_proc-multi-floor-1.png", "quality.png"]
+    assert (out / "quality.txt").is_file()  # the distributions behind quality.png, as numbers
     for n in names:
         im = np.asarray(Image.open(out / n).convert("L"))
         assert im.shape[0] > 200 and im.std() > 5  # a drawn picture, not a blank canvas

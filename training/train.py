@@ -235,6 +235,12 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     check_train_config(cfg)
     out = Path(cfg.out)
     check_run_folder(out)
+    if cfg.logging.tensorboard:
+        import importlib.util
+
+        if importlib.util.find_spec("tensorboard") is None:  # accelerate would skip the tracker silently
+            raise ConfigError("key 'logging.tensorboard': the tensorboard package is not installed "
+                              "(pip install tensorboard), or set logging.tensorboard=false")
 
     # ------------------------------------------------------------ run folder, resume
     resolved = config_to_dict(cfg)
