@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import os
 import resource
 import shutil
@@ -211,6 +210,12 @@ def to_device(batch: dict, device) -> dict:
     return {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
 
 
+def new_log_window() -> dict:
+    """What the loop sums between two metrics lines (loss logs, timings, counts)."""
+    return {"sums": {}, "n": 0, "t0": time.perf_counter(), "wait": 0.0, "samples": 0, "grad_norm": 0.0,
+            "updates": 0, "bad_frames": 0}
+
+
 def save_grads(path: Path, model) -> None:
     from safetensors.torch import save_file
 
@@ -228,7 +233,7 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     from slamformer.checkpoint import save_model
     from training.curves import write_loss_curve
     from training.data import build_train_loader, check_sources, index_sources
-    from training.losses import MODE_NAMES, three_mode_loss
+    from training.losses import three_mode_loss
     from training.step import ThreeModeStep, learning_rate, param_groups
     from training.validation import build_val_loader, slam_validation, val_data_config, validate
 
@@ -351,7 +356,7 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
 
     # ------------------------------------------------------------ the loop
     bar = progress(total=total_steps, initial=state.step, desc="train", disable=not main_process, leave=True)
-    window = {"sums": {}, "n": 0, "t0": time.perf_counter(), "wait": 0.0, "samples": 0, "grad_norm": 0.0, "updates": 0}
+    window = new_log_window()
     last_val = None
     last_saved = checkpoints[-1][0] if checkpoints else -1
     while state.step < total_steps:
@@ -370,7 +375,7 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
                 batch = to_device(next(batches), accelerator.device)
                 window["wait"] += time.perf_counter() - t_wait
                 if "bad_frames" in batch:  # frames replaced because they did not decode (data.skip_bad_frames)
-                    window["bad_frames"] = window.get("bad_frames", 0) + int(batch["bad_frames"].sum())
+                    window["bad_frames"] += int(batch["bad_frames"].sum())
                 state.micro_batches_in_epoch += 1
                 with accelerator.accumulate(step_module):
                     outputs = step_module(batch["images"])
@@ -429,14 +434,13 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
                           "grad_norm": window["grad_norm"] / max(window["updates"], 1),
                           "samples_per_s": window["samples"] / elapsed, "frames_per_s": window["samples"] * views / elapsed,
                           "data_wait_share": window["wait"] / elapsed, "peak_memory_mb": peak_memory_mb(accelerator.device),
-                          "skipped_steps": state.skipped_steps, "bad_frames": window.get("bad_frames", 0)}
+                          "skipped_steps": state.skipped_steps, "bad_frames": window["bad_frames"]}
                 metrics.write(record)
                 if cfg.logging.tensorboard:
                     accelerator.log({k: v for k, v in record.items() if k != "kind"}, step=state.step)
                 if "loss/total" in record:
                     bar.set_postfix(loss=f"{record['loss/total']:.4g}", samples_s=f"{record['samples_per_s']:.2f}")
-                window = {"sums": {}, "n": 0, "t0": time.perf_counter(), "wait": 0.0, "samples": 0, "grad_norm": 0.0,
-                          "updates": 0}
+                window = new_log_window()
 
             # -------------------------------------------------------- eval, checkpoint
             if val_loader is not None and cfg.eval_every and state.step % cfg.eval_every == 0 and state.step < total_steps:
