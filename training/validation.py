@@ -66,7 +66,8 @@ def validate(step_module, loader, cfg, accelerator) -> dict[str, float]:
     was_training = step_module.training
     step_module.eval()
     sums: dict[str, float] = defaultdict(float)
-    count = 0
+    counts: dict[str, float] = defaultdict(float)  # per key: a metric undefined for a sequence is left out
+    sequences = 0
     device = accelerator.device
     loader.load_state_dict({**loader.state_dict(), "batches_consumed": 0})  # every validation reads it all
     for batch in loader:
@@ -79,21 +80,26 @@ def validate(step_module, loader, cfg, accelerator) -> dict[str, float]:
             B = batch["images"].shape[0]
             for k, v in logs.items():
                 sums[k] += float(v) * B
+                counts[k] += B
             for mode in MODE_NAMES:
                 o = outputs[mode]
                 dm = depth_metrics(o["local_points"][..., 2], batch["depth"], batch["valid"])
                 pm = pose_metrics(o["camera_poses"], batch["cam2world"])
                 for k, v in {**dm, **pm}.items():
                     per_seq = torch.nanmean(v.flatten(1), dim=1) if v.dim() > 1 else v
-                    sums[f"{mode}/{k}"] += float(torch.nan_to_num(per_seq, nan=0.0).sum())
-        count += batch["images"].shape[0]
+                    finite = torch.isfinite(per_seq)
+                    sums[f"{mode}/{k}"] += float(per_seq[finite].sum())
+                    counts[f"{mode}/{k}"] += float(finite.sum())
+        sequences += batch["images"].shape[0]
     step_module.train(was_training)
     keys = sorted(sums)
-    totals = torch.tensor([sums[k] for k in keys] + [float(count)], dtype=torch.float64, device=device)
+    totals = torch.tensor([sums[k] for k in keys] + [counts[k] for k in keys] + [float(sequences)],
+                          dtype=torch.float64, device=device)
     totals = accelerator.reduce(totals, reduction="sum")
-    n = max(float(totals[-1]), 1.0)
-    return {f"val/{k}": float(totals[i]) / n for i, k in enumerate(keys)} | {"val/sequences": int(totals[-1])}
-
+    n = len(keys)
+    result = {f"val/{k}": (float(totals[i]) / float(totals[n + i]) if totals[n + i] > 0 else float("nan"))
+              for i, k in enumerate(keys)}
+    return result | {"val/sequences": int(totals[-1])}
 
 def slam_validation(model, cfg, accelerator) -> dict[str, float]:
     """The SLAM evaluation (`training.evaluate`: ATE, Chamfer, ...) on the first
