@@ -627,3 +627,57 @@ def test_builtin_ray_engines_agree(box_room):
         assert np.abs(rgb_p.astype(int) - rgb_s.astype(int))[same].mean() < 0.5
     packets.close()
     single.close()
+
+
+def test_builtin_bilinear_lookup_matches_float_reference():
+    """The fixed-point bilinear lookup (6 sub-texel bits, datagen.sim.shading) equals textbook
+    float bilinear filtering with wrap-around to within the colour change over 1/64 texel, on a
+    texture of odd size and UVs outside [0, 1]."""
+    from datagen.sim.render_mesh import pack_texels
+    from datagen.sim.shading import sample_bilinear
+
+    rng = np.random.default_rng(3)
+    h, w = 7, 10
+    image = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    texels = pack_texels(image)
+    errors = []
+    for tu, tv in rng.uniform(-3.0, 3.0, (500, 2)):
+        got = np.array(sample_bilinear(texels, 0, w, h, tu, tv))
+        x = (tu % 1.0) * w - 0.5  # texel centres at half-integers, row 0 at v = 1
+        y = ((1.0 - tv) % 1.0) * h - 0.5
+        x0, y0 = int(np.floor(x)), int(np.floor(y))
+        ax, ay = x - x0, y - y0
+        c = image.astype(float)
+        ref = ((1 - ax) * (1 - ay) * c[y0 % h, x0 % w] + ax * (1 - ay) * c[y0 % h, (x0 + 1) % w]
+               + (1 - ax) * ay * c[(y0 + 1) % h, x0 % w] + ax * ay * c[(y0 + 1) % h, (x0 + 1) % w])
+        errors.append(np.abs(got - ref).max())
+    # a weight is off by at most 1/64 in each direction: 2 * 255 / 64 at the very worst
+    assert max(errors) <= 2 * 255 / 64 + 1e-9
+    assert np.mean(errors) < 1.5
+
+
+def test_builtin_texture_times_vertex_colour(tmp_path):
+    """A textured primitive with glTF COLOR_0 (how baked lighting is stored) renders texture x
+    colour / 255, by both engines: half-dark on one side, full on the other."""
+    from datagen.sim.raycast import RayCaster
+    from datagen.sim.render_mesh import KIND_TEXTURE_VERTEX_COLOR, load_render_mesh
+
+    wall = _planar_uv_box([4.0, 4.0, 0.01], [0, 0, 2.0], _noise_texture(5))
+    plain_path = tmp_path / "plain.glb"
+    trimesh.Scene(wall.copy()).export(str(plain_path))
+    light = np.where(wall.vertices[:, :1] < 0, [[128, 128, 128, 255]], [[255, 255, 255, 255]]).astype(np.uint8)
+    wall.visual.vertex_attributes["color"] = light
+    lit_path = tmp_path / "lit.glb"
+    trimesh.Scene(wall).export(str(lit_path))
+    lit_mesh = load_render_mesh(lit_path)
+    assert KIND_TEXTURE_VERTEX_COLOR in lit_mesh.material_kind
+    K = make_intrinsics(40.0, 40.0, 31.5, 31.5)
+    for engine in ("raster", "packets"):
+        plain, _ = RayCaster(load_render_mesh(plain_path), engine=engine).render(K, 64, 64, np.eye(4))
+        rgb, depth = RayCaster(lit_mesh, engine=engine).render(K, 64, 64, np.eye(4))
+        assert (depth > 0).all()
+        # the colour ramps from 128 at x = -2 m to 255 at x = 2 m; the wall's front is at z = 1.995
+        x = (np.arange(64) - 31.5) / 40.0 * 1.995
+        scale = np.interp(x, [-2.0, 2.0], [128.0, 255.0]) / 255.0
+        expect = plain.astype(float) * scale[None, :, None]
+        assert np.abs(rgb.astype(float) - expect).max() <= 1.5, engine  # two roundings

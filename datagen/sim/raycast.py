@@ -30,7 +30,8 @@ import numpy as np
 
 from . import embree4, raster
 from .camera import check_intrinsics, check_pose
-from .render_mesh import KIND_TEXTURE, KIND_VERTEX_COLOR, RenderMesh
+from .render_mesh import KIND_TEXTURE, KIND_TEXTURE_VERTEX_COLOR, KIND_VERTEX_COLOR, RenderMesh
+from .shading import mip_level, sample_bilinear, to_byte
 
 log = logging.getLogger(__name__)
 
@@ -52,17 +53,14 @@ def _camera_rays(fx, fy, cx, cy, skew, width, row0, row1, rot, dirs_out):
 @numba.njit(nogil=True, cache=True)
 def _shade(prim, bu, bv, tfar, dirs, normals, pixel_angle, faces, vertex_colors, face_colors,
            face_attr, material_kind, material_texture, material_factor,
-           tex_data, tex_offset, tex_width, tex_height, tex_levels, rgb_out, depth_out):
+           tex_texels, tex_offset, tex_width, tex_height, tex_levels, rgb_out, depth_out):
     """Colour and z-depth of each ray's hit; misses get depth 0 and black.
 
     Embree's barycentrics: hit = (1 - u - v) * p0 + u * p1 + v * p2.
     Mip level: the pixel covers about z * pixel_angle metres of a fronto-parallel plane at depth z
     (exact for any pixel of a pinhole), divided by sqrt(cos) of the incidence angle as an
-    isotropic compromise for tilted surfaces; the level is the nearest one to
-    log2(footprint * texels per metre), as GL's NEAREST_MIPMAP selection (pixel_angle <= 0
-    disables mipmapping).
-    Textures are sampled bilinearly with wrap-around (glTF's default REPEAT), texel centres at
-    half-integers, row = (1 - v) * height (trimesh's V points up, images start at the top).
+    isotropic compromise for tilted surfaces; then the nearest level (datagen.sim.shading;
+    pixel_angle <= 0 disables mipmapping).
     """
     n = prim.shape[0]
     for i in range(n):
@@ -79,7 +77,7 @@ def _shade(prim, bu, bv, tfar, dirs, normals, pixel_angle, faces, vertex_colors,
         b0 = 1.0 - b1 - b2
         m = int(face_attr[f, 7])
         kind = material_kind[m]
-        if kind == 1:  # KIND_TEXTURE
+        if kind == 1 or kind == 3:  # KIND_TEXTURE, KIND_TEXTURE_VERTEX_COLOR
             t = material_texture[m]
             lvl = 0
             if pixel_angle > 0.0:
@@ -94,70 +92,36 @@ def _shade(prim, bu, bv, tfar, dirs, normals, pixel_angle, faces, vertex_colors,
                 if cos_inc < 0.05:
                     cos_inc = 0.05
                 fp = tfar[i] * pixel_angle * face_attr[f, 6]
-                texels2 = fp * fp / cos_inc  # squared: no second sqrt per pixel
-                # Nearest level: texels in [2^(L - 1/2), 2^(L + 1/2)), i.e. texels^2 in
-                # [2^(2L - 1), 2^(2L + 1)); a few compares are cheaper than a libm log2 call.
-                top_level = tex_levels[t] - 1
-                bound = 2.0
-                while texels2 >= bound and lvl < top_level:
-                    lvl += 1
-                    bound *= 4.0
-            w = tex_width[t, lvl]
-            h = tex_height[t, lvl]
-            off = tex_offset[t, lvl]
+                lvl = mip_level(fp * fp / cos_inc, tex_levels[t] - 1)  # squared: no second sqrt
             tu = b0 * face_attr[f, 0] + b1 * face_attr[f, 2] + b2 * face_attr[f, 4]
             tv = b0 * face_attr[f, 1] + b1 * face_attr[f, 3] + b2 * face_attr[f, 5]
-            # Wrap in floating point first: an integer modulo per pixel costs a slow division.
-            tu = tu - math.floor(tu)
-            tv = 1.0 - tv
-            tv = tv - math.floor(tv)
-            x = tu * w - 0.5  # in [-0.5, w - 0.5]
-            y = tv * h - 0.5
-            xf = math.floor(x)
-            yf = math.floor(y)
-            ax = x - xf
-            ay = y - yf
-            x0 = int(xf)
-            y0 = int(yf)
-            if x0 < 0:
-                x0 += w
-            if y0 < 0:
-                y0 += h
-            x1 = x0 + 1
-            if x1 >= w:
-                x1 -= w
-            y1 = y0 + 1
-            if y1 >= h:
-                y1 -= h
-            p00 = off + (y0 * w + x0) * 3
-            p01 = off + (y0 * w + x1) * 3
-            p10 = off + (y1 * w + x0) * 3
-            p11 = off + (y1 * w + x1) * 3
-            for c in range(3):
-                top = tex_data[p00 + c] * (1.0 - ax) + tex_data[p01 + c] * ax
-                bot = tex_data[p10 + c] * (1.0 - ax) + tex_data[p11 + c] * ax
-                val = (top * (1.0 - ay) + bot * ay) * material_factor[m, c] + 0.5
-                if val > 255.0:
-                    val = 255.0
-                rgb_out[i, c] = np.uint8(val)
+            r, g, b = sample_bilinear(tex_texels, tex_offset[t, lvl], tex_width[t, lvl], tex_height[t, lvl], tu, tv)
+            r *= material_factor[m, 0]
+            g *= material_factor[m, 1]
+            b *= material_factor[m, 2]
+            if kind == 3:  # baked light: times the interpolated vertex colour / 255
+                i0 = faces[f, 0]
+                i1 = faces[f, 1]
+                i2 = faces[f, 2]
+                r *= (b0 * vertex_colors[i0, 0] + b1 * vertex_colors[i1, 0] + b2 * vertex_colors[i2, 0]) * (1.0 / 255.0)
+                g *= (b0 * vertex_colors[i0, 1] + b1 * vertex_colors[i1, 1] + b2 * vertex_colors[i2, 1]) * (1.0 / 255.0)
+                b *= (b0 * vertex_colors[i0, 2] + b1 * vertex_colors[i1, 2] + b2 * vertex_colors[i2, 2]) * (1.0 / 255.0)
+            rgb_out[i, 0] = to_byte(r)
+            rgb_out[i, 1] = to_byte(g)
+            rgb_out[i, 2] = to_byte(b)
         elif kind == 2:  # KIND_VERTEX_COLOR
             i0 = faces[f, 0]
             i1 = faces[f, 1]
             i2 = faces[f, 2]
             for c in range(3):
-                val = (b0 * vertex_colors[i0, c] + b1 * vertex_colors[i1, c] + b2 * vertex_colors[i2, c]) + 0.5
-                if val > 255.0:
-                    val = 255.0
-                if val < 0.0:
-                    val = 0.0
-                rgb_out[i, c] = np.uint8(val)
+                rgb_out[i, c] = to_byte(b0 * vertex_colors[i0, c] + b1 * vertex_colors[i1, c] + b2 * vertex_colors[i2, c])
         else:
             rgb_out[i, 0] = face_colors[f, 0]
             rgb_out[i, 1] = face_colors[f, 1]
             rgb_out[i, 2] = face_colors[f, 2]
 
 
-assert KIND_TEXTURE == 1 and KIND_VERTEX_COLOR == 2  # the kernel's literal branches
+assert (KIND_TEXTURE, KIND_VERTEX_COLOR, KIND_TEXTURE_VERTEX_COLOR) == (1, 2, 3)  # the kernels' literal branches
 
 # Up to this many triangles the builtin rasterises instead of casting rays: a rasteriser's cost
 # grows with the triangles' total screen area, a ray caster's with the pixel count times a BVH
@@ -218,12 +182,21 @@ class RayCaster:
     def _render_band(self, band, row0, row1, width, K, cam2world, rgb, depth):
         buf = self._band_buffers(band, row1 - row0, width)
         dirs = buf["dirs"]
+        m = self.mesh
+        pixel_angle = 1.0 / np.sqrt(K[0, 0] * K[1, 1]) if self.mipmaps else 0.0
         if self.engine == "raster":
-            raster.rasterize(self.mesh.vertices, self.mesh.faces, np.ascontiguousarray(cam2world[:3, :3]),
-                             np.ascontiguousarray(cam2world[:3, 3]), K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1],
-                             width, row0, row1, buf["primID"], buf["u"], buf["v"], buf["tfar"], buf["Ng"], dirs)
-            hit = buf
-        elif self._packets is not None:
+            if "cam" not in buf:
+                buf["cam"] = np.empty((m.vertices.shape[0], 3))
+                buf["coef"] = np.empty((m.num_faces, raster.N_COEF))
+                buf["inv_zbuf"] = np.empty(buf["tfar"].shape[0])
+            raster.render(m.vertices, m.faces, np.ascontiguousarray(cam2world[:3, :3]),
+                          np.ascontiguousarray(cam2world[:3, 3]), K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1],
+                          width, row0, row1, pixel_angle, m.vertex_colors, m.face_colors, m.face_attr,
+                          m.material_kind, m.material_texture, m.material_factor, m.tex_texels, m.tex_offset,
+                          m.tex_width, m.tex_height, m.tex_levels, buf["cam"], buf["coef"], buf["primID"],
+                          buf["inv_zbuf"], rgb[row0 * width:row1 * width], depth[row0 * width:row1 * width])
+            return
+        if self._packets is not None:
             embree4.trace_camera(self._packets, K, width, row0, row1, cam2world[:3, :3], cam2world[:3, 3], buf)
             hit = buf
         else:
@@ -232,11 +205,9 @@ class RayCaster:
             _camera_rays(K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1], width, row0, row1,
                          np.ascontiguousarray(cam2world[:3, :3]), dirs)
             hit = self._scene.run(origins, dirs, output=1)
-        m = self.mesh
-        pixel_angle = 1.0 / np.sqrt(K[0, 0] * K[1, 1]) if self.mipmaps else 0.0
         _shade(hit["primID"], hit["u"], hit["v"], hit["tfar"], dirs, hit["Ng"], pixel_angle, m.faces,
                m.vertex_colors, m.face_colors, m.face_attr, m.material_kind, m.material_texture,
-               m.material_factor, m.tex_data, m.tex_offset, m.tex_width, m.tex_height, m.tex_levels,
+               m.material_factor, m.tex_texels, m.tex_offset, m.tex_width, m.tex_height, m.tex_levels,
                rgb[row0 * width:row1 * width], depth[row0 * width:row1 * width])
 
     def render(self, K: np.ndarray, width: int, height: int, cam2world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

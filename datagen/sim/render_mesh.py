@@ -29,6 +29,8 @@ log = logging.getLogger(__name__)
 KIND_FACE_COLOR = 0  # constant colour per triangle (base-colour factor or face colours)
 KIND_TEXTURE = 1  # bilinear texture lookup times the base-colour factor
 KIND_VERTEX_COLOR = 2  # barycentric interpolation of per-vertex colours
+KIND_TEXTURE_VERTEX_COLOR = 3  # texture times factor times per-vertex colour (glTF COLOR_0 on a textured
+# primitive: how baked lighting reaches a tiled texture, see datagen.scenes.lighting)
 
 DEFAULT_COLOR = (180, 180, 180)  # geometry with no material at all
 
@@ -44,8 +46,10 @@ class RenderMesh:
     (u0 v0 u1 v1 u2 v2, zeros where untextured), the level-0 texel density in texels per metre,
     the material id (`face_material`); packed into one 32-byte record because the shading
     kernel's cost is its random reads per hit triangle;
-    textures with mip levels: tex_data flat uint8 RGB, tex_offset (T, L) int64 into it,
-    tex_width / tex_height (T, L) int32 per level, tex_levels (T,) int32 level counts.
+    textures with mip levels: tex_texels flat uint32, one texel each (r | g << 8 | b << 16: a
+    bilinear lookup reads four words instead of twelve bytes), tex_offset (T, L) int64 texel
+    index of each level, tex_width / tex_height (T, L) int32 per level, tex_levels (T,) int32
+    level counts.
     """
 
     vertices: np.ndarray
@@ -56,7 +60,7 @@ class RenderMesh:
     material_texture: np.ndarray
     material_factor: np.ndarray
     face_attr: np.ndarray
-    tex_data: np.ndarray
+    tex_texels: np.ndarray
     tex_offset: np.ndarray
     tex_width: np.ndarray
     tex_height: np.ndarray
@@ -113,6 +117,12 @@ def mip_pyramid(image: np.ndarray) -> list[np.ndarray]:
     return levels
 
 
+def pack_texels(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 -> (H * W,) uint32 r | g << 8 | b << 16, row by row."""
+    rgb = image.reshape(-1, 3).astype(np.uint32)
+    return rgb[:, 0] | (rgb[:, 1] << 8) | (rgb[:, 2] << 16)
+
+
 def texel_density(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, width: int, height: int) -> np.ndarray:
     """(F,) level-0 texels per metre of each triangle: sqrt(texel area / surface area)."""
     p = vertices[faces]
@@ -148,6 +158,9 @@ def _material_of(geom):
                 factor = np.array([255, 255, 255], np.uint8)
         uv = getattr(visual, "uv", None)
         if image is not None and uv is not None and len(uv) == n_v:
+            color = getattr(visual, "vertex_attributes", {}).get("color")
+            if color is not None and len(color) == n_v:  # glTF COLOR_0 beside the texture
+                return KIND_TEXTURE_VERTEX_COLOR, image, factor, _rgb_rows(color), None
             return KIND_TEXTURE, image, factor, None, None
         return KIND_FACE_COLOR, None, factor, None, None
     if kind_name == "vertex":
@@ -158,8 +171,11 @@ def _material_of(geom):
 
 
 def _rgb_rows(colors) -> np.ndarray:
-    c = np.asarray(colors)
-    return np.ascontiguousarray(c[:, :3].astype(np.uint8))
+    """(n, 3+) colours -> (n, 3) uint8; floats are read as glTF's normalised [0, 1]."""
+    c = np.asarray(colors)[:, :3]
+    if c.dtype.kind == "f":
+        c = np.clip(np.round(c * 255.0), 0, 255)
+    return np.ascontiguousarray(c.astype(np.uint8))
 
 
 def from_trimesh_scene(scene) -> RenderMesh:
@@ -185,7 +201,7 @@ def from_trimesh_scene(scene) -> RenderMesh:
         kind, image, factor, vc, fc = _material_of(geom)
         mat_id = len(kinds)
         tex_id = -1
-        if kind == KIND_TEXTURE:
+        if kind in (KIND_TEXTURE, KIND_TEXTURE_VERTEX_COLOR):
             key = id(image)
             if key not in tex_index_of:
                 tex_index_of[key] = len(textures)
@@ -193,7 +209,7 @@ def from_trimesh_scene(scene) -> RenderMesh:
             tex_id = tex_index_of[key]
         attr = np.zeros((len(f), 8), np.float32)
         attr[:, 7] = mat_id
-        if kind == KIND_TEXTURE:
+        if tex_id >= 0:
             uv = np.asarray(geom.visual.uv, dtype=np.float32)
             th, tw = textures[tex_id].shape[:2]
             attr[:, :6] = uv[f].reshape(-1, 6)
@@ -219,10 +235,10 @@ def from_trimesh_scene(scene) -> RenderMesh:
         for lvl, level in enumerate(mip_pyramid(image)):
             tex_offset[t, lvl] = pos
             tex_height[t, lvl], tex_width[t, lvl] = level.shape[:2]
-            chunks.append(level.reshape(-1))
-            pos += level.size
+            chunks.append(pack_texels(level))
+            pos += chunks[-1].size
             tex_levels[t] = lvl + 1
-    tex_data = np.concatenate(chunks) if chunks else np.zeros(3, np.uint8)
+    tex_texels = np.concatenate(chunks) if chunks else np.zeros(1, np.uint32)
     return RenderMesh(
         vertices=np.ascontiguousarray(np.concatenate(verts)),
         faces=np.ascontiguousarray(np.concatenate(faces)),
@@ -232,7 +248,7 @@ def from_trimesh_scene(scene) -> RenderMesh:
         material_texture=np.asarray(tex_ids, np.int32),
         material_factor=np.ascontiguousarray(np.stack(factors).astype(np.float32)),
         face_attr=np.ascontiguousarray(np.concatenate(attrs)),
-        tex_data=tex_data,
+        tex_texels=tex_texels,
         tex_offset=tex_offset,
         tex_width=tex_width,
         tex_height=tex_height,

@@ -1,0 +1,99 @@
+"""Texture sampling shared by the builtin renderer's kernels (ray casting and rasterisation).
+Torch-free.
+
+Both kernels shade a hit the same way, so an image does not depend on which engine found the
+surface: the mip level nearest to the pixel's footprint in texels (see `mip_level`), then a
+bilinear lookup with wrap-around (glTF's default REPEAT), texel centres at half-integers, row =
+(1 - v) * height (trimesh's V points up, images start at the top). Texels are packed one per
+uint32 (datagen.sim.render_mesh.pack_texels).
+"""
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def mip_level(texels2, top_level):
+    """The level nearest to log2(texels) for a footprint of sqrt(texels2) level-0 texels:
+    texels in [2^(L - 1/2), 2^(L + 1/2)) means texels2 in [2^(2L - 1), 2^(2L + 1)); a few
+    compares are cheaper than a libm log2 call (GL's NEAREST_MIPMAP selection)."""
+    lvl = 0
+    bound = 2.0
+    while texels2 >= bound and lvl < top_level:
+        lvl += 1
+        bound *= 4.0
+    return lvl
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def mip_level_squared(num, den, top_level):
+    """mip_level for texels2 = sqrt(num / den) (num, den > 0), without the division and the
+    square root: texels2 >= bound iff num >= bound^2 den."""
+    lvl = 0
+    bound2 = 4.0
+    while num >= bound2 * den and lvl < top_level:
+        lvl += 1
+        bound2 *= 16.0
+    return lvl
+
+
+SUBTEXEL_BITS = 6  # bilinear weights in 1/64 of a texel, as GPUs filter (D3D asks for >= 6 bits)
+_ONE = 1 << SUBTEXEL_BITS
+_LANE = 21  # bits per channel in the spread texel: 255 * 64 * 64 < 2^21, so lanes never carry
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _spread(texel):
+    """r | g << 8 | b << 16 -> r | g << 21 | b << 42: one integer multiply-add filters all three."""
+    t = np.int64(texel)
+    return (t & 255) | ((t & 0xFF00) << (_LANE - 8)) | ((t & 0xFF0000) << (2 * _LANE - 16))
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def sample_bilinear(tex_texels, off, w, h, tu, tv):
+    """(r, g, b) as floats in [0, 255] at UV (tu, tv) of the level of w x h texels starting at
+    texel index `off`. Fixed point: the four texels are weighted with integer weights summing
+    to 64 * 64, all three channels in one int64 (21 bits each), so a lookup costs four loads and
+    four multiplies."""
+    # Wrap in floating point first (an integer modulo per pixel costs a slow division), then
+    # shift by one texture width so the sub-texel position is positive and truncation floors.
+    tu = tu - math.floor(tu)
+    tv = 1.0 - tv
+    tv = tv - math.floor(tv)
+    xs = int((tu * w + (w - 0.5)) * _ONE)  # (x + w) in 1/64 texel, x = tu * w - 0.5 in [-0.5, w - 0.5)
+    ys = int((tv * h + (h - 0.5)) * _ONE)
+    x0 = (xs >> SUBTEXEL_BITS) - w  # in [-1, w - 1]
+    y0 = (ys >> SUBTEXEL_BITS) - h
+    ax = xs & (_ONE - 1)
+    ay = ys & (_ONE - 1)
+    if x0 < 0:
+        x0 += w
+    if y0 < 0:
+        y0 += h
+    x1 = x0 + 1
+    if x1 >= w:
+        x1 -= w
+    y1 = y0 + 1
+    if y1 >= h:
+        y1 -= h
+    row0 = off + y0 * w
+    row1 = off + y1 * w
+    acc = ((_spread(tex_texels[row0 + x0]) * (_ONE - ax) + _spread(tex_texels[row0 + x1]) * ax) * (_ONE - ay)
+           + (_spread(tex_texels[row1 + x0]) * (_ONE - ax) + _spread(tex_texels[row1 + x1]) * ax) * ay)
+    scale = 1.0 / (_ONE * _ONE)
+    mask = (1 << _LANE) - 1
+    return ((acc & mask) * scale, ((acc >> _LANE) & mask) * scale, ((acc >> (2 * _LANE)) & mask) * scale)
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def to_byte(value):
+    """Round a colour channel in [0, 255] (clamped) to uint8."""
+    value = value + 0.5
+    if value > 255.0:
+        value = 255.0
+    if value < 0.0:
+        value = 0.0
+    return numba.uint8(value)
