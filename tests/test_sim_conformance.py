@@ -681,3 +681,77 @@ def test_builtin_texture_times_vertex_colour(tmp_path):
         scale = np.interp(x, [-2.0, 2.0], [128.0, 255.0]) / 255.0
         expect = plain.astype(float) * scale[None, :, None]
         assert np.abs(rgb.astype(float) - expect).max() <= 1.5, engine  # two roundings
+
+
+def _subdivided_copy(src: Path, dst: Path, times: int) -> int:
+    """src's scene with every textured part split `times` times (each triangle into 4, UVs
+    interpolated), written to dst; returns the triangle count."""
+    scene = trimesh.load(str(src), force="scene", process=False)
+    for name, geom in list(scene.geometry.items()):
+        v, f, uv = geom.vertices, geom.faces, geom.visual.uv
+        for _ in range(times):
+            v, f, attr = trimesh.remesh.subdivide(v, f, vertex_attributes={"uv": uv})
+            uv = attr["uv"]
+        scene.geometry[name] = trimesh.Trimesh(v, f, process=False, visual=trimesh.visual.TextureVisuals(
+            uv=uv, material=geom.visual.material))
+    scene.export(str(dst))
+    return int(sum(len(g.faces) for g in scene.geometry.values()))
+
+
+def test_builtin_rasteriser_culls_clusters_exactly(box_room, tmp_path):
+    """On a mesh of many small triangles (several culling clusters, more triangles than the
+    shading cache has slots, so slots collide), the rasteriser still finds what Embree's rays
+    find: the frustum culling drops no visible triangle and the cache serves no stale one."""
+    from datagen.sim import raster
+    from datagen.sim.raycast import RayCaster
+    from datagen.sim.render_mesh import load_render_mesh
+
+    path = tmp_path / "dense_room.glb"
+    n_faces = _subdivided_copy(box_room[0].mesh_path, path, times=4)
+    assert n_faces > raster.CACHE_SLOTS
+    mesh = load_render_mesh(path)
+    rast, rays = RayCaster(mesh, engine="raster"), RayCaster(mesh, engine="packets")
+    K = np.array([[150.0, 2.5, 80.3], [0.0, 140.0, 61.7], [0.0, 0.0, 1.0]])
+    culled = []
+    close_to_wall = look_at([0.0, 1.2, 2.6], [0.3, 1.0, 4.0])  # 0.4 m from the z = 3 wall
+    for cam2world in _random_room_poses(3, np.random.default_rng(5)) + [close_to_wall]:
+        rgb_r, depth_r = rast.render(K, 161, 121, cam2world)
+        rgb_e, depth_e = rays.render(K, 161, 121, cam2world)
+        same = np.abs(depth_r - depth_e) <= 1e-5 * np.maximum(depth_e, 1.0)
+        assert same.mean() > 0.995
+        assert np.abs(rgb_r.astype(int) - rgb_e.astype(int))[same].mean() < 0.5
+        cl = rast._clusters
+        culled.append(np.mean([raster._outside_frustum(cl.bounds, c, np.ascontiguousarray(cam2world[:3, :3]),
+                                                       np.ascontiguousarray(cam2world[:3, 3]), 150.0, 140.0, 80.3,
+                                                       61.7, 2.5, 161, 0, 121, np.empty(3))
+                               for c in range(len(cl.bounds))]))
+    assert max(culled) > 0.2  # the test exercises culling at all
+
+
+def test_builtin_frustum_test_is_conservative():
+    """A box the frustum test rejects has no point that projects inside the band in front of
+    the camera (checked on random points of random boxes, against the pinhole projection)."""
+    from datagen.sim import raster
+
+    rng = np.random.default_rng(8)
+    fx, fy, cx, cy, skew, width, row0, row1 = 120.0, 110.0, 60.2, 45.1, 1.5, 121, 20, 70
+    rejected = 0
+    for _ in range(600):
+        cam2world = look_at(rng.uniform(-1, 1, 3), rng.uniform(-3, 3, 3) + [0, 0, 0.01])
+        rot, origin = np.ascontiguousarray(cam2world[:3, :3]), np.ascontiguousarray(cam2world[:3, 3])
+        # boxes around the frustum's edges, near and far, some reaching behind the camera
+        z = rng.uniform(-0.5, 3.0)
+        centre = origin + rot @ np.array([rng.uniform(-1.5, 1.5) * abs(z), rng.uniform(-1.5, 1.5) * abs(z), z])
+        half = rng.uniform(0.005, 0.5, 3)
+        bounds = np.concatenate([centre - half, centre + half])[None]
+        if not raster._outside_frustum(bounds, 0, rot, origin, fx, fy, cx, cy, skew, width, row0, row1, np.empty(3)):
+            continue
+        rejected += 1
+        pts = rng.uniform(bounds[0, :3], bounds[0, 3:], (2000, 3))
+        cam = (pts - origin) @ rot  # R^T (p - o), row vectors
+        front = cam[:, 2] > raster.NEAR
+        x, y = cam[front, 0] / cam[front, 2], cam[front, 1] / cam[front, 2]
+        u, v = fx * x + skew * y + cx, fy * y + cy
+        inside = (u >= -0.5) & (u <= width - 0.5) & (v >= row0 - 0.5) & (v <= row1 - 0.5)
+        assert not inside.any()
+    assert rejected > 50

@@ -20,6 +20,13 @@ negatives for the two triangles sharing an edge, so shared edges leave no crack.
 values give the hit: z = a.(b x c) / (sum of the three), barycentric of c = d.(a x b) / sum, etc.
 The screen bounding box comes from the triangle clipped to z >= NEAR (only for the box: a
 triangle reaching behind the camera is still tested exactly).
+
+Large meshes (HM3D scans, 10^5-10^6 triangles) need two more things, both exact: triangles are
+grouped into spatially compact clusters (`Clusters`: Morton order of the centroids, CLUSTER_SIZE
+each, with a bounding box), and a cluster whose box lies outside the band's view frustum is
+skipped whole (its triangles cannot cover a pixel centre); and the shading coefficients are
+computed only for the triangles that end up visible, when the shading pass first meets them,
+into a small direct-mapped cache (storing them for every triangle would cost 176 bytes each).
 """
 from __future__ import annotations
 
@@ -34,34 +41,35 @@ NEAR = 1e-6  # metres: the clipping plane of the bounding box only (not of the c
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _plane_coefficients(p, q, fx, fy, cx, cy, skew):
-    """d.(p x q) = A u + B v + C for the pixel ray d = ((u - cx - skew y) / fx, y, 1), y = (v - cy) / fy."""
+def _plane_coefficients(p, q, inv_fx, inv_fy, cx, cy, skew):
+    """d.(p x q) = A u + B v + C for the pixel ray d = ((u - cx - skew y) / fx, y, 1), y = (v - cy) / fy
+    (given 1 / fx and 1 / fy: no division per triangle)."""
     w0 = p[1] * q[2] - p[2] * q[1]
     w1 = p[2] * q[0] - p[0] * q[2]
     w2 = p[0] * q[1] - p[1] * q[0]
-    A = w0 / fx
-    B = (w1 - w0 * skew / fx) / fy
-    C = w2 - w0 * cx / fx - B * cy
+    A = w0 * inv_fx
+    B = (w1 - w0 * skew * inv_fx) * inv_fy
+    C = w2 - w0 * cx * inv_fx - B * cy
     return A, B, C
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _edge_interval(a, r, lo, hi):
-    """[lo, hi] narrowed to the u where a u + r >= 0 (empty: lo > hi)."""
+def _edge_interval(a, r, root, lo, hi):
+    """[lo, hi] narrowed to the u where a u + r >= 0 (empty: lo > hi); root = -r / a."""
     if a > 0.0:
-        lo = max(lo, -r / a)
+        lo = max(lo, root)
     elif a < 0.0:
-        hi = min(hi, -r / a)
+        hi = min(hi, root)
     elif r < 0.0:
         hi = lo - 1.0
     return lo, hi
 
 
 @numba.njit(nogil=True, cache=True)
-def _box(tri, fx, fy, cx, cy, skew, width, row0, row1, out):
+def _box(tri, fx, fy, cx, cy, skew, width, row0, row1, poly, out):
     """Pixel bounding box [u0, u1] x [v0, v1] of the part of `tri` (3x3, camera frame) at
-    z >= NEAR into out[0:4]; returns False when that part is empty or off the band."""
-    poly = np.empty((4, 3))  # clipping a triangle at one plane gives at most 4 corners
+    z >= NEAR into out[0:4]; returns False when that part is empty or off the band.
+    poly: (4, 3) scratch (clipping a triangle at one plane gives at most 4 corners)."""
     n = 0
     for k in range(3):
         p = tri[k]
@@ -97,7 +105,76 @@ def _box(tri, fx, fy, cx, cy, skew, width, row0, row1, out):
     return True
 
 
-# Per-face, per-frame coefficients of the shading pass: each is affine in the pixel (u, v), as
+CLUSTER_SIZE = 64  # triangles per culling cluster
+
+
+class Clusters:
+    """Triangles in spatially compact groups for frustum culling: `order` (F,) int32 face ids,
+    cluster c holding order[start[c]:start[c + 1]], its world-frame bounding box bounds[c] =
+    (xmin, ymin, zmin, xmax, ymax, zmax)."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, size: int = CLUSTER_SIZE):
+        tris = vertices[faces].astype(np.float64)  # (F, 3, 3)
+        centre = tris.mean(axis=1)
+        lo, hi = centre.min(axis=0), centre.max(axis=0)
+        cells = np.clip(((centre - lo) / np.maximum(hi - lo, 1e-9) * 1023).astype(np.int64), 0, 1023)
+        self.order = np.argsort(_morton3(cells), kind="stable").astype(np.int32)
+        n = len(faces)
+        self.start = np.append(np.arange(0, n, size), n).astype(np.int64)
+        t = tris[self.order]
+        self.bounds = np.empty((len(self.start) - 1, 6))
+        for c in range(len(self.start) - 1):
+            part = t[self.start[c]:self.start[c + 1]].reshape(-1, 3)
+            self.bounds[c, :3] = part.min(axis=0)
+            self.bounds[c, 3:] = part.max(axis=0)
+
+
+def _morton3(cells: np.ndarray) -> np.ndarray:
+    """Interleave the bits of three 10-bit integer coordinates (Z-order)."""
+    code = np.zeros(len(cells), np.int64)
+    for bit in range(10):
+        for axis in range(3):
+            code |= ((cells[:, axis] >> bit) & 1) << (3 * bit + axis)
+    return code
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _to_camera(vertices, i, rot, origin, out):
+    """out = R^T (vertices[i] - origin): a world point in the camera frame."""
+    px = vertices[i, 0] - origin[0]
+    py = vertices[i, 1] - origin[1]
+    pz = vertices[i, 2] - origin[2]
+    for k in range(3):
+        out[k] = rot[0, k] * px + rot[1, k] * py + rot[2, k] * pz
+
+
+@numba.njit(nogil=True, cache=True)
+def _outside_frustum(bounds, c, rot, origin, fx, fy, cx, cy, skew, width, row0, row1, corner):
+    """True when the box bounds[c] lies wholly outside one half-space of the band's frustum:
+    z >= NEAR and, for z > 0, u in [-1, width] and v in [row0 - 1, row1] written without the
+    division (fx x + skew y + (cx + 1) z >= 0, ...), one pixel of slack like _box."""
+    out_near = out_left = out_right = out_top = out_bottom = True
+    for k in range(8):
+        wx = bounds[c, 3] if k & 1 else bounds[c, 0]
+        wy = bounds[c, 4] if k & 2 else bounds[c, 1]
+        wz = bounds[c, 5] if k & 4 else bounds[c, 2]
+        px = wx - origin[0]
+        py = wy - origin[1]
+        pz = wz - origin[2]
+        x = rot[0, 0] * px + rot[1, 0] * py + rot[2, 0] * pz
+        y = rot[0, 1] * px + rot[1, 1] * py + rot[2, 1] * pz
+        z = rot[0, 2] * px + rot[1, 2] * py + rot[2, 2] * pz
+        su = fx * x + skew * y
+        sv = fy * y
+        out_near &= z < NEAR
+        out_left &= su + (cx + 1.0) * z < 0.0
+        out_right &= -su + (width - cx) * z < 0.0
+        out_top &= sv + (cy - row0 + 1.0) * z < 0.0
+        out_bottom &= -sv + (row1 - cy) * z < 0.0
+    return out_near | out_left | out_right | out_top | out_bottom
+
+
+# Per-face shading coefficients (the cache's columns): each is affine in the pixel (u, v), as
 # A u + B v + C, and divided by the sum of the three edge functions gives the interpolated value.
 COEF_SUM = 0  # e0 + e1 + e2 = det / z
 COEF_U = 3  # texture u times the sum
@@ -106,76 +183,101 @@ COEF_RGB = 9  # vertex colour r, g, b times the sum (9 values)
 COEF_DET = 18
 COEF_NORMAL = 19  # unit geometric normal in the camera frame (for the mip level)
 N_COEF = 22
+CACHE_SLOTS = 16384  # direct-mapped by face id (a power of two): every face of a procedural scene
 
 
 @numba.njit(nogil=True, cache=True)
-def render(vertices, faces, rot, origin, fx, fy, cx, cy, skew, width, row0, row1, pixel_angle,
-           vertex_colors, face_colors, face_attr, material_kind, material_texture, material_factor,
-           tex_texels, tex_offset, tex_width, tex_height, tex_levels,
-           cam, coef, prim, inv_zbuf, rgb_out, depth_out):
+def render(vertices, faces, cluster_order, cluster_start, cluster_bounds, rot, origin, fx, fy, cx, cy, skew,
+           width, row0, row1, pixel_angle, vertex_colors, face_colors, face_attr, material_kind,
+           material_texture, material_factor, tex_texels, tex_offset, tex_width, tex_height, tex_levels,
+           prim, inv_zbuf, cache_tag, cache_coef, rgb_out, depth_out):
     """RGB and z-depth of pixel rows [row0, row1) (pixel (u, v) at index (v - row0) * width + u
     of rgb_out (n, 3) uint8 and depth_out (n,) float32; misses black with depth 0): the nearest
     triangle of each pixel ray by a z-buffer (see the module docstring), then shaded as the ray
     caster shades a hit (datagen.sim.raycast._shade, datagen.sim.shading).
 
-    vertices (V, 3) world frame; rot, origin: cam2world rotation and camera centre.
-    Scratch buffers, reused between frames: cam (V, 3), coef (F, N_COEF) float64, prim (n,)
-    int32, inv_zbuf (n,) float64."""
+    vertices (V, 3) world frame; rot, origin: cam2world rotation and camera centre; clusters as
+    in `Clusters`. Scratch buffers, reused between frames: prim (n,) int32, inv_zbuf (n,)
+    float64, cache_tag (CACHE_SLOTS,) int64, cache_coef (CACHE_SLOTS, N_COEF) float64."""
     n_pix = (row1 - row0) * width
     # 1 / z of the nearest hit so far (0 = none): the depth test needs no division per pixel
     for i in range(n_pix):
         inv_zbuf[i] = 0.0
         prim[i] = -1
-    # camera-frame vertices: R^T (p - origin)
-    for i in range(vertices.shape[0]):
-        px = vertices[i, 0] - origin[0]
-        py = vertices[i, 1] - origin[1]
-        pz = vertices[i, 2] - origin[2]
-        for k in range(3):
-            cam[i, k] = rot[0, k] * px + rot[1, k] * py + rot[2, k] * pz
     tri = np.empty((3, 3))
+    poly = np.empty((4, 3))
     box = np.empty(4, np.int64)
-    for f in range(faces.shape[0]):
-        for k in range(3):
-            tri[k] = cam[faces[f, k]]
-        a, b, c = tri[0], tri[1], tri[2]
-        det = a[0] * (b[1] * c[2] - b[2] * c[1]) + a[1] * (b[2] * c[0] - b[0] * c[2]) + a[2] * (b[0] * c[1] - b[1] * c[0])
-        if det == 0.0:  # the triangle's plane passes through the camera centre: seen edge-on
-            continue
-        if not _box(tri, fx, fy, cx, cy, skew, width, row0, row1, box):
-            continue
-        A0, B0, C0 = _plane_coefficients(b, c, fx, fy, cx, cy, skew)  # weight of a (vertex 0)
-        A1, B1, C1 = _plane_coefficients(c, a, fx, fy, cx, cy, skew)  # weight of b (vertex 1)
-        A2, B2, C2 = _plane_coefficients(a, b, fx, fy, cx, cy, skew)  # weight of c (vertex 2)
-        _face_coefficients(f, A0, B0, C0, A1, B1, C1, A2, B2, C2, det, a, b, c, faces, vertex_colors,
-                           face_attr, material_kind, coef)
-        s = 1.0 if det > 0.0 else -1.0
-        inv_det = 1.0 / det
-        for v in range(box[2], box[3] + 1):
-            r0 = B0 * v + C0
-            r1 = B1 * v + C1
-            r2 = B2 * v + C2
-            base = (v - row0) * width
-            # the row's pixels inside all three edges: s (A u + r) >= 0 bounds u on one side
-            # each; a pixel of slack either way, the exact test below decides
-            lo, hi = float(box[0]), float(box[1])
-            lo, hi = _edge_interval(s * A0, s * r0, lo, hi)
-            lo, hi = _edge_interval(s * A1, s * r1, lo, hi)
-            lo, hi = _edge_interval(s * A2, s * r2, lo, hi)
-            if lo > hi:
-                continue
-            for u in range(max(box[0], int(np.floor(lo)) - 1), min(box[1], int(np.ceil(hi)) + 1) + 1):
-                e0 = A0 * u + r0
-                e1 = A1 * u + r1
-                e2 = A2 * u + r2
-                # inside and in front: 1 / z = (e0 + e1 + e2) / det > 0; nearer: larger 1 / z
-                inv_z = (e0 + e1 + e2) * inv_det
-                i = base + u
-                hit = (s * e0 >= 0.0) & (s * e1 >= 0.0) & (s * e2 >= 0.0) & (inv_z > inv_zbuf[i])
-                # selects instead of a branch: the row loop compiles to vector code
-                inv_zbuf[i] = inv_z if hit else inv_zbuf[i]
-                prim[i] = f if hit else prim[i]
+    corner = np.empty(3)
     inv_fx = 1.0 / fx
+    inv_fy = 1.0 / fy
+    for c in range(cluster_start.shape[0] - 1):
+        if _outside_frustum(cluster_bounds, c, rot, origin, fx, fy, cx, cy, skew, width, row0, row1, corner):
+            continue
+        for j in range(cluster_start[c], cluster_start[c + 1]):
+            f = cluster_order[j]
+            for k in range(3):
+                _to_camera(vertices, faces[f, k], rot, origin, tri[k])
+            a, b, c3 = tri[0], tri[1], tri[2]
+            det = (a[0] * (b[1] * c3[2] - b[2] * c3[1]) + a[1] * (b[2] * c3[0] - b[0] * c3[2])
+                   + a[2] * (b[0] * c3[1] - b[1] * c3[0]))
+            if det == 0.0:  # the triangle's plane passes through the camera centre: seen edge-on
+                continue
+            if min(a[2], b[2], c3[2]) >= NEAR:  # wholly in front (most triangles): project the corners
+                umin = vmin = np.inf
+                umax = vmax = -np.inf
+                for k in range(3):
+                    iz = 1.0 / tri[k, 2]
+                    y = tri[k, 1] * iz
+                    uu = fx * tri[k, 0] * iz + skew * y + cx
+                    vv = fy * y + cy
+                    umin = min(umin, uu)
+                    umax = max(umax, uu)
+                    vmin = min(vmin, vv)
+                    vmax = max(vmax, vv)
+                box[0] = max(0, int(np.floor(umin)) - 1)  # one pixel of slack, as in _box
+                box[1] = min(width - 1, int(np.ceil(umax)) + 1)
+                box[2] = max(row0, int(np.floor(vmin)) - 1)
+                box[3] = min(row1 - 1, int(np.ceil(vmax)) + 1)
+                if box[0] > box[1] or box[2] > box[3]:
+                    continue
+            elif not _box(tri, fx, fy, cx, cy, skew, width, row0, row1, poly, box):
+                continue
+            A0, B0, C0 = _plane_coefficients(b, c3, inv_fx, inv_fy, cx, cy, skew)  # weight of a (vertex 0)
+            A1, B1, C1 = _plane_coefficients(c3, a, inv_fx, inv_fy, cx, cy, skew)  # weight of b (vertex 1)
+            A2, B2, C2 = _plane_coefficients(a, b, inv_fx, inv_fy, cx, cy, skew)  # weight of c (vertex 2)
+            s = 1.0 if det > 0.0 else -1.0
+            inv_det = 1.0 / det
+            # u bounds of a row inside edge k: s (A u + r) >= 0, i.e. u >= -r / A for s A > 0
+            ia0 = 1.0 / A0 if A0 != 0.0 else 0.0
+            ia1 = 1.0 / A1 if A1 != 0.0 else 0.0
+            ia2 = 1.0 / A2 if A2 != 0.0 else 0.0
+            for v in range(box[2], box[3] + 1):
+                r0 = B0 * v + C0
+                r1 = B1 * v + C1
+                r2 = B2 * v + C2
+                base = (v - row0) * width
+                # the row's pixels inside all three edges; a pixel of slack either way, the
+                # exact test below decides
+                lo, hi = float(box[0]), float(box[1])
+                lo, hi = _edge_interval(s * A0, s * r0, -r0 * ia0, lo, hi)
+                lo, hi = _edge_interval(s * A1, s * r1, -r1 * ia1, lo, hi)
+                lo, hi = _edge_interval(s * A2, s * r2, -r2 * ia2, lo, hi)
+                if lo > hi:
+                    continue
+                for u in range(max(box[0], int(np.floor(lo)) - 1), min(box[1], int(np.ceil(hi)) + 1) + 1):
+                    e0 = A0 * u + r0
+                    e1 = A1 * u + r1
+                    e2 = A2 * u + r2
+                    # inside and in front: 1 / z = (e0 + e1 + e2) / det > 0; nearer: larger 1 / z
+                    inv_z = (e0 + e1 + e2) * inv_det
+                    i = base + u
+                    hit = (s * e0 >= 0.0) & (s * e1 >= 0.0) & (s * e2 >= 0.0) & (inv_z > inv_zbuf[i])
+                    # selects instead of a branch: the row loop compiles to vector code
+                    inv_zbuf[i] = inv_z if hit else inv_zbuf[i]
+                    prim[i] = f if hit else prim[i]
+    for k in range(cache_tag.shape[0]):
+        cache_tag[k] = -1
+    slot_mask = cache_tag.shape[0] - 1  # a power of two
     for v in range(row0, row1):
         y = (v - cy) / fy
         for u in range(width):
@@ -187,9 +289,14 @@ def render(vertices, faces, rot, origin, fx, fy, cx, cy, skew, width, row0, row1
                 rgb_out[i, 1] = 0
                 rgb_out[i, 2] = 0
                 continue
-            total = coef[f, 0] * u + (coef[f, 1] * v + coef[f, 2])
+            slot = f & slot_mask
+            if cache_tag[slot] != f:
+                _face_coefficients(f, vertices, faces, rot, origin, fx, fy, cx, cy, skew, vertex_colors,
+                                   face_attr, material_kind, cache_coef[slot], tri)
+                cache_tag[slot] = f
+            total = cache_coef[slot, 0] * u + (cache_coef[slot, 1] * v + cache_coef[slot, 2])
             inv_total = 1.0 / total
-            z = coef[f, COEF_DET] * inv_total  # the ray's intersection with the triangle's plane
+            z = cache_coef[slot, COEF_DET] * inv_total  # the ray's intersection with the triangle's plane
             depth_out[i] = z
             m = int(face_attr[f, 7])
             kind = material_kind[m]
@@ -200,43 +307,51 @@ def render(vertices, faces, rot, origin, fx, fy, cx, cy, skew, width, row0, row1
                     # texels^2 = fp^2 / cos with cos = |n.d| / |d|, clamped at 0.05; compared
                     # squared again (texels^4) so that a pixel needs no division or square root
                     x = (u - cx - skew * y) * inv_fx
-                    nd = coef[f, COEF_NORMAL] * x + coef[f, COEF_NORMAL + 1] * y + coef[f, COEF_NORMAL + 2]
+                    nd = cache_coef[slot, COEF_NORMAL] * x + cache_coef[slot, COEF_NORMAL + 1] * y + cache_coef[slot, COEF_NORMAL + 2]
                     dd = x * x + y * y + 1.0
                     fp = z * pixel_angle * face_attr[f, 6]
                     lvl = mip_level_squared(fp * fp * fp * fp * dd, max(nd * nd, 0.0025 * dd), tex_levels[t] - 1)
-                tu = (coef[f, COEF_U] * u + (coef[f, COEF_U + 1] * v + coef[f, COEF_U + 2])) * inv_total
-                tv = (coef[f, COEF_V] * u + (coef[f, COEF_V + 1] * v + coef[f, COEF_V + 2])) * inv_total
+                tu = (cache_coef[slot, COEF_U] * u + (cache_coef[slot, COEF_U + 1] * v + cache_coef[slot, COEF_U + 2])) * inv_total
+                tv = (cache_coef[slot, COEF_V] * u + (cache_coef[slot, COEF_V + 1] * v + cache_coef[slot, COEF_V + 2])) * inv_total
                 r, g, b = sample_bilinear(tex_texels, tex_offset[t, lvl], tex_width[t, lvl], tex_height[t, lvl], tu, tv)
                 r *= material_factor[m, 0]
                 g *= material_factor[m, 1]
                 b *= material_factor[m, 2]
                 if kind == 3:  # times the interpolated vertex colour / 255
                     k = COEF_RGB
-                    r *= (coef[f, k] * u + (coef[f, k + 1] * v + coef[f, k + 2])) * inv_total
-                    g *= (coef[f, k + 3] * u + (coef[f, k + 4] * v + coef[f, k + 5])) * inv_total
-                    b *= (coef[f, k + 6] * u + (coef[f, k + 7] * v + coef[f, k + 8])) * inv_total
+                    r *= (cache_coef[slot, k] * u + (cache_coef[slot, k + 1] * v + cache_coef[slot, k + 2])) * inv_total
+                    g *= (cache_coef[slot, k + 3] * u + (cache_coef[slot, k + 4] * v + cache_coef[slot, k + 5])) * inv_total
+                    b *= (cache_coef[slot, k + 6] * u + (cache_coef[slot, k + 7] * v + cache_coef[slot, k + 8])) * inv_total
                 rgb_out[i, 0] = to_byte(r)
                 rgb_out[i, 1] = to_byte(g)
                 rgb_out[i, 2] = to_byte(b)
             elif kind == 2:  # KIND_VERTEX_COLOR (coefficients hold the colour itself)
-                for c in range(3):
-                    k = COEF_RGB + 3 * c
-                    rgb_out[i, c] = to_byte((coef[f, k] * u + (coef[f, k + 1] * v + coef[f, k + 2])) * inv_total)
+                for ch in range(3):
+                    k = COEF_RGB + 3 * ch
+                    rgb_out[i, ch] = to_byte((cache_coef[slot, k] * u + (cache_coef[slot, k + 1] * v + cache_coef[slot, k + 2])) * inv_total)
             else:
                 rgb_out[i, 0] = face_colors[f, 0]
                 rgb_out[i, 1] = face_colors[f, 1]
                 rgb_out[i, 2] = face_colors[f, 2]
 
 
-@numba.njit(nogil=True, cache=True, inline="always")
-def _face_coefficients(f, A0, B0, C0, A1, B1, C1, A2, B2, C2, det, a, b, c, faces, vertex_colors,
-                       face_attr, material_kind, coef):
-    """coef[f] for the shading pass: an attribute with corner values x0, x1, x2 is
-    (x0 e0 + x1 e1 + x2 e2) / (e0 + e1 + e2) at a pixel, its numerator affine like each e."""
-    coef[f, 0] = A0 + A1 + A2
-    coef[f, 1] = B0 + B1 + B2
-    coef[f, 2] = C0 + C1 + C2
-    coef[f, COEF_DET] = det
+@numba.njit(nogil=True, cache=True)
+def _face_coefficients(f, vertices, faces, rot, origin, fx, fy, cx, cy, skew, vertex_colors, face_attr,
+                       material_kind, coef, tri):
+    """coef (N_COEF,) of face f for the shading pass: an attribute with corner values x0, x1,
+    x2 is (x0 e0 + x1 e1 + x2 e2) / (e0 + e1 + e2) at a pixel, its numerator affine like each e
+    (the same e as the z-buffer pass computes). tri: (3, 3) scratch."""
+    for k in range(3):
+        _to_camera(vertices, faces[f, k], rot, origin, tri[k])
+    a, b, c = tri[0], tri[1], tri[2]
+    det = a[0] * (b[1] * c[2] - b[2] * c[1]) + a[1] * (b[2] * c[0] - b[0] * c[2]) + a[2] * (b[0] * c[1] - b[1] * c[0])
+    A0, B0, C0 = _plane_coefficients(b, c, 1.0 / fx, 1.0 / fy, cx, cy, skew)
+    A1, B1, C1 = _plane_coefficients(c, a, 1.0 / fx, 1.0 / fy, cx, cy, skew)
+    A2, B2, C2 = _plane_coefficients(a, b, 1.0 / fx, 1.0 / fy, cx, cy, skew)
+    coef[0] = A0 + A1 + A2
+    coef[1] = B0 + B1 + B2
+    coef[2] = C0 + C1 + C2
+    coef[COEF_DET] = det
     kind = material_kind[int(face_attr[f, 7])]
     if kind == 1 or kind == 3:
         for j in range(2):  # u at face_attr[f, 0, 2, 4], v at [1, 3, 5]
@@ -244,9 +359,9 @@ def _face_coefficients(f, A0, B0, C0, A1, B1, C1, A2, B2, C2, det, a, b, c, face
             x1 = face_attr[f, 2 + j]
             x2 = face_attr[f, 4 + j]
             k = COEF_U + 3 * j
-            coef[f, k] = x0 * A0 + x1 * A1 + x2 * A2
-            coef[f, k + 1] = x0 * B0 + x1 * B1 + x2 * B2
-            coef[f, k + 2] = x0 * C0 + x1 * C1 + x2 * C2
+            coef[k] = x0 * A0 + x1 * A1 + x2 * A2
+            coef[k + 1] = x0 * B0 + x1 * B1 + x2 * B2
+            coef[k + 2] = x0 * C0 + x1 * C1 + x2 * C2
         ux, uy, uz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
         wx, wy, wz = c[0] - a[0], c[1] - a[1], c[2] - a[2]
         nx = uy * wz - uz * wy
@@ -254,9 +369,9 @@ def _face_coefficients(f, A0, B0, C0, A1, B1, C1, A2, B2, C2, det, a, b, c, face
         nz = ux * wy - uy * wx
         norm = math.sqrt(nx * nx + ny * ny + nz * nz)
         inv = 1.0 / norm if norm > 0.0 else 0.0
-        coef[f, COEF_NORMAL] = nx * inv
-        coef[f, COEF_NORMAL + 1] = ny * inv
-        coef[f, COEF_NORMAL + 2] = nz * inv
+        coef[COEF_NORMAL] = nx * inv
+        coef[COEF_NORMAL + 1] = ny * inv
+        coef[COEF_NORMAL + 2] = nz * inv
     if kind == 2 or kind == 3:
         scale = 1.0 if kind == 2 else 1.0 / 255.0  # a colour, or a multiplier of the texture
         i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
@@ -265,6 +380,6 @@ def _face_coefficients(f, A0, B0, C0, A1, B1, C1, A2, B2, C2, det, a, b, c, face
             x1 = vertex_colors[i1, ch] * scale
             x2 = vertex_colors[i2, ch] * scale
             k = COEF_RGB + 3 * ch
-            coef[f, k] = x0 * A0 + x1 * A1 + x2 * A2
-            coef[f, k + 1] = x0 * B0 + x1 * B1 + x2 * B2
-            coef[f, k + 2] = x0 * C0 + x1 * C1 + x2 * C2
+            coef[k] = x0 * A0 + x1 * A1 + x2 * A2
+            coef[k + 1] = x0 * B0 + x1 * B1 + x2 * B2
+            coef[k + 2] = x0 * C0 + x1 * C1 + x2 * C2

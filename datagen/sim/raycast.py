@@ -12,9 +12,9 @@ Why this design (see reference/RENDERING.md, measured on the 2-core target machi
   BLAS call wakes OpenBLAS worker threads that then spin on the other core.
 - Camera rays are coherent: on large meshes they are traced in 4x2-pixel packets through
   Embree 4's C API (datagen.sim.embree4, ~1.5x faster than single rays); embreex's single-ray
-  `run` is the fallback. Small meshes (procedural scenes) are rasterised instead
-  (datagen.sim.raster: the same rays, depths and barycentrics from a z-buffer, 1.5-2x faster
-  there than the packets).
+  `run` is the fallback. Meshes up to RASTER_MAX_FACES triangles (procedural scenes) are
+  rasterised instead (datagen.sim.raster: the same rays and depths from a z-buffer with
+  frustum culling and the shading fused in, 1.2-2x faster there than the packets).
 - Threads split the image into row bands (both Embree and the kernels drop the GIL). For the
   highest throughput run one single-threaded renderer per process instead.
 """
@@ -124,11 +124,13 @@ def _shade(prim, bu, bv, tfar, dirs, normals, pixel_angle, faces, vertex_colors,
 assert (KIND_TEXTURE, KIND_VERTEX_COLOR, KIND_TEXTURE_VERTEX_COLOR) == (1, 2, 3)  # the kernels' literal branches
 
 # Up to this many triangles the builtin rasterises instead of casting rays: a rasteriser's cost
-# grows with the triangles' total screen area, a ray caster's with the pixel count times a BVH
-# traversal that hardly shrinks with the mesh. Measured: 1.5-2x faster on the 1.2k-triangle
-# procedural house (benchmarks/render.py); the crossover itself was not measured, so the limit
-# stays well below the 1 M-triangle meshes where Embree wins by far.
-RASTER_MAX_FACES = 20_000
+# grows with the triangles in the view frustum (datagen.sim.raster culls whole clusters outside
+# it), a ray caster's with the pixel count times a BVH traversal that hardly shrinks with the
+# mesh. Measured on one core (benchmarks/render.py scenes): the rasteriser is 1.2x faster at
+# 224x224 and 1.7x at 518x392 on a subdivided procedural house of 79 k triangles, 3x slower at
+# 224x224 and 1.25x slower at 518x392 on the 1 M-triangle dense mesh; the limit sits below the
+# crossover, which lies between the two.
+RASTER_MAX_FACES = 100_000
 
 
 class RayCaster:
@@ -153,8 +155,10 @@ class RayCaster:
         self.engine = engine
         self.threads = max(1, int(threads))
         self.mipmaps = bool(mipmaps)
-        self._scene = self._geometry = self._packets = None
-        if engine == "packets":
+        self._scene = self._geometry = self._packets = self._clusters = None
+        if engine == "raster":
+            self._clusters = raster.Clusters(mesh.vertices, mesh.faces)
+        elif engine == "packets":
             self._packets = embree4.PacketScene(mesh.vertices, mesh.faces)
         elif engine == "embreex":
             from embreex import mesh_construction, rtcore_scene
@@ -185,16 +189,18 @@ class RayCaster:
         m = self.mesh
         pixel_angle = 1.0 / np.sqrt(K[0, 0] * K[1, 1]) if self.mipmaps else 0.0
         if self.engine == "raster":
-            if "cam" not in buf:
-                buf["cam"] = np.empty((m.vertices.shape[0], 3))
-                buf["coef"] = np.empty((m.num_faces, raster.N_COEF))
+            if "inv_zbuf" not in buf:
                 buf["inv_zbuf"] = np.empty(buf["tfar"].shape[0])
-            raster.render(m.vertices, m.faces, np.ascontiguousarray(cam2world[:3, :3]),
+                buf["cache_tag"] = np.empty(raster.CACHE_SLOTS, np.int64)
+                buf["cache_coef"] = np.empty((raster.CACHE_SLOTS, raster.N_COEF))
+            cl = self._clusters
+            raster.render(m.vertices, m.faces, cl.order, cl.start, cl.bounds, np.ascontiguousarray(cam2world[:3, :3]),
                           np.ascontiguousarray(cam2world[:3, 3]), K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1],
                           width, row0, row1, pixel_angle, m.vertex_colors, m.face_colors, m.face_attr,
                           m.material_kind, m.material_texture, m.material_factor, m.tex_texels, m.tex_offset,
-                          m.tex_width, m.tex_height, m.tex_levels, buf["cam"], buf["coef"], buf["primID"],
-                          buf["inv_zbuf"], rgb[row0 * width:row1 * width], depth[row0 * width:row1 * width])
+                          m.tex_width, m.tex_height, m.tex_levels, buf["primID"], buf["inv_zbuf"],
+                          buf["cache_tag"], buf["cache_coef"], rgb[row0 * width:row1 * width],
+                          depth[row0 * width:row1 * width])
             return
         if self._packets is not None:
             embree4.trace_camera(self._packets, K, width, row0, row1, cam2world[:3, :3], cam2world[:3, 3], buf)
