@@ -38,6 +38,10 @@ import numpy as np
 from .shading import mip_level_squared, sample_bilinear, to_byte
 
 NEAR = 1e-6  # metres: the clipping plane of the bounding box only (not of the coverage test)
+# pixels: how far outside a projected box or a row's edge interval a pixel centre may lie and
+# still be tested exactly (the projection and the edge test round differently; both err by
+# ~1e-12 px, and every pixel row tested costs time on meshes of small triangles)
+SLACK = 1e-3
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
@@ -234,10 +238,11 @@ def render(vertices, faces, cluster_order, cluster_start, cluster_bounds, rot, o
                     umax = max(umax, uu)
                     vmin = min(vmin, vv)
                     vmax = max(vmax, vv)
-                box[0] = max(0, int(np.floor(umin)) - 1)  # one pixel of slack, as in _box
-                box[1] = min(width - 1, int(np.ceil(umax)) + 1)
-                box[2] = max(row0, int(np.floor(vmin)) - 1)
-                box[3] = min(row1 - 1, int(np.ceil(vmax)) + 1)
+                # the pixel centres (integers) in the projected box, with SLACK for rounding
+                box[0] = max(0, int(np.ceil(umin - SLACK)))
+                box[1] = min(width - 1, int(np.floor(umax + SLACK)))
+                box[2] = max(row0, int(np.ceil(vmin - SLACK)))
+                box[3] = min(row1 - 1, int(np.floor(vmax + SLACK)))
                 if box[0] > box[1] or box[2] > box[3]:
                     continue
             elif not _box(tri, fx, fy, cx, cy, skew, width, row0, row1, poly, box):
@@ -256,15 +261,14 @@ def render(vertices, faces, cluster_order, cluster_start, cluster_bounds, rot, o
                 r1 = B1 * v + C1
                 r2 = B2 * v + C2
                 base = (v - row0) * width
-                # the row's pixels inside all three edges; a pixel of slack either way, the
-                # exact test below decides
+                # the row's pixels inside all three edges; the exact test below decides
                 lo, hi = float(box[0]), float(box[1])
                 lo, hi = _edge_interval(s * A0, s * r0, -r0 * ia0, lo, hi)
                 lo, hi = _edge_interval(s * A1, s * r1, -r1 * ia1, lo, hi)
                 lo, hi = _edge_interval(s * A2, s * r2, -r2 * ia2, lo, hi)
                 if lo > hi:
                     continue
-                for u in range(max(box[0], int(np.floor(lo)) - 1), min(box[1], int(np.ceil(hi)) + 1) + 1):
+                for u in range(max(box[0], int(np.ceil(lo - SLACK))), min(box[1], int(np.floor(hi + SLACK))) + 1):
                     e0 = A0 * u + r0
                     e1 = A1 * u + r1
                     e2 = A2 * u + r2
