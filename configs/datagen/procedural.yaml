@@ -9,6 +9,8 @@ scenes:
   count: 4
   presets: [apartment, loft, multi-floor, house]
   seed: 0
+  params: {}                  # generator overrides (datagen.scenes.procedural.generate), e.g.
+                              # {lighting: false} for unlit scenes (default: lighting baked into COLOR_0)
 sim:
   backend: builtin
   agent_height: 1.5

@@ -29,15 +29,16 @@ PRESETS = ("apartment", "loft", "multi-floor", "house")
 
 # preset -> defaults; every key can be overridden through generate(**params)
 # `rooms` counts rooms over all floors, hallways and stair rooms excluded
+# `lighting`: bake ambient occlusion and ceiling lights into the vertex colours (procedural.py)
 PRESET_DEFAULTS = {
     "apartment": dict(floors=1, style="corridor", rooms=(4, 6), length=(14.0, 17.0), depth=(8.5, 10.0),
-                      ceiling_height=(2.5, 2.8), furniture=True),
+                      ceiling_height=(2.5, 2.8), furniture=True, lighting=True),
     "loft": dict(floors=1, style="open", rooms=(2, 3), length=(17.0, 22.0), depth=(7.0, 9.0),
-                 ceiling_height=(3.0, 3.6), furniture=True),
+                 ceiling_height=(3.0, 3.6), furniture=True, lighting=True),
     "multi-floor": dict(floors=(2, 3), style="mixed", rooms=(5, 8), length=(11.0, 14.0), depth=(8.0, 9.5),
-                        ceiling_height=(2.5, 2.7), furniture=True),
+                        ceiling_height=(2.5, 2.7), furniture=True, lighting=True),
     "house": dict(floors=2, style="corridor", rooms=(6, 10), length=(13.0, 16.0), depth=(8.5, 10.0),
-                  ceiling_height=(2.5, 2.7), furniture=True),
+                  ceiling_height=(2.5, 2.7), furniture=True, lighting=True),
 }
 
 ROOM_TYPES_GROUND = ["living room", "kitchen", "dining room", "office", "bathroom", "bedroom", "storage room"]

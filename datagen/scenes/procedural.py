@@ -1,21 +1,27 @@
 """Procedural multi-room scenes written like HM3D scenes.
 
 `generate(seed, out_dir, preset=..., **params)` plans a layout (`layout.py`), meshes it into
-per-object triangle soups (each room's floor, walls and ceiling, door frames, stairs, furniture),
-textures every surface with a procedural image (`textures.py`), and writes
-`out_dir/<scene_id>/`:
+per-object triangle meshes (each room's floor, walls and ceiling, door frames, stairs, furniture),
+textures every surface with a procedural image (`textures.py`), bakes lighting into the vertices
+(`lighting.py`; parameter `lighting`, default true), and writes `out_dir/<scene_id>/`:
   <scene_id>.glb           textured mesh (glTF Y-up, metres; one node per annotated object;
                            UVs are metres / TEXTURE_TILE_M with the default REPEAT sampler, so
-                           readers must wrap UVs)
+                           readers must wrap UVs); with lighting, every primitive also carries
+                           COLOR_0, the baked light (ambient occlusion plus ceiling lights with
+                           soft shadows) that multiplies the texture (255 = texture as it is)
   <scene_id>.semantic.glb  the same geometry, vertex-coloured with each object's unique colour
   <scene_id>.semantic.txt  HM3D format: header, then `id,HEXCOLOR,"category",region_id`
   <scene_id>.rooms.json    rooms (region id, name, type, floor, boxes), doors, stairs, floors
   preview.png              top-down plan per floor
 and returns the `SceneDescription` that the HM3D reader returns for scanned scenes.
+With lighting the rectangles are meshed as grids (ROOM_GRID, PIECE_GRID: vertices where light
+changes, near edges and corners) under TRIANGLE_BUDGET triangles; `lighting: false` gives the
+unlit scenes of generator version 1 (two triangles per rectangle, no COLOR_0).
 Same seed and params give byte-identical files. Torch-free.
 """
 from __future__ import annotations
 
+import copy
 import io
 import json
 import logging
@@ -30,12 +36,13 @@ from slamformer.core.io import atomic_path, atomic_write_bytes, atomic_write_tex
 from .base import SceneDescription
 from .layout import (PRESET_DEFAULTS, PRESETS, WALL_T, Layout, place_furniture, plan_layout,
                      room_graph_longest_route)
+from .lighting import LightingParams, bake_vertex_light, ceiling_lights, grid_lines, tone_map
 from .textures import TEXTURE_SIZE, TEXTURE_TILE_M, make_texture
 
 log = logging.getLogger(__name__)
 
 SEMANTIC_HEADER = "HM3D Semantic Annotations"
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"  # 2: baked lighting (COLOR_0), subdivided surfaces, indexed meshes
 
 _FLOOR_KIND = {"bathroom": ["tiles"], "kitchen": ["tiles", "wood"], "hallway": ["tiles", "wood"],
                "staircase": ["wood", "tiles"], "landing": ["wood", "tiles"], "storage room": ["tiles", "plaster"]}
@@ -50,27 +57,118 @@ class SceneGenerationError(RuntimeError):
 
 
 # ---------------------------------------------------------------- mesh pieces
+# Where vertices go (lighting on): surfaces of rooms get grid lines 0.2 m in from each edge
+# (ambient occlusion in corners and at the floor line) and at most 0.9 m apart in the middle;
+# furniture, door frames and stairs a grid at most 0.6 m apart. Faces nobody sees (the bottom of a
+# box standing on the floor, the hidden boards inside a closed box) and every rectangle with
+# lighting off stay two triangles. These spacings keep the largest presets near 10k triangles,
+# half the builtin renderer's rasteriser limit (datagen.sim.raycast.RASTER_MAX_FACES).
+ROOM_GRID = {"edge_steps": (0.2,), "max_step": 0.9}
+PIECE_GRID = {"edge_steps": (), "max_step": 0.6}
+# A scene over this many triangles is meshed again with the middle spacings scaled by the next
+# factor (a three-floor scene can reach ~14k with the spacings above).
+TRIANGLE_BUDGET = 12_000
+COARSER_GRIDS = (1.0, 1.35, 1.8)
+
+
+_IN_PLANE = ((1, 2), (0, 2), (0, 1))  # the other two axes of a plane normal to x, y, z
+_A_CROSS_B = (1.0, -1.0, 1.0)  # (e_a x e_b) . e_axis: y x z = x, x x z = -y, x x y = z
+
+
 class _Object:
-    """One annotated object: triangles with planar UVs (metres) and one material."""
+    """One annotated object: an indexed triangle mesh with planar UVs (metres / TEXTURE_TILE_M) and
+    one material, built from axis-aligned rectangles, each a grid of cells (`grid`: the
+    grid_lines settings, None for no subdivision). Also keeps, per vertex, its normal and a bake
+    point: the vertex nudged 2 mm into its rectangle, so rays from a corner start inside it."""
 
-    def __init__(self, obj_id: int, category: str, region_id: int, material: str):
+    def __init__(self, obj_id: int, category: str, region_id: int, material: str, grid=None):
         self.id, self.category, self.region_id, self.material = obj_id, category, region_id, material
+        self.grid = grid
         self.verts: list[np.ndarray] = []
-        self.uvs: list[np.ndarray] = []
+        self.faces: list[np.ndarray] = []
+        self.rects: list[tuple] = []  # (vertex count, axis, normal sign, lo_a, hi_a, lo_b, hi_b)
+        self._n = 0
 
-    def quad(self, corners, normal):
-        """Axis-aligned rectangle from 4 corners in order around it, wound to face `normal`."""
+    def _lines(self, lo, hi, cuts=(), subdivide=True, required=()):
+        """Grid lines over [lo, hi]: `required` ones always, `cuts` only when subdividing."""
+        if self.grid is None or not subdivide:
+            return grid_lines(lo, hi, edge_steps=(), max_step=np.inf, cuts=required)
+        return grid_lines(lo, hi, cuts=list(cuts) + list(required), **self.grid)
+
+    def quad(self, corners, normal, cuts_a=(), cuts_b=(), subdivide=True):
+        """Axis-aligned rectangle given by its 4 corners, facing `normal`; cuts_a / cuts_b: extra
+        grid lines along the first / second in-plane axis (x before y before z); subdivide=False:
+        two triangles whatever the grid."""
         p = np.asarray(corners, float)
-        n = np.cross(p[1] - p[0], p[2] - p[0])
-        if np.dot(n, normal) < 0:
-            p = p[[0, 3, 2, 1]]
-        if np.linalg.norm(n) < 1e-12:
-            return
         axis = int(np.argmax(np.abs(normal)))
-        other = [a for a in range(3) if a != axis]
-        tris = p[[0, 1, 2, 0, 2, 3]]
-        self.verts.append(tris)
-        self.uvs.append(tris[:, other] / TEXTURE_TILE_M)
+        a, b = _IN_PLANE[axis]
+        if np.ptp(p[:, a]) < 1e-9 or np.ptp(p[:, b]) < 1e-9:
+            return  # degenerate
+        self.rect_grid(axis, float(p[0, axis]), self._lines(p[:, a].min(), p[:, a].max(), cuts_a, subdivide),
+                       self._lines(p[:, b].min(), p[:, b].max(), cuts_b, subdivide), normal)
+
+    def rect_grid(self, axis, coord, a_lines, b_lines, normal, keep=None):
+        """Grid cells between consecutive a_lines x b_lines in the plane `axis` = coord (a, b: the
+        other two axes in order), facing `normal`; keep (A-1, B-1) bool drops cells (openings)."""
+        a, b = _IN_PLANE[axis]
+        na, nb = len(a_lines), len(b_lines)
+        v = np.empty((na * nb, 3))
+        v[:, axis] = coord
+        v[:, a] = np.repeat(a_lines, nb)
+        v[:, b] = np.tile(b_lines, na)
+        q0 = (np.arange(na - 1)[:, None] * nb + np.arange(nb - 1)[None, :])
+        if keep is not None:
+            q0 = q0[keep]
+        q0 = q0.ravel()
+        q1, q2, q3 = q0 + nb, q0 + nb + 1, q0 + 1
+        # corners in +a, +b order wind towards +axis when a x b points along +axis
+        sign = 1.0 if normal[axis] > 0 else -1.0
+        if _A_CROSS_B[axis] * sign < 0:
+            q1, q3 = q3, q1
+        faces = np.stack([q0, q1, q2, q0, q2, q3], 1).reshape(-1, 3)
+        if len(faces) == 0:
+            return
+        if keep is not None and not keep.all():
+            used, faces = np.unique(faces, return_inverse=True)  # drop the vertices of dropped cells
+            faces = faces.reshape(-1, 3)
+            v = v[used]
+        self.verts.append(v)
+        self.faces.append(faces + self._n)
+        self.rects.append((len(v), axis, sign, a_lines[0], a_lines[-1], b_lines[0], b_lines[-1]))
+        self._n += len(v)
+
+    def _per_vertex(self):
+        """Per vertex: its rectangle's axis, normal sign and in-plane extents (lo_a, hi_a, lo_b, hi_b)."""
+        rects = np.array([r[1:] for r in self.rects], float)
+        counts = [r[0] for r in self.rects]
+        per = np.repeat(rects, counts, axis=0)
+        return per[:, 0].astype(int), per[:, 1], per[:, 2:]
+
+    def arrays(self):
+        """vertices (V, 3) float32, faces (F, 3) int64, uv (V, 2) float32 (the two in-plane
+        coordinates / TEXTURE_TILE_M)."""
+        v = np.concatenate(self.verts)
+        axis, _, _ = self._per_vertex()
+        ab = np.array(_IN_PLANE)[axis]
+        rows = np.arange(len(v))
+        uv = np.stack([v[rows, ab[:, 0]], v[rows, ab[:, 1]]], 1) / TEXTURE_TILE_M
+        return v.astype(np.float32), np.concatenate(self.faces).astype(np.int64), uv.astype(np.float32)
+
+    def bake_inputs(self):
+        """bake points (V, 3) (each vertex nudged up to 2 mm into its rectangle) and unit normals
+        (V, 3), float64."""
+        v = np.concatenate(self.verts)
+        axis, sign, ext = self._per_vertex()
+        ab = np.array(_IN_PLANE)[axis]
+        rows = np.arange(len(v))
+        pts = v.copy()
+        for k in (0, 1):
+            lo, hi = ext[:, 2 * k], ext[:, 2 * k + 1]
+            eps = np.minimum(2e-3, (hi - lo) / 4)
+            pts[rows, ab[:, k]] = np.clip(v[rows, ab[:, k]], lo + eps, hi - eps)
+        normals = np.zeros_like(v)
+        normals[rows, axis] = sign
+        return pts, normals
 
     def box(self, b, on_floor=False):
         """Closed box. A box standing on the floor gets its bottom 1 cm up: never coplanar with the
@@ -79,53 +177,50 @@ class _Object:
         x0, y0, z0, x1, y1, z1 = b
         self.quad([(x0, y1, z0), (x1, y1, z0), (x1, y1, z1), (x0, y1, z1)], (0, 1, 0))
         yb = min(y0 + 0.01, y1) if on_floor else y0
-        self.quad([(x0, yb, z0), (x1, yb, z0), (x1, yb, z1), (x0, yb, z1)], (0, -1, 0))
+        self.quad([(x0, yb, z0), (x1, yb, z0), (x1, yb, z1), (x0, yb, z1)], (0, -1, 0), subdivide=not on_floor)
         # hidden internal shelves every 0.9 m: navigation that ignores face orientation must not
         # find agent-height headroom on a surface inside a tall closed box either
         ys = yb + 0.9
         while ys < y1 - 0.05:
-            self.quad([(x0, ys, z0), (x1, ys, z0), (x1, ys, z1), (x0, ys, z1)], (0, 1, 0))
+            self.quad([(x0, ys, z0), (x1, ys, z0), (x1, ys, z1), (x0, ys, z1)], (0, 1, 0), subdivide=False)
             ys += 0.9
         self.quad([(x0, y0, z0), (x0, y1, z0), (x0, y1, z1), (x0, y0, z1)], (-1, 0, 0))
         self.quad([(x1, y0, z0), (x1, y1, z0), (x1, y1, z1), (x1, y0, z1)], (1, 0, 0))
         self.quad([(x0, y0, z0), (x1, y0, z0), (x1, y1, z0), (x0, y1, z0)], (0, 0, -1))
         self.quad([(x0, y0, z1), (x1, y0, z1), (x1, y1, z1), (x0, y1, z1)], (0, 0, 1))
 
-    def arrays(self):
-        v = np.concatenate(self.verts).astype(np.float32)
-        uv = np.concatenate(self.uvs).astype(np.float32)
-        faces = np.arange(len(v), dtype=np.int64).reshape(-1, 3)
-        return v, faces, uv
-
 
 def _wall_side(obj: _Object, axis: str, coord: float, lo: float, hi: float, y: float, height: float,
                normal, openings):
     """Wall at x=coord (axis "x") or z=coord spanning [lo, hi] along the wall, with openings
-    [(s0, s1, h)], as rectangles: full-height pieces between openings, lintel pieces above."""
-    def rect(s0, s1, h0, h1):
-        if s1 - s0 < 1e-6 or h1 - h0 < 1e-6:
-            return
-        if axis == "x":
-            c = [(coord, h0, s0), (coord, h0, s1), (coord, h1, s1), (coord, h1, s0)]
-        else:
-            c = [(s0, h0, coord), (s1, h0, coord), (s1, h1, coord), (s0, h1, coord)]
-        obj.quad(c, normal)
-    s = lo
-    for s0, s1, h in sorted(openings):
-        s0, s1 = max(s0, lo), min(s1, hi)
-        rect(s, s0, y, y + height)
-        rect(s0, s1, y + h, y + height)
-        s = s1
-    rect(s, hi, y, y + height)
+    [(s0, s1, h)] from the floor y up to y + h: one grid over the whole side with lines at the
+    openings' edges, the cells inside an opening left out (no T-junctions between pieces)."""
+    ops = [(max(s0, lo), min(s1, hi), h) for s0, s1, h in sorted(openings)]
+    ops = [(s0, s1, h) for s0, s1, h in ops if s1 - s0 > 1e-6]
+    s_lines = obj._lines(lo, hi, required=[c for s0, s1, _ in ops for c in (s0, s1)])
+    h_lines = obj._lines(y, y + height, required=[y + h for *_, h in ops if h < height - 1e-6])
+    sm = 0.5 * (s_lines[:-1] + s_lines[1:])
+    hm = 0.5 * (h_lines[:-1] + h_lines[1:])
+    keep = np.ones((len(sm), len(hm)), bool)
+    for s0, s1, h in ops:
+        keep &= ~(((sm > s0) & (sm < s1))[:, None] & (hm < y + h)[None, :])
+    if axis == "x":  # the plane x = coord: in-plane axes y (heights) then z (along the wall)
+        obj.rect_grid(0, coord, h_lines, s_lines, normal, keep.T)
+    else:  # z = coord: x (along the wall) then y
+        obj.rect_grid(2, coord, s_lines, h_lines, normal, keep)
 
 
-def _mesh_layout(layout: Layout, rng: np.random.Generator):
-    """Layout -> list of _Object (ids from 1, in a fixed order) and the texture kind per material."""
+def _mesh_layout(layout: Layout, rng: np.random.Generator, subdivide: bool = False, coarser: float = 1.0):
+    """Layout -> list of _Object (ids from 1, in a fixed order) and the texture kind per material.
+    subdivide: rectangles become grids (ROOM_GRID, PIECE_GRID, middle spacings x `coarser`) for
+    vertex lighting."""
     objects: list[_Object] = []
     materials: dict[str, str] = {}  # material key -> texture kind
 
-    def new(category, region, material):
-        o = _Object(len(objects) + 1, category, region, material)
+    def new(category, region, material, grid=ROOM_GRID):
+        if subdivide:
+            grid = {**grid, "max_step": grid["max_step"] * coarser}
+        o = _Object(len(objects) + 1, category, region, material, grid if subdivide else None)
         objects.append(o)
         return o
 
@@ -145,8 +240,11 @@ def _mesh_layout(layout: Layout, rng: np.random.Generator):
         materials[wk] = str(rng.choice(_WALL_KIND.get(room.type, _DEFAULT_WALL)))
         y = room.y_floor
         floor = new("floor", rid, fk)
+        # grid lines at the doorways' sides, where the thresholds meet the floor
+        cuts_x = [c for d in doors_of[rid] if d.axis == "z" for c in (d.s0, d.s1)]
+        cuts_z = [c for d in doors_of[rid] if d.axis == "x" for c in (d.s0, d.s1)]
         for (x0, z0, x1, z1) in room.floor_rects:
-            floor.quad([(x0, y, z0), (x1, y, z0), (x1, y, z1), (x0, y, z1)], (0, 1, 0))
+            floor.quad([(x0, y, z0), (x1, y, z0), (x1, y, z1), (x0, y, z1)], (0, 1, 0), cuts_x, cuts_z)
         for d in doors_of[rid]:
             if d.a == rid:  # the threshold under the doorway belongs to room a's floor
                 if d.axis == "x":
@@ -167,7 +265,7 @@ def _mesh_layout(layout: Layout, rng: np.random.Generator):
             yc = y + room.ceiling_height
             ceil.quad([(x0, yc, z0), (x1, yc, z0), (x1, yc, z1), (x0, yc, z1)], (0, -1, 0))
     for d in layout.doors:
-        fr = new("door frame", d.a, "frame")
+        fr = new("door frame", d.a, "frame", PIECE_GRID)
         y, top = d.y_floor, d.y_floor + d.height
         c0, c1 = d.coord - h, d.coord + h
         if d.axis == "x":
@@ -179,7 +277,7 @@ def _mesh_layout(layout: Layout, rng: np.random.Generator):
             fr.quad([(d.s1, y, c0), (d.s1, y, c1), (d.s1, top, c1), (d.s1, top, c0)], (-1, 0, 0))
             fr.quad([(d.s0, top, c0), (d.s1, top, c0), (d.s1, top, c1), (d.s0, top, c1)], (0, -1, 0))
     for s in layout.stairs:
-        st = new("stairs", s.lower_region, "stairs")
+        st = new("stairs", s.lower_region, "stairs", PIECE_GRID)
         x0, _, x1, _ = s.rect
         zr = s.riser_positions()
         for k in range(s.n_steps):
@@ -192,7 +290,7 @@ def _mesh_layout(layout: Layout, rng: np.random.Generator):
     for fu in layout.furniture:
         key = f"{fu.material}{int(rng.integers(0, 2))}"  # two texture variants per furniture material
         materials.setdefault(f"furn_{key}", fu.material)
-        o = new(fu.category, fu.region_id, f"furn_{key}")
+        o = new(fu.category, fu.region_id, f"furn_{key}", PIECE_GRID)
         y_floor = layout.room(fu.region_id).y_floor
         for b in fu.boxes:
             o.box(b, on_floor=abs(b[1] - y_floor) < 1e-6)
@@ -228,6 +326,37 @@ def _export_glb(meshes: list[tuple[str, trimesh.Trimesh]]) -> bytes:
     return scene.export(file_type="glb")
 
 
+def scene_lights(layout: Layout, params: LightingParams = LightingParams()) -> list:
+    """Ceiling lights of every room with a ceiling (a stair shaft is lit from the landing's)."""
+    lights = []
+    for room in layout.rooms:
+        if room.has_ceiling:
+            lights += ceiling_lights(room.rect, room.y_floor + room.ceiling_height, params)
+    return lights
+
+
+def _bake_lighting(layout: Layout, objects: list[_Object], params: LightingParams = LightingParams()) -> dict:
+    """object id -> (V, 4) uint8 RGBA light per vertex (datagen.scenes.lighting), baked in the
+    scene of all objects' triangles."""
+    verts, faces, points, normals, n = [], [], [], [], 0
+    for o in objects:
+        v, f, _ = o.arrays()
+        verts.append(v)
+        faces.append(f + n)
+        pts, nrm = o.bake_inputs()
+        points.append(pts)
+        normals.append(nrm)
+        n += len(v)
+    linear = bake_vertex_light(np.concatenate(verts), np.concatenate(faces), np.concatenate(points),
+                               np.concatenate(normals), scene_lights(layout, params), params)
+    rgba = tone_map(linear, params)
+    out, start = {}, 0
+    for o, v in zip(objects, verts):
+        out[o.id] = rgba[start:start + len(v)]
+        start += len(v)
+    return out
+
+
 # ---------------------------------------------------------------- parameters
 def resolve_params(preset: str, rng: np.random.Generator, params: dict) -> dict:
     """Preset defaults overridden by `params`; ranges (lo, hi) are drawn from `rng`."""
@@ -254,20 +383,20 @@ def resolve_params(preset: str, rng: np.random.Generator, params: dict) -> dict:
         raise SceneGenerationError(f"ceiling_height {out['ceiling_height']} < 2.5 m (agents need the clearance)")
     if not 1 <= int(out["floors"]) <= 3:
         raise SceneGenerationError(f"floors must be 1..3, got {out['floors']}")
+    if not isinstance(out["lighting"], (bool, np.bool_)):
+        raise SceneGenerationError(f"parameter 'lighting' must be true or false, got {out['lighting']!r}")
+    out["lighting"] = bool(out["lighting"])
     out["texture_size"] = int(params.get("texture_size", TEXTURE_SIZE))
     out["min_route_m"] = float(params.get("min_route_m", 12.0))
     return out
 
 
 # ---------------------------------------------------------------- entry point
-def generate(seed: int, out_dir, preset: str = "apartment", **params) -> SceneDescription:
-    """Generate one scene (see the module docstring). `params` override PRESET_DEFAULTS[preset]
-    (floors, style, rooms, length, depth, ceiling_height, furniture; scalars or (lo, hi) ranges)
-    plus texture_size (px), min_route_m (room-graph route the layout must reach; grown until it
-    does) and scene_id (default "proc-<preset>-<seed>")."""
+def plan_scene(seed: int, preset: str, params: dict):
+    """The layout of generate(seed, preset, **params) with its furniture: (layout, resolved params,
+    longest route estimate, its room pair, the rng in the state meshing starts from)."""
     rng = np.random.default_rng([int(seed), PRESETS.index(preset) if preset in PRESETS else 99])
     p = resolve_params(preset, rng, params)
-    scene_id = str(params.get("scene_id", f"proc-{preset}-{seed}"))
     layout, route, pair = None, 0.0, (0, 0)
     for _attempt in range(6):
         try:
@@ -282,7 +411,30 @@ def generate(seed: int, out_dir, preset: str = "apartment", **params) -> SceneDe
         raise SceneGenerationError(f"seed {seed}: longest room-to-room route {route:.1f} m < {p['min_route_m']} m")
     if p["furniture"]:
         place_furniture(layout, rng)
-    objects, materials = _mesh_layout(layout, rng)
+    return layout, p, route, pair, rng
+
+
+def mesh_scene(layout: Layout, rng: np.random.Generator, lighting: bool):
+    """(objects, materials) of a layout; with lighting, subdivided for the bake and meshed again
+    with coarser grids (COARSER_GRIDS) while over TRIANGLE_BUDGET triangles."""
+    for coarser in COARSER_GRIDS if lighting else (1.0,):
+        # a copy of rng per try: every try draws the same materials
+        objects, materials = _mesh_layout(layout, copy.deepcopy(rng), subdivide=lighting, coarser=coarser)
+        if sum(len(f) for o in objects for f in o.faces) <= TRIANGLE_BUDGET:
+            break
+    return objects, materials
+
+
+def generate(seed: int, out_dir, preset: str = "apartment", **params) -> SceneDescription:
+    """Generate one scene (see the module docstring). `params` override PRESET_DEFAULTS[preset]
+    (floors, style, rooms, length, depth, ceiling_height, furniture; scalars or (lo, hi) ranges;
+    lighting: bake ambient occlusion and ceiling lights into COLOR_0, true by default)
+    plus texture_size (px), min_route_m (room-graph route the layout must reach; grown until it
+    does) and scene_id (default "proc-<preset>-<seed>")."""
+    layout, p, route, pair, rng = plan_scene(seed, preset, params)
+    scene_id = str(params.get("scene_id", f"proc-{preset}-{seed}"))
+    objects, materials = mesh_scene(layout, rng, p["lighting"])
+    light_of = _bake_lighting(layout, objects) if p["lighting"] else {}
     tex_rng = np.random.default_rng([int(seed), 7])
     images = {key: _jpeg_image(make_texture(kind, tex_rng, p["texture_size"])) for key, kind in sorted(materials.items())}
     mats = {key: trimesh.visual.material.PBRMaterial(name=key, baseColorTexture=img, metallicFactor=0.0,
@@ -297,6 +449,8 @@ def generate(seed: int, out_dir, preset: str = "apartment", **params) -> SceneDe
         name = f"obj{o.id:04d}_{o.category.replace(' ', '_')}_r{o.region_id}"
         tm = trimesh.Trimesh(v, faces, process=False,
                              visual=trimesh.visual.TextureVisuals(uv=uv, material=mats[o.material]))
+        if o.id in light_of:  # glTF COLOR_0: the renderer multiplies the texture by it
+            tm.visual.vertex_attributes["color"] = light_of[o.id]
         rgba = np.concatenate([col, [255]]).astype(np.uint8)
         sm = trimesh.Trimesh(v, faces, process=False,
                              visual=trimesh.visual.ColorVisuals(vertex_colors=np.tile(rgba, (len(v), 1))))
@@ -375,5 +529,5 @@ def load_rooms(scene: SceneDescription) -> Optional[dict]:
         raise SceneGenerationError(f"{path}: cannot read rooms sidecar: {e}") from e
 
 
-__all__ = ["generate", "resolve_params", "load_rooms", "SceneGenerationError", "PRESETS", "SEMANTIC_HEADER",
-           ]
+__all__ = ["generate", "resolve_params", "plan_scene", "mesh_scene", "scene_lights", "load_rooms",
+           "SceneGenerationError", "PRESETS", "SEMANTIC_HEADER", "TRIANGLE_BUDGET"]
