@@ -755,3 +755,18 @@ def test_builtin_frustum_test_is_conservative():
         inside = (u >= -0.5) & (u <= width - 0.5) & (v >= row0 - 0.5) & (v <= row1 - 0.5)
         assert not inside.any()
     assert rejected > 50
+
+
+def test_builtin_mip_level_is_nearest_log2():
+    """The division-free level choice equals the nearest level to log2 of the footprint in
+    texels, clamped to the pyramid (away from the rounding boundaries)."""
+    from datagen.sim.shading import mip_level_squared
+
+    rng = np.random.default_rng(4)
+    for texels in np.exp(rng.uniform(np.log(0.05), np.log(5000.0), 2000)):
+        exact = np.log2(texels) + 0.5
+        if abs(exact - round(exact)) < 1e-9:
+            continue
+        expect = int(np.clip(np.floor(exact), 0, 9))
+        den = rng.uniform(0.01, 3.0)
+        assert mip_level_squared(texels ** 4 * den, den, 9) == expect

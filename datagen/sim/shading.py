@@ -2,7 +2,7 @@
 Torch-free.
 
 Both kernels shade a hit the same way, so an image does not depend on which engine found the
-surface: the mip level nearest to the pixel's footprint in texels (see `mip_level`), then a
+surface: the mip level nearest to the pixel's footprint in texels (`mip_level_squared`), then a
 bilinear lookup with wrap-around (glTF's default REPEAT), texel centres at half-integers, row =
 (1 - v) * height (trimesh's V points up, images start at the top). Texels are packed one per
 uint32 (datagen.sim.render_mesh.pack_texels).
@@ -16,22 +16,11 @@ import numpy as np
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def mip_level(texels2, top_level):
-    """The level nearest to log2(texels) for a footprint of sqrt(texels2) level-0 texels:
-    texels in [2^(L - 1/2), 2^(L + 1/2)) means texels2 in [2^(2L - 1), 2^(2L + 1)); a few
-    compares are cheaper than a libm log2 call (GL's NEAREST_MIPMAP selection)."""
-    lvl = 0
-    bound = 2.0
-    while texels2 >= bound and lvl < top_level:
-        lvl += 1
-        bound *= 4.0
-    return lvl
-
-
-@numba.njit(nogil=True, cache=True, inline="always")
 def mip_level_squared(num, den, top_level):
-    """mip_level for texels2 = sqrt(num / den) (num, den > 0), without the division and the
-    square root: texels2 >= bound iff num >= bound^2 den."""
+    """The level nearest to log2(texels) for a footprint of texels^2 = sqrt(num / den) level-0
+    texels squared (num, den > 0), at most top_level: texels in [2^(L - 1/2), 2^(L + 1/2))
+    means texels^2 in [2^(2L - 1), 2^(2L + 1)), compared as num >= bound^2 den, so neither a
+    division, a square root nor a libm log2 is needed (GL's NEAREST_MIPMAP selection)."""
     lvl = 0
     bound2 = 4.0
     while num >= bound2 * den and lvl < top_level:
