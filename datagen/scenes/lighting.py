@@ -3,7 +3,10 @@ texture (glTF COLOR_0 on a textured primitive: rendered colour = texture x colou
 
 For every vertex (a point on a surface with its normal) `bake_vertex_light` computes, in linear
 units where 1.0 is "fully lit":
-  ambient x AO            ambient occlusion over `ao_samples` cosine-weighted hemisphere rays
+  ambient(n) x AO         ambient light, stronger on surfaces facing `ambient_direction` (the
+                          side daylight comes from: A x (1 + directionality x n . d), so two
+                          walls meeting in a corner differ, as in a real room), times
+                          ambient occlusion over `ao_samples` cosine-weighted hemisphere rays
                           (a fixed Fibonacci pattern, the same for every vertex: no per-vertex
                           noise), a hit at distance t < ao_distance_m occluding 1 - t / that;
 + sum over area lights    Lambert: intensity x cos(vertex normal) x cos(light normal) / d^2 for
@@ -52,6 +55,7 @@ class LightingParams:
     """Everything the bake depends on (all in metres / linear units)."""
     ambient: float = 0.8  # ambient term at AO = 1 (before tone mapping): light bounced off the room
     ambient_rgb: tuple = (0.97, 0.99, 1.0)  # slightly cool (sky/bounce light)
+    ambient_directionality: float = 0.4  # ambient x (1 + this x n . ambient_direction)
     ao_samples: int = 64
     ao_distance_m: float = 1.0
     light_intensity: float = 6.0  # per ceiling light: irradiance x d^2 on its axis
@@ -224,11 +228,12 @@ def direct_light(occ: _Occlusion, origins: np.ndarray, normals: np.ndarray, ligh
 
 def bake_vertex_light(scene_vertices: np.ndarray, scene_faces: np.ndarray, points: np.ndarray,
                       normals: np.ndarray, lights: list[AreaLight],
-                      params: LightingParams = LightingParams()) -> np.ndarray:
+                      params: LightingParams = LightingParams(), ambient_direction=None) -> np.ndarray:
     """(N, 3) linear light at surface `points` (N, 3) with unit `normals` (N, 3) in the scene of
     all triangles (scene_vertices (V, 3), scene_faces (F, 3)). The points should lie just inside
     their surface's extent (a corner vertex nudged off the edge): each ray starts
-    SURFACE_OFFSET_M off the surface along the normal."""
+    SURFACE_OFFSET_M off the surface along the normal. ambient_direction: unit (3,) where the
+    ambient light is strongest, None for uniform ambient light."""
     points = np.asarray(points, float).reshape(-1, 3)
     normals = np.asarray(normals, float).reshape(-1, 3)
     normals = normals / np.linalg.norm(normals, axis=1, keepdims=True)
@@ -237,7 +242,11 @@ def bake_vertex_light(scene_vertices: np.ndarray, scene_faces: np.ndarray, point
     occ = _Occlusion(scene_vertices, scene_faces)
     origins = points + SURFACE_OFFSET_M * normals
     ao = ambient_occlusion(occ, origins, normals, params)
-    ambient = params.ambient * ao[:, None] * np.asarray(params.ambient_rgb, float)[None, :]
+    ambient = params.ambient * ao
+    if ambient_direction is not None:
+        d = np.asarray(ambient_direction, float)
+        ambient = ambient * (1.0 + params.ambient_directionality * (normals @ (d / np.linalg.norm(d))))
+    ambient = ambient[:, None] * np.asarray(params.ambient_rgb, float)[None, :]
     return ambient + direct_light(occ, origins, normals, lights, params)
 
 

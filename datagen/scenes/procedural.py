@@ -335,6 +335,14 @@ def scene_lights(layout: Layout, params: LightingParams = LightingParams()) -> l
     return lights
 
 
+def daylight_direction(seed: int) -> np.ndarray:
+    """Horizontal unit vector the scene's ambient light comes from (as if its windows faced it),
+    fixed by the seed: 10-35 degrees off an axis, so walls along x and along z differ."""
+    r = np.random.default_rng([int(seed), 11])
+    theta = np.deg2rad(r.uniform(10.0, 35.0) * (1 if r.random() < 0.5 else -1) + 90.0 * int(r.integers(0, 4)))
+    return np.array([np.cos(theta), 0.0, np.sin(theta)])
+
+
 def _bake_lighting(layout: Layout, objects: list[_Object], params: LightingParams = LightingParams()) -> dict:
     """object id -> (V, 4) uint8 RGBA light per vertex (datagen.scenes.lighting), baked in the
     scene of all objects' triangles."""
@@ -348,7 +356,8 @@ def _bake_lighting(layout: Layout, objects: list[_Object], params: LightingParam
         normals.append(nrm)
         n += len(v)
     linear = bake_vertex_light(np.concatenate(verts), np.concatenate(faces), np.concatenate(points),
-                               np.concatenate(normals), scene_lights(layout, params), params)
+                               np.concatenate(normals), scene_lights(layout, params), params,
+                               ambient_direction=daylight_direction(layout.seed))
     rgba = tone_map(linear, params)
     out, start = {}, 0
     for o, v in zip(objects, verts):
