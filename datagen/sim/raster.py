@@ -1,6 +1,7 @@
-"""Primary visibility by homogeneous rasterisation (z-buffer) for small meshes. Torch-free.
+"""Primary visibility by homogeneous rasterisation (z-buffer), with the shading fused in, for
+meshes up to ~10^5 triangles (datagen.sim.raycast.RASTER_MAX_FACES). Torch-free.
 
-For the few thousand triangles of a procedural scene, testing every pixel of each triangle's
+For the thousands of triangles of a procedural scene, testing the pixels of each triangle's
 screen bounding box is cheaper than tracing one ray per pixel through a BVH (Embree's cost per
 ray hardly falls with the triangle count, a rasteriser's falls with it). The result is the same
 as the ray caster's: for each pixel, the nearest triangle hit by the ray through the pixel centre
@@ -9,8 +10,8 @@ as the ray caster's: for each pixel, the nearest triangle hit by the ray through
 
 Shading is fused into the same kernel: every attribute the shading needs (1 / z, texture UV,
 vertex colours) is a ratio of two affine functions of the pixel, with coefficients computed once
-per triangle and frame, so a pixel costs a few multiply-adds and one texture lookup; no per-pixel
-barycentrics, normals or ray directions are written out and read back.
+per visible triangle and frame, so a pixel costs a few multiply-adds and one texture lookup; no
+per-pixel barycentrics, normals or ray directions are written out and read back.
 
 Coverage is tested in 3D, without clipping or perspective division (Olano & Greer, homogeneous
 rasterisation): with camera-frame vertices a, b, c and the pixel ray d, the ray meets the
@@ -21,7 +22,8 @@ values give the hit: z = a.(b x c) / (sum of the three), barycentric of c = d.(a
 The screen bounding box comes from the triangle clipped to z >= NEAR (only for the box: a
 triangle reaching behind the camera is still tested exactly).
 
-Large meshes (HM3D scans, 10^5-10^6 triangles) need two more things, both exact: triangles are
+Meshes of many triangles (lit procedural scenes are subdivided for their vertex lighting) need
+two more things, both exact: triangles are
 grouped into spatially compact clusters (`Clusters`: Morton order of the centroids, CLUSTER_SIZE
 each, with a bounding box), and a cluster whose box lies outside the band's view frustum is
 skipped whole (its triangles cannot cover a pixel centre); and the shading coefficients are
