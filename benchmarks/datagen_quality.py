@@ -10,6 +10,12 @@ nearer than 0.5 m, blank ones; camera centres within 0.3 m of the scene geometry
 the scene's collision mesh, datagen.clearance); rotation and step between consecutive walking
 keyframes; regions per sequence. Results: benchmarks/results/datagen_quality.json and .md (and a
 histogram PNG per variant).
+
+Lighting (the scenes' baked light, datagen.scenes.lighting): for every `after` dataset, evenly
+spaced stored keyframes (--lighting-frames per sequence) are rendered again from their stored
+poses in the lit scene and in an unlit copy of it (generated here with lighting=False), with the
+builtin renderer: grey-level mean (brightness) and std (contrast), their lit/unlit ratios, and
+the share of frames the blank check (grey std < datagen.quality.BLANK_GREY_STD) would reject.
 """
 from __future__ import annotations
 
@@ -83,6 +89,58 @@ def camera_clearances(dataset: Path) -> np.ndarray:
     return np.asarray(out)
 
 
+def lighting_brightness(dataset: Path, unlit_dir: Path, frames_per_sequence: int) -> dict:
+    """Brightness and contrast of the same stored keyframes rendered in the lit scenes and in
+    unlit copies of them (see the module docstring)."""
+    from slamformer.core.config import load_config
+
+    from datagen.config import DatagenConfig
+    from datagen.quality import BLANK_GREY_STD, grey_std
+    from datagen.scenes.procedural import generate
+    from datagen.shards import SHARD_DIR, iter_shard, split_key
+    from datagen.sim import open_scene
+    from datagen.sources import list_scenes, materialize
+
+    import json
+
+    cfg = load_config(DatagenConfig, dataset / "config.yaml", [f"out={dataset}"])
+    manifest = read_manifest(dataset)
+    lum = np.array([0.299, 0.587, 0.114])
+    grey = {"lit": [], "unlit": []}
+    std = {"lit": [], "unlit": []}
+    for entry in list_scenes(cfg):
+        seqs = [s for s in manifest["sequences"] if s["id"].startswith(entry.key + "_")]
+        if not seqs:
+            continue
+        lit = materialize(entry, cfg)
+        unlit = generate(entry.seed, unlit_dir, preset=entry.preset, scene_id=entry.key, lighting=False,
+                         **{k: v for k, v in dict(cfg.scenes.params).items() if k != "lighting"})
+        with open_scene(lit, backend="builtin") as s_lit, open_scene(unlit, backend="builtin") as s_unlit:
+            for s in seqs:
+                n = int(s["num_frames"])
+                picked = set(np.linspace(0, n - 1, min(frames_per_sequence, n)).round().astype(int).tolist())
+                for raw in iter_shard(dataset / SHARD_DIR / s["shard"]):
+                    sid, idx = split_key(raw["__key__"])
+                    if sid != s["id"] or idx not in picked:
+                        continue
+                    info = json.loads(raw["json"])
+                    K, T = np.asarray(info["K"], float), np.asarray(info["cam2world"], float)
+                    for name, sim in (("lit", s_lit), ("unlit", s_unlit)):
+                        rgb, _ = sim.render(K, cfg.render.width, cfg.render.height, T)
+                        grey[name].append(float((rgb.astype(float) @ lum).mean()))
+                        std[name].append(grey_std(rgb))
+    g = {k: np.asarray(v) for k, v in grey.items()}
+    sd = {k: np.asarray(v) for k, v in std.items()}
+    if not len(g["lit"]):
+        raise RuntimeError(f"{dataset}: no keyframes to measure the lighting on")
+    return {"frames": int(len(g["lit"])),
+            "grey_mean_lit": round(float(g["lit"].mean()), 2), "grey_mean_unlit": round(float(g["unlit"].mean()), 2),
+            "grey_median_ratio": round(float(np.median(g["lit"]) / np.median(g["unlit"])), 3),
+            "grey_std_lit": round(float(sd["lit"].mean()), 2), "grey_std_unlit": round(float(sd["unlit"].mean()), 2),
+            "blank_share_lit": float(np.mean(sd["lit"] < BLANK_GREY_STD)),
+            "blank_share_unlit": float(np.mean(sd["unlit"] < BLANK_GREY_STD))}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--width", type=int, default=518)
@@ -91,6 +149,8 @@ def main() -> int:
     ap.add_argument("--only", choices=["before", "after"], help="measure one side only")
     ap.add_argument("--keep", help="keep the generated datasets in this folder")
     ap.add_argument("--set", nargs="*", default=[], help="extra config overrides for both sides (key=value)")
+    ap.add_argument("--lighting-frames", type=int, default=12,
+                    help="keyframes per sequence rendered lit and unlit (0: skip the lighting numbers)")
     args = ap.parse_args()
     tmp = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_quality_"))
     results = {}
@@ -113,6 +173,13 @@ def main() -> int:
                 summary["keyframes_per_s"] = round(summary["keyframes"] / wall, 1)
                 summary["overrides"] = overrides
                 plot_quality(seqs, ROOT / "benchmarks" / "results" / f"datagen_quality_{variant}_{side}.png")
+                if side == "after" and args.lighting_frames > 0:
+                    summary["lighting"] = lighting_brightness(out, tmp / f"unlit_{variant}", args.lighting_frames)
+                    lt = summary["lighting"]
+                    print(f"{variant:<14} lighting: {lt['frames']} frames, grey mean lit {lt['grey_mean_lit']:.1f} "
+                          f"unlit {lt['grey_mean_unlit']:.1f} (median ratio {lt['grey_median_ratio']:.3f}), grey std "
+                          f"lit {lt['grey_std_lit']:.1f} unlit {lt['grey_std_unlit']:.1f}, blank lit "
+                          f"{100 * lt['blank_share_lit']:.1f} % unlit {100 * lt['blank_share_unlit']:.1f} %", flush=True)
                 results[f"{variant}/{side}"] = summary
                 print(f"{variant:<14} {side:<6} keyframes {summary['keyframes']:>5}  "
                       f"median<0.5m {100 * summary['median_depth_under_0.5m_share']:5.1f} %  "
@@ -153,6 +220,16 @@ def render_markdown(record: dict) -> str:
                      f"| {s['walk_rotation_deg']['p95']:.2f} | {100 * s['walk_step_in_0.05_0.2_share']:.1f} % "
                      f"| {100 * s['walk_step_under_5cm_share']:.1f} % | {s['walk_backwards']} | {regions} "
                      f"| {s['rejections']} | {s['dropped_keyframes']} | {s['keyframes_per_s']} |")
+    lit = [(k, s["lighting"]) for k, s in record["results"].items() if "lighting" in s]
+    if lit:
+        lines += ["", "Lighting: the same stored keyframes rendered in the lit scenes and in unlit copies "
+                  "(builtin renderer); grey level = BT.601 luma, 0-255.", "",
+                  "| variant | frames | grey mean lit | grey mean unlit | median ratio lit/unlit | grey std lit "
+                  "| grey std unlit | blank lit | blank unlit |", "|" + "---|" * 9]
+        for key, lt in lit:
+            lines.append(f"| {key.split('/')[0]} | {lt['frames']} | {lt['grey_mean_lit']:.1f} | {lt['grey_mean_unlit']:.1f} "
+                         f"| {lt['grey_median_ratio']:.3f} | {lt['grey_std_lit']:.1f} | {lt['grey_std_unlit']:.1f} "
+                         f"| {100 * lt['blank_share_lit']:.1f} % | {100 * lt['blank_share_unlit']:.1f} % |")
     lines += ["", "Targets: median depth < 0.5 m at most 0.5 %; 1/4 px < 0.5 m at most 3 %; walking rotation "
               "median at most 1.5 deg, p95 at most 6; steps in [0.05, 0.2] m for at least 95 %, none backwards; "
               "median regions per sequence at least 4 for house and multi-floor.", ""]

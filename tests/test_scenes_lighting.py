@@ -225,6 +225,13 @@ def test_colour_0_survives_export_and_reload(lit_and_unlit):
         np.testing.assert_array_equal(g.vertices, h.vertices)
         assert len(np.unique(h.visual.vertex_colors, axis=0)) == 1
     assert lit.metadata["num_triangles"] > 3 * unlit.metadata["num_triangles"]
+    # one lamp panel per ceiling light, glowing (COLOR_0 = 255), none in the unlit scene
+    doc = json.loads(open(lit.metadata["rooms_json"]).read())
+    n_lights = sum(len(lighting.ceiling_lights(r["bbox_min"][::2] + r["bbox_max"][::2], r["y_floor"] + r["ceiling_height"]))
+                   for r in doc["rooms"] if r["has_ceiling"])
+    lamps = [g for name, g in scene.geometry.items() if "ceiling_lamp" in name]
+    assert len(lamps) == n_lights > 0 and all(np.all(g.visual.vertex_attributes["color"] == 255) for g in lamps)
+    assert not any("ceiling_lamp" in name for name in trimesh.load(unlit.mesh_path, force="scene").geometry)
     assert json.loads(open(lit.metadata["rooms_json"]).read())["generator_version"] == procedural.GENERATOR_VERSION
 
 
@@ -277,11 +284,11 @@ def test_rendered_corner_shows_an_edge_only_when_lit(lit_and_unlit):
                 T = _look_at(eye, (cx, y0 + 1.3, cz))
                 rgb_l, depth = s_lit.render(K, W, H, T)
                 rgb_u, depth_u = s_unlit.render(K, W, H, T)
-                np.testing.assert_array_equal(depth, depth_u)  # the same surfaces
                 u, v = np.meshgrid(np.arange(W), np.arange(H))
                 rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
                 world = (rays * depth[..., None]) @ T[:3, :3].T + T[:3, 3]
                 band = (world[..., 1] > y0 + 0.8) & (world[..., 1] < y0 + 1.8) & (depth > 0)
+                np.testing.assert_array_equal(depth[band], depth_u[band])  # the same walls (lamps aside)
                 on_x = band & (np.abs(world[..., 0] - cx) < 0.01) & (np.abs(world[..., 2] - cz) > 0.05) & (np.abs(world[..., 2] - cz) < 0.8)
                 on_z = band & (np.abs(world[..., 2] - cz) < 0.01) & (np.abs(world[..., 0] - cx) > 0.05) & (np.abs(world[..., 0] - cx) < 0.8)
                 if on_x.sum() < 60 or on_z.sum() < 60:

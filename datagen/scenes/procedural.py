@@ -294,7 +294,20 @@ def _mesh_layout(layout: Layout, rng: np.random.Generator, subdivide: bool = Fal
         y_floor = layout.room(fu.region_id).y_floor
         for b in fu.boxes:
             o.box(b, on_floor=abs(b[1] - y_floor) < 1e-6)
+    if subdivide:  # the ceiling lights the bake uses, as flat panels (after every other object:
+        # the ids of the others are those of the unlit scene)
+        for room in layout.rooms:
+            if not room.has_ceiling:
+                continue
+            for lt in ceiling_lights(room.rect, room.y_floor + room.ceiling_height):
+                (cx, y, cz), hx, hz = lt.centre, lt.half_u[0], lt.half_v[2]
+                lamp = new("ceiling lamp", room.region_id, LAMP_MATERIAL, PIECE_GRID)
+                lamp.quad([(cx - hx, y, cz - hz), (cx + hx, y, cz - hz), (cx + hx, y, cz + hz), (cx - hx, y, cz + hz)],
+                          (0, -1, 0))
     return objects, materials
+
+
+LAMP_MATERIAL = "lamp"  # a material key of its own, textured outside the other materials' rng stream
 
 
 def _object_colours(n: int) -> np.ndarray:
@@ -347,7 +360,8 @@ def _bake_lighting(layout: Layout, objects: list[_Object], params: LightingParam
     """object id -> (V, 4) uint8 RGBA light per vertex (datagen.scenes.lighting), baked in the
     scene of all objects' triangles."""
     verts, faces, points, normals, n = [], [], [], [], 0
-    for o in objects:
+    lit = [o for o in objects if o.material != LAMP_MATERIAL]
+    for o in lit:
         v, f, _ = o.arrays()
         verts.append(v)
         faces.append(f + n)
@@ -355,14 +369,19 @@ def _bake_lighting(layout: Layout, objects: list[_Object], params: LightingParam
         points.append(pts)
         normals.append(nrm)
         n += len(v)
+    # the lamp panels neither cast shadows nor occlude the ceiling (they stand for the light);
+    # they glow at full texture brightness
     linear = bake_vertex_light(np.concatenate(verts), np.concatenate(faces), np.concatenate(points),
                                np.concatenate(normals), scene_lights(layout, params), params,
                                ambient_direction=daylight_direction(layout.seed))
     rgba = tone_map(linear, params)
     out, start = {}, 0
-    for o, v in zip(objects, verts):
+    for o, v in zip(lit, verts):
         out[o.id] = rgba[start:start + len(v)]
         start += len(v)
+    for o in objects:
+        if o.material == LAMP_MATERIAL:
+            out[o.id] = np.full((o._n, 4), 255, np.uint8)
     return out
 
 
@@ -446,6 +465,8 @@ def generate(seed: int, out_dir, preset: str = "apartment", **params) -> SceneDe
     light_of = _bake_lighting(layout, objects) if p["lighting"] else {}
     tex_rng = np.random.default_rng([int(seed), 7])
     images = {key: _jpeg_image(make_texture(kind, tex_rng, p["texture_size"])) for key, kind in sorted(materials.items())}
+    if any(o.material == LAMP_MATERIAL for o in objects):  # near-white, from its own rng
+        images[LAMP_MATERIAL] = _jpeg_image(make_texture("lamp", np.random.default_rng([int(seed), 13]), 32))
     mats = {key: trimesh.visual.material.PBRMaterial(name=key, baseColorTexture=img, metallicFactor=0.0,
                                                       roughnessFactor=1.0)
             for key, img in images.items()}

@@ -17,6 +17,7 @@ TEXTURE_TILE_M = 2.0  # metres covered by one repeat of a texture image (UV = me
 TEXTURE_SIZE = 256  # pixels per side
 
 KINDS = ("tiles", "wood", "wallpaper_stripes", "wallpaper_damask", "brick", "plaster", "carpet", "fabric", "lacquer")
+# besides KINDS, make_texture draws "lamp": the near-white panel of a ceiling light
 
 
 def _value_noise(rng: np.random.Generator, size: int, cells: int) -> np.ndarray:
@@ -214,7 +215,7 @@ def _noise_surface(rng, size, cells, contrast, sat, val):
 
 
 def make_texture(kind: str, rng: np.random.Generator, size: int = TEXTURE_SIZE) -> np.ndarray:
-    """(size, size, 3) uint8 seamless texture of `kind` (one of KINDS)."""
+    """(size, size, 3) uint8 seamless texture of `kind` (one of KINDS, or "lamp")."""
     if kind == "tiles":
         img = _tiles(rng, size)
     elif kind == "wood":
@@ -235,6 +236,8 @@ def make_texture(kind: str, rng: np.random.Generator, size: int = TEXTURE_SIZE) 
         img *= (0.9 + 0.1 * ((y % 4) < 2))[:, None, None]  # woven rows
     elif kind == "lacquer":
         img = _noise_surface(rng, size, 4, 0.4, (0.0, 0.15), (0.75, 0.97))
+    elif kind == "lamp":  # a lit diffuser panel: near-white, warm, faint texture
+        img = np.array([1.0, 0.97, 0.9]) * (0.95 + 0.05 * fractal_noise(rng, size, 4, 2))[..., None]
     else:
         raise ValueError(f"unknown texture kind '{kind}'; choose one of {KINDS}")
     return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
