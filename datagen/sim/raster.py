@@ -185,10 +185,14 @@ def _outside_frustum(bounds, c, rot, origin, fx, fy, cx, cy, skew, width, row0, 
 COEF_SUM = 0  # e0 + e1 + e2 = det / z
 COEF_U = 3  # texture u times the sum
 COEF_V = 6  # texture v times the sum
-COEF_RGB = 9  # vertex colour r, g, b times the sum (9 values)
+COEF_RGB = 9  # colour r, g, b times the sum (9 values): the vertex colour (material kind 2), or
+# the multiplier of the texture: factor (kind 1), factor x vertex colour / 255 (kind 3)
 COEF_DET = 18
 COEF_NORMAL = 19  # unit geometric normal in the camera frame (for the mip level)
-N_COEF = 22
+COEF_KIND = 22  # material kind, texture index, (pixel_angle x texels per metre)^4 for the mip level
+COEF_TEX = 23
+COEF_MIP = 24
+N_COEF = 25
 CACHE_SLOTS = 16384  # direct-mapped by face id (a power of two): every face of a procedural scene
 
 
@@ -286,6 +290,10 @@ def render(vertices, faces, cluster_order, cluster_start, cluster_bounds, rot, o
     slot_mask = cache_tag.shape[0] - 1  # a power of two
     for v in range(row0, row1):
         y = (v - cy) / fy
+        prev = -1  # the face of the previous pixel: its coefficients stay in locals along a span
+        s0 = s1 = s2 = det = u0 = u1 = u2 = w0 = w1 = w2 = 0.0
+        l0 = l1 = l2 = l3 = l4 = l5 = l6 = l7 = l8 = n0 = n1 = n2 = mip = 0.0
+        kind = t = top = 0
         for u in range(width):
             i = (v - row0) * width + u
             f = prim[i]
@@ -295,55 +303,63 @@ def render(vertices, faces, cluster_order, cluster_start, cluster_bounds, rot, o
                 rgb_out[i, 1] = 0
                 rgb_out[i, 2] = 0
                 continue
-            slot = f & slot_mask
-            if cache_tag[slot] != f:
-                _face_coefficients(f, vertices, faces, rot, origin, fx, fy, cx, cy, skew, vertex_colors,
-                                   face_attr, material_kind, cache_coef[slot], tri)
-                cache_tag[slot] = f
-            total = cache_coef[slot, 0] * u + (cache_coef[slot, 1] * v + cache_coef[slot, 2])
-            inv_total = 1.0 / total
-            z = cache_coef[slot, COEF_DET] * inv_total  # the ray's intersection with the triangle's plane
+            if f != prev:
+                slot = f & slot_mask
+                if cache_tag[slot] != f:
+                    _face_coefficients(f, vertices, faces, rot, origin, fx, fy, cx, cy, skew, pixel_angle,
+                                       vertex_colors, face_attr, material_kind, material_texture, material_factor,
+                                       cache_coef[slot], tri)
+                    cache_tag[slot] = f
+                co = cache_coef[slot]
+                s0, s1, s2, det = co[0], co[1], co[2], co[COEF_DET]
+                u0, u1, u2 = co[COEF_U], co[COEF_U + 1], co[COEF_U + 2]
+                w0, w1, w2 = co[COEF_V], co[COEF_V + 1], co[COEF_V + 2]
+                l0, l1, l2 = co[COEF_RGB], co[COEF_RGB + 1], co[COEF_RGB + 2]
+                l3, l4, l5 = co[COEF_RGB + 3], co[COEF_RGB + 4], co[COEF_RGB + 5]
+                l6, l7, l8 = co[COEF_RGB + 6], co[COEF_RGB + 7], co[COEF_RGB + 8]
+                n0, n1, n2 = co[COEF_NORMAL], co[COEF_NORMAL + 1], co[COEF_NORMAL + 2]
+                kind = int(co[COEF_KIND])
+                t = int(co[COEF_TEX])
+                top = tex_levels[t] - 1 if t >= 0 else 0
+                mip = co[COEF_MIP]
+                prev = f
+            inv_total = 1.0 / (s0 * u + (s1 * v + s2))
+            z = det * inv_total  # the ray's intersection with the triangle's plane
             depth_out[i] = z
-            m = int(face_attr[f, 7])
-            kind = material_kind[m]
-            if kind == 1 or kind == 3:  # KIND_TEXTURE, KIND_TEXTURE_VERTEX_COLOR
-                t = material_texture[m]
-                lvl = 0
-                if pixel_angle > 0.0:  # the footprint of datagen.sim.raycast._shade
-                    # texels^2 = fp^2 / cos with cos = |n.d| / |d|, clamped at 0.05; compared
-                    # squared again (texels^4) so that a pixel needs no division or square root
-                    x = (u - cx - skew * y) * inv_fx
-                    nd = cache_coef[slot, COEF_NORMAL] * x + cache_coef[slot, COEF_NORMAL + 1] * y + cache_coef[slot, COEF_NORMAL + 2]
-                    dd = x * x + y * y + 1.0
-                    fp = z * pixel_angle * face_attr[f, 6]
-                    lvl = mip_level_squared(fp * fp * fp * fp * dd, max(nd * nd, 0.0025 * dd), tex_levels[t] - 1)
-                tu = (cache_coef[slot, COEF_U] * u + (cache_coef[slot, COEF_U + 1] * v + cache_coef[slot, COEF_U + 2])) * inv_total
-                tv = (cache_coef[slot, COEF_V] * u + (cache_coef[slot, COEF_V + 1] * v + cache_coef[slot, COEF_V + 2])) * inv_total
-                r, g, b = sample_bilinear(tex_texels, tex_offset[t, lvl], tex_width[t, lvl], tex_height[t, lvl], tu, tv)
-                r *= material_factor[m, 0]
-                g *= material_factor[m, 1]
-                b *= material_factor[m, 2]
-                if kind == 3:  # times the interpolated vertex colour / 255
-                    k = COEF_RGB
-                    r *= (cache_coef[slot, k] * u + (cache_coef[slot, k + 1] * v + cache_coef[slot, k + 2])) * inv_total
-                    g *= (cache_coef[slot, k + 3] * u + (cache_coef[slot, k + 4] * v + cache_coef[slot, k + 5])) * inv_total
-                    b *= (cache_coef[slot, k + 6] * u + (cache_coef[slot, k + 7] * v + cache_coef[slot, k + 8])) * inv_total
-                rgb_out[i, 0] = to_byte(r)
-                rgb_out[i, 1] = to_byte(g)
-                rgb_out[i, 2] = to_byte(b)
-            elif kind == 2:  # KIND_VERTEX_COLOR (coefficients hold the colour itself)
-                for ch in range(3):
-                    k = COEF_RGB + 3 * ch
-                    rgb_out[i, ch] = to_byte((cache_coef[slot, k] * u + (cache_coef[slot, k + 1] * v + cache_coef[slot, k + 2])) * inv_total)
-            else:
+            if kind == 0:  # KIND_FACE_COLOR
                 rgb_out[i, 0] = face_colors[f, 0]
                 rgb_out[i, 1] = face_colors[f, 1]
                 rgb_out[i, 2] = face_colors[f, 2]
+                continue
+            cr = (l0 * u + (l1 * v + l2)) * inv_total
+            cg = (l3 * u + (l4 * v + l5)) * inv_total
+            cb = (l6 * u + (l7 * v + l8)) * inv_total
+            if kind == 2:  # KIND_VERTEX_COLOR: the interpolated colour itself
+                rgb_out[i, 0] = to_byte(cr)
+                rgb_out[i, 1] = to_byte(cg)
+                rgb_out[i, 2] = to_byte(cb)
+                continue
+            # KIND_TEXTURE, KIND_TEXTURE_VERTEX_COLOR: the texture times (cr, cg, cb)
+            lvl = 0
+            if mip > 0.0:  # the footprint of datagen.sim.raycast._shade
+                # texels^2 = fp^2 / cos with cos = |n.d| / |d|, clamped at 0.05; compared
+                # squared again (texels^4) so that a pixel needs no division or square root
+                x = (u - cx - skew * y) * inv_fx
+                nd = n0 * x + n1 * y + n2
+                dd = x * x + y * y + 1.0
+                z2 = z * z
+                lvl = mip_level_squared(z2 * z2 * mip * dd, max(nd * nd, 0.0025 * dd), top)
+            tu = (u0 * u + (u1 * v + u2)) * inv_total
+            tv = (w0 * u + (w1 * v + w2)) * inv_total
+            r, g, b = sample_bilinear(tex_texels, tex_offset[t, lvl], tex_width[t, lvl], tex_height[t, lvl], tu, tv)
+            rgb_out[i, 0] = to_byte(r * cr)
+            rgb_out[i, 1] = to_byte(g * cg)
+            rgb_out[i, 2] = to_byte(b * cb)
 
 
 @numba.njit(nogil=True, cache=True)
-def _face_coefficients(f, vertices, faces, rot, origin, fx, fy, cx, cy, skew, vertex_colors, face_attr,
-                       material_kind, coef, tri):
+def _face_coefficients(f, vertices, faces, rot, origin, fx, fy, cx, cy, skew, pixel_angle, vertex_colors,
+                       face_attr, material_kind, material_texture, material_factor, coef, tri):
     """coef (N_COEF,) of face f for the shading pass: an attribute with corner values x0, x1,
     x2 is (x0 e0 + x1 e1 + x2 e2) / (e0 + e1 + e2) at a pixel, its numerator affine like each e
     (the same e as the z-buffer pass computes). tri: (3, 3) scratch."""
@@ -358,7 +374,11 @@ def _face_coefficients(f, vertices, faces, rot, origin, fx, fy, cx, cy, skew, ve
     coef[1] = B0 + B1 + B2
     coef[2] = C0 + C1 + C2
     coef[COEF_DET] = det
-    kind = material_kind[int(face_attr[f, 7])]
+    m = int(face_attr[f, 7])
+    kind = material_kind[m]
+    coef[COEF_KIND] = kind
+    coef[COEF_TEX] = material_texture[m] if (kind == 1 or kind == 3) else -1
+    coef[COEF_MIP] = 0.0
     if kind == 1 or kind == 3:
         for j in range(2):  # u at face_attr[f, 0, 2, 4], v at [1, 3, 5]
             x0 = face_attr[f, j]
@@ -378,10 +398,20 @@ def _face_coefficients(f, vertices, faces, rot, origin, fx, fy, cx, cy, skew, ve
         coef[COEF_NORMAL] = nx * inv
         coef[COEF_NORMAL + 1] = ny * inv
         coef[COEF_NORMAL + 2] = nz * inv
-    if kind == 2 or kind == 3:
-        scale = 1.0 if kind == 2 else 1.0 / 255.0  # a colour, or a multiplier of the texture
+        texels_per_rad = pixel_angle * face_attr[f, 6]  # pixel footprint in texels per metre of depth
+        coef[COEF_MIP] = texels_per_rad ** 4 if pixel_angle > 0.0 else 0.0
+    if kind == 1:  # constant multiplier: the factor at all three corners
+        for ch in range(3):
+            x = material_factor[m, ch]
+            k = COEF_RGB + 3 * ch
+            coef[k] = x * coef[0]
+            coef[k + 1] = x * coef[1]
+            coef[k + 2] = x * coef[2]
+    elif kind == 2 or kind == 3:
         i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
         for ch in range(3):
+            # a colour (kind 2), or the multiplier of the texture, factor x colour / 255 (kind 3)
+            scale = 1.0 if kind == 2 else material_factor[m, ch] / 255.0
             x0 = vertex_colors[i0, ch] * scale
             x1 = vertex_colors[i1, ch] * scale
             x2 = vertex_colors[i2, ch] * scale
