@@ -98,3 +98,21 @@ def test_list_index_overrides():
     assert [s.weight for s in cfg.sources] == [1.0, 2.5] and isinstance(cfg.sources[1], Source)
     with pytest.raises(ConfigError, match=r"sources\.0\.wieght"):
         load_config(WithList, None, ["sources.0.wieght=1"])
+
+
+@dataclass
+class WithParams:
+    render: Render = field(default_factory=Render)
+    params: dict = field(default_factory=dict)  # free-form: the keys are the user's
+
+
+def test_free_form_dict_takes_new_keys_but_dataclasses_stay_strict(tmp_path):
+    """A Dict field (generator params) takes keys from the file and the command line
+    (`scenes.params.lighting=false`); a dataclass next to it still refuses unknown keys."""
+    p = write(tmp_path, "params: {texture_size: 128}\n")
+    cfg = load_config(WithParams, p, ["params.lighting=false", "params.rooms=[3,5]"])
+    assert cfg.params == {"texture_size": 128, "lighting": False, "rooms": [3, 5]}
+    with pytest.raises(ConfigError, match="bogus"):
+        load_config(WithParams, p, ["render.bogus=1"])
+    with pytest.raises(ConfigError, match="bogus"):
+        load_config(WithParams, write(tmp_path, "render: {bogus: 1}\n", "bad.yaml"))

@@ -47,12 +47,30 @@ def split_overrides(args: Sequence[str]) -> list[str]:
     return out
 
 
+def _open_free_dicts(node) -> None:
+    """Struct mode (unknown keys are errors) everywhere except in fields typed as free-form
+    dicts (`Dict[str, Any]`, e.g. generator params): their keys are the user's to choose."""
+    if isinstance(node, DictConfig):
+        if node._metadata.object_type in (None, dict):
+            OmegaConf.set_struct(node, False)
+        for key in node.keys():
+            child = node._get_node(key)
+            if isinstance(child, (DictConfig, ListConfig)) and not child._is_missing() and not child._is_none():
+                _open_free_dicts(child)
+    elif isinstance(node, ListConfig):
+        for i in range(len(node)):
+            child = node._get_node(i)
+            if isinstance(child, (DictConfig, ListConfig)) and not child._is_missing() and not child._is_none():
+                _open_free_dicts(child)
+
+
 def load_config(schema: type[T], path: str | Path | None = None, overrides: Sequence[str] = ()) -> T:
     """Schema defaults <- YAML file <- overrides, validated, returned as a `schema` instance.
 
     Fields left MISSING (no default, not set) are reported as errors."""
     base = OmegaConf.structured(schema)
     OmegaConf.set_struct(base, True)
+    _open_free_dicts(base)
     cfg = base
     if path is not None:
         path = Path(path)
