@@ -289,8 +289,9 @@ def test_rendered_corner_shows_an_edge_only_when_lit(lit_and_unlit):
                 world = (rays * depth[..., None]) @ T[:3, :3].T + T[:3, 3]
                 band = (world[..., 1] > y0 + 0.8) & (world[..., 1] < y0 + 1.8) & (depth > 0)
                 np.testing.assert_array_equal(depth[band], depth_u[band])  # the same walls (lamps aside)
-                on_x = band & (np.abs(world[..., 0] - cx) < 0.01) & (np.abs(world[..., 2] - cz) > 0.05) & (np.abs(world[..., 2] - cz) < 0.8)
-                on_z = band & (np.abs(world[..., 2] - cz) < 0.01) & (np.abs(world[..., 0] - cx) > 0.05) & (np.abs(world[..., 0] - cx) < 0.8)
+                dx, dz = np.abs(world[..., 0] - cx), np.abs(world[..., 2] - cz)
+                on_x = band & (dx < 0.01) & (dz > 0.05) & (dz < 0.8)  # the wall x = cx, near the corner
+                on_z = band & (dz < 0.01) & (dx > 0.05) & (dx < 0.8)
                 if on_x.sum() < 60 or on_z.sum() < 60:
                     continue  # furniture in front of the corner
                 grey_l = rgb_l.astype(float).mean(-1)
