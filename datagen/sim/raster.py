@@ -256,32 +256,43 @@ def render(vertices, faces, cluster_order, cluster_start, cluster_bounds, rot, o
             A0, B0, C0 = _plane_coefficients(b, c3, inv_fx, inv_fy, cx, cy, skew)  # weight of a (vertex 0)
             A1, B1, C1 = _plane_coefficients(c3, a, inv_fx, inv_fy, cx, cy, skew)  # weight of b (vertex 1)
             A2, B2, C2 = _plane_coefficients(a, b, inv_fx, inv_fy, cx, cy, skew)  # weight of c (vertex 2)
-            s = 1.0 if det > 0.0 else -1.0
-            inv_det = 1.0 / det
-            # u bounds of a row inside edge k: s (A u + r) >= 0, i.e. u >= -r / A for s A > 0
-            ia0 = 1.0 / A0 if A0 != 0.0 else 0.0
-            ia1 = 1.0 / A1 if A1 != 0.0 else 0.0
-            ia2 = 1.0 / A2 if A2 != 0.0 else 0.0
+            # With the sign s of det folded in (exact: a negation), a pixel is covered iff all
+            # three e >= 0, and 1 / z = (e0 + e1 + e2) / |det|.
+            if det < 0.0:
+                A0, B0, C0, A1, B1, C1, A2, B2, C2 = -A0, -B0, -C0, -A1, -B1, -C1, -A2, -B2, -C2
+            inv_det = 1.0 / abs(det)
+            # a row's pixels inside edge k: A u + r >= 0, i.e. u >= -r / A where A > 0, u <= -r / A
+            # where A < 0, none where A = 0 and r < 0
+            n0 = -1.0 / A0 if A0 != 0.0 else 0.0
+            n1 = -1.0 / A1 if A1 != 0.0 else 0.0
+            n2 = -1.0 / A2 if A2 != 0.0 else 0.0
             for v in range(box[2], box[3] + 1):
                 r0 = B0 * v + C0
                 r1 = B1 * v + C1
                 r2 = B2 * v + C2
-                base = (v - row0) * width
-                # the row's pixels inside all three edges; the exact test below decides
                 lo, hi = float(box[0]), float(box[1])
-                lo, hi = _edge_interval(s * A0, s * r0, -r0 * ia0, lo, hi)
-                lo, hi = _edge_interval(s * A1, s * r1, -r1 * ia1, lo, hi)
-                lo, hi = _edge_interval(s * A2, s * r2, -r2 * ia2, lo, hi)
+                lo, hi = _edge_interval(A0, r0, r0 * n0, lo, hi)
+                lo, hi = _edge_interval(A1, r1, r1 * n1, lo, hi)
+                lo, hi = _edge_interval(A2, r2, r2 * n2, lo, hi)
                 if lo > hi:
                     continue
-                for u in range(max(box[0], int(np.ceil(lo - SLACK))), min(box[1], int(np.floor(hi + SLACK))) + 1):
+                # pixel centres in [lo, hi] with SLACK; lo >= 0, so truncation rounds as
+                # ceil / floor would (a libm call each costs more than the rest of a short row)
+                x = lo - SLACK
+                u_first = int(x)
+                if u_first < x:
+                    u_first += 1
+                u_last = min(box[1], int(hi + SLACK))
+                base = (v - row0) * width
+                # the exact test decides
+                for u in range(u_first, u_last + 1):
                     e0 = A0 * u + r0
                     e1 = A1 * u + r1
                     e2 = A2 * u + r2
-                    # inside and in front: 1 / z = (e0 + e1 + e2) / det > 0; nearer: larger 1 / z
+                    # inside and in front: 1 / z = (e0 + e1 + e2) / |det| > 0; nearer: larger 1 / z
                     inv_z = (e0 + e1 + e2) * inv_det
                     i = base + u
-                    hit = (s * e0 >= 0.0) & (s * e1 >= 0.0) & (s * e2 >= 0.0) & (inv_z > inv_zbuf[i])
+                    hit = (e0 >= 0.0) & (e1 >= 0.0) & (e2 >= 0.0) & (inv_z > inv_zbuf[i])
                     # selects instead of a branch: the row loop compiles to vector code
                     inv_zbuf[i] = inv_z if hit else inv_zbuf[i]
                     prim[i] = f if hit else prim[i]
