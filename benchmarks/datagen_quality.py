@@ -15,7 +15,9 @@ Lighting (the scenes' baked light, datagen.scenes.lighting): for every `after` d
 spaced stored keyframes (--lighting-frames per sequence) are rendered again from their stored
 poses in the lit scene and in an unlit copy of it (generated here with lighting=False), with the
 builtin renderer: grey-level mean (brightness) and std (contrast), their lit/unlit ratios, and
-the share of frames the blank check (grey std < datagen.quality.BLANK_GREY_STD) would reject.
+the share of frames the blank check (grey std < datagen.quality.BLANK_GREY_STD) would reject;
+benchmarks/results/datagen_quality_<variant>_lighting.png shows each sequence's middle one of
+them, unlit above lit.
 """
 from __future__ import annotations
 
@@ -89,9 +91,10 @@ def camera_clearances(dataset: Path) -> np.ndarray:
     return np.asarray(out)
 
 
-def lighting_brightness(dataset: Path, unlit_dir: Path, frames_per_sequence: int) -> dict:
+def lighting_brightness(dataset: Path, unlit_dir: Path, frames_per_sequence: int, png: Path | None = None) -> dict:
     """Brightness and contrast of the same stored keyframes rendered in the lit scenes and in
-    unlit copies of them (see the module docstring)."""
+    unlit copies of them (see the module docstring); `png`: the middle keyframe of every
+    sequence, unlit above lit, side by side."""
     from slamformer.core.config import load_config
 
     from datagen.config import DatagenConfig
@@ -108,6 +111,7 @@ def lighting_brightness(dataset: Path, unlit_dir: Path, frames_per_sequence: int
     lum = np.array([0.299, 0.587, 0.114])
     grey = {"lit": [], "unlit": []}
     std = {"lit": [], "unlit": []}
+    tiles = []  # (unlit, lit) of each sequence's middle keyframe
     for entry in list_scenes(cfg):
         seqs = [s for s in manifest["sequences"] if s["id"].startswith(entry.key + "_")]
         if not seqs:
@@ -125,10 +129,18 @@ def lighting_brightness(dataset: Path, unlit_dir: Path, frames_per_sequence: int
                         continue
                     info = json.loads(raw["json"])
                     K, T = np.asarray(info["K"], float), np.asarray(info["cam2world"], float)
+                    pair = {}
                     for name, sim in (("lit", s_lit), ("unlit", s_unlit)):
                         rgb, _ = sim.render(K, cfg.render.width, cfg.render.height, T)
                         grey[name].append(float((rgb.astype(float) @ lum).mean()))
                         std[name].append(grey_std(rgb))
+                        pair[name] = rgb
+                    if idx == sorted(picked)[len(picked) // 2]:
+                        tiles.append(np.concatenate([pair["unlit"], pair["lit"]], 0))
+    if png is not None and tiles:
+        from PIL import Image
+
+        Image.fromarray(np.concatenate(tiles, 1)).save(png)
     g = {k: np.asarray(v) for k, v in grey.items()}
     sd = {k: np.asarray(v) for k, v in std.items()}
     if not len(g["lit"]):
@@ -174,7 +186,9 @@ def main() -> int:
                 summary["overrides"] = overrides
                 plot_quality(seqs, ROOT / "benchmarks" / "results" / f"datagen_quality_{variant}_{side}.png")
                 if side == "after" and args.lighting_frames > 0:
-                    summary["lighting"] = lighting_brightness(out, tmp / f"unlit_{variant}", args.lighting_frames)
+                    summary["lighting"] = lighting_brightness(
+                        out, tmp / f"unlit_{variant}", args.lighting_frames,
+                        ROOT / "benchmarks" / "results" / f"datagen_quality_{variant}_lighting.png")
                     lt = summary["lighting"]
                     print(f"{variant:<14} lighting: {lt['frames']} frames, grey mean lit {lt['grey_mean_lit']:.1f} "
                           f"unlit {lt['grey_mean_unlit']:.1f} (median ratio {lt['grey_median_ratio']:.3f}), grey std "
