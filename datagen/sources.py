@@ -3,7 +3,9 @@
 procedural: entry i is preset presets[i % len(presets)] with generator seed scenes.seed + i,
 generated on first use into `<cache_dir>/<key>/` (default cache_dir: `<out>/scenes`). A
 `description.json` written last marks a complete scene folder; reruns reuse it and a folder
-without it (an interrupted generation) is regenerated.
+without it (an interrupted generation) is regenerated. A cached scene made by another generator
+version or with other `scenes.params` is refused with an error naming its folder (it is not
+regenerated silently: sequences already written from it would no longer match their scene).
 hm3d: every `NNNNN-<sceneId>` folder of `<root>/<split>/`, sorted by scene id, optionally only
 those with semantic annotations (and, for the builtin renderer, a textured `.glb`). A folder whose
 files are missing or corrupt keeps its place in the list as an entry with a `problem` (its
@@ -133,15 +135,34 @@ def materialize(entry: SceneEntry, cfg: DatagenConfig) -> SceneDescription:
     if entry.description is not None:
         return entry.description
     folder = cache_dir(cfg) / entry.key
+    params = dict(cfg.scenes.params)
     if (folder / DESCRIPTION).is_file():
-        return load_description(folder)
+        desc = load_description(folder)
+        _check_cached(desc, folder, params)
+        return desc
     if folder.exists():  # an interrupted generation: start again
         shutil.rmtree(folder)
     from .scenes.procedural import generate
 
     # the generator writes <dir>/<scene_id>/ with scene_id "proc-<preset>-<seed>" == entry.key
-    params = dict(cfg.scenes.params)
-    params.setdefault("scene_id", entry.key)
-    desc = generate(entry.seed, folder.parent, preset=entry.preset, **params)
+    desc = generate(entry.seed, folder.parent, preset=entry.preset, **{"scene_id": entry.key, **params})
+    desc.metadata["requested_params"] = params
     _save_description(desc, folder)
     return desc
+
+
+def _check_cached(desc: SceneDescription, folder: Path, params: dict) -> None:
+    """ValueError when the cached scene is not what this code and config would generate."""
+    from .scenes.procedural import GENERATOR_VERSION, load_rooms
+
+    rooms = load_rooms(desc) or {}
+    version = str(rooms.get("generator_version", "unknown"))
+    remedy = ("remove the folder (sequences generated from it will no longer match their scene) or set "
+              "scenes.cache_dir to a new folder")
+    if version != GENERATOR_VERSION:
+        raise ValueError(f"{folder}: cached scene made by procedural generator version {version}, this code "
+                         f"makes version {GENERATOR_VERSION}; {remedy}")
+    cached = desc.metadata.get("requested_params")
+    if cached is not None and cached != json.loads(json.dumps(params)):  # as stored: tuples are lists
+        raise ValueError(f"{folder}: cached scene generated with scenes.params {cached}, the config asks for "
+                         f"{params}; {remedy}")

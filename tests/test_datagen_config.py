@@ -68,3 +68,31 @@ def test_floor_change_fraction_is_exact():
         picks = [takes_stairs(k, f) for k in range(20)]
         assert sum(picks) == int(20 * f)
     assert [takes_stairs(k, 0.5) for k in range(4)] == [False, True, False, True]
+
+
+def test_scene_cache_refuses_scenes_of_another_generator_or_params(tmp_path):
+    """A cached procedural scene is reused as long as it is what the generator would make now;
+    one made with other scenes.params or by another generator version is refused, naming its
+    folder, and never regenerated behind the dataset's back."""
+    import json
+
+    from datagen.sources import materialize
+
+    def cfg_with(params):
+        return load_config(DatagenConfig, None, [f"out={tmp_path / 'out'}", f"scenes.cache_dir={tmp_path / 'cache'}",
+                                                 "scenes.presets=[apartment]", "scenes.count=1",
+                                                 f"scenes.params={json.dumps(params)}"])
+
+    lit = cfg_with({"texture_size": 32})
+    entry = list_scenes(lit)[0]
+    first = materialize(entry, lit)
+    again = materialize(entry, lit)
+    assert again.mesh_path == first.mesh_path
+    with pytest.raises(ValueError, match=f"{entry.key}.*scenes.params"):
+        materialize(entry, cfg_with({"texture_size": 32, "lighting": False}))
+    rooms_json = Path(first.metadata["rooms_json"])
+    rooms = json.loads(rooms_json.read_text())
+    rooms["generator_version"] = "1"  # as a cache filled by the unlit generator left it
+    rooms_json.write_text(json.dumps(rooms))
+    with pytest.raises(ValueError, match="generator version 1"):
+        materialize(entry, lit)
