@@ -188,13 +188,23 @@ def test_wall_side_with_a_door_opening():
     for grid in (procedural.ROOM_GRID, None):
         o = procedural._Object(1, "wall", 0, "m", grid)
         # wall at z = 0 along x in [0, 5], 2.6 m high, a door x in [1.5, 2.5] up to 2.1 m
-        procedural._wall_side(o, "z", 0.0, 0.0, 5.0, 0.0, 2.6, (0, 0, 1), [(1.5, 2.5, 2.1)])
+        procedural._wall_side(o, "z", 0.0, 0.0, 5.0, 0.0, 2.6, (0, 0, 1), [(1.5, 2.5, 0.0, 2.1)])
         v, faces, _ = o.arrays()
         area, n = _triangle_areas_normals(v, faces)
         assert area.sum() == pytest.approx(5.0 * 2.6 - 1.0 * 2.1, rel=1e-6)
         c = v[faces].mean(1)
         assert not np.any((c[:, 0] > 1.5) & (c[:, 0] < 2.5) & (c[:, 1] < 2.1))
         assert np.allclose(n[:, 2], 1.0)
+        # and a window x in [3.2, 4.4] from the sill at 0.9 m to 2.1 m: wall below and above it
+        o = procedural._Object(1, "wall", 0, "m", grid)
+        procedural._wall_side(o, "z", 0.0, 0.0, 5.0, 0.0, 2.6, (0, 0, 1), [(1.5, 2.5, 0.0, 2.1), (3.2, 4.4, 0.9, 2.1)])
+        v, faces, _ = o.arrays()
+        area, n = _triangle_areas_normals(v, faces)
+        assert area.sum() == pytest.approx(5.0 * 2.6 - 1.0 * 2.1 - 1.2 * 1.2, rel=1e-6)
+        c = v[faces].mean(1)
+        window = (c[:, 0] > 3.2) & (c[:, 0] < 4.4)
+        assert not np.any(window & (c[:, 1] > 0.9) & (c[:, 1] < 2.1))
+        assert np.any(window & (c[:, 1] < 0.9)) and np.any(window & (c[:, 1] > 2.1))
 
 
 # ---------------------------------------------------------------- generated scenes

@@ -328,3 +328,61 @@ def test_shelf_is_an_open_unit_with_boards(facing):
             and (np.isclose(lo[k, axis], side) or np.isclose(hi[k, axis], side)) and hi[k, axis] - lo[k, axis] < 0.05
             and (hi[k, 2 - axis] - lo[k, 2 - axis]) > 1.0]
     assert len(back) == 1
+
+
+def _look_at(eye, target):
+    z = np.asarray(target, float) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(z, x), z, eye
+    return T
+
+
+def test_windows_show_a_backdrop_at_its_recorded_depth(scenes):
+    """Exterior walls have windows; a ray through a window's centre ends on the backdrop recorded
+    in rooms.json (finite, exact depth), unless furniture stands in front; nothing behind a
+    window is navigable; the windows are annotated objects."""
+    from datagen.sim import open_scene
+    from datagen.sim.camera import make_intrinsics
+
+    seen_through = 0
+    total = 0
+    for preset, scene in scenes.items():
+        doc = _rooms(scene)
+        assert "window" in scene.semantic_txt_path.read_text() or not doc["windows"]
+        with open_scene(scene) as sim:
+            K = make_intrinsics(40.0, 40.0, 15.5, 15.5)
+            for w in doc["windows"]:
+                total += 1
+                c, (s0, s1) = 0.5 * (w["span"][0] + w["span"][1]), w["span"]
+                y = 0.5 * (w["sill_y"] + w["top_y"])
+                inward = -w["outward"]
+                along = np.array([1.0, 0.0, 0.0]) if w["axis"] == "x" else np.array([0.0, 0.0, 1.0])
+                centre = np.array([w["coord"], y, c]) if w["axis"] == "x" else np.array([c, y, w["coord"]])
+                eye = centre + inward * 1.0 * along
+                _, depth = sim.render(K, 32, 32, _look_at(eye, centre))
+                box = np.asarray(w["backdrop_box"]).reshape(2, 3)
+                back = np.abs(box[:, 0 if w["axis"] == "x" else 2] - w["coord"]).max()
+                d = float(depth[15:17, 15:17].mean())
+                assert 0.0 < d <= 1.0 + back + 1e-3
+                if d > 1.05:  # nothing in front of the window: the backdrop's far side
+                    assert d == pytest.approx(1.0 + back, abs=1e-3)
+                    seen_through += 1
+                floor_y = doc["floors"][w["floor"]]["y"]
+                for t in np.linspace(0.1, back - 0.1, 5):  # the floor under the backdrop, outside
+                    p = centre + w["outward"] * t * along
+                    assert not sim.is_navigable(np.array([p[0], floor_y, p[2]]))
+    assert total >= 4 and seen_through >= total // 2
+
+
+def test_windows_can_be_turned_off(tmp_path):
+    from datagen.scenes.procedural import generate
+
+    with_w = generate(2, tmp_path / "a", preset="apartment", texture_size=32, lighting=False)
+    without = generate(2, tmp_path / "b", preset="apartment", texture_size=32, lighting=False, windows=False)
+    assert _rooms(with_w)["windows"] and not _rooms(without)["windows"]
+    assert "window" not in without.semantic_txt_path.read_text()
+    with pytest.raises(Exception, match="windows"):
+        generate(2, tmp_path / "c", preset="apartment", windows="yes")

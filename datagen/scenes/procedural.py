@@ -11,12 +11,16 @@ textures every surface with a procedural image (`textures.py`), bakes lighting i
                            soft shadows) that multiplies the texture (255 = texture as it is)
   <scene_id>.semantic.glb  the same geometry, vertex-coloured with each object's unique colour
   <scene_id>.semantic.txt  HM3D format: header, then `id,HEXCOLOR,"category",region_id`
-  <scene_id>.rooms.json    rooms (region id, name, type, floor, boxes), doors, stairs, floors
+  <scene_id>.rooms.json    rooms (region id, name, type, floor, boxes), doors, stairs, floors,
+                           windows (span, sill and top heights, the backdrop's box)
   preview.png              top-down plan per floor
 and returns the `SceneDescription` that the HM3D reader returns for scanned scenes.
 With lighting the rectangles are meshed as grids (ROOM_GRID, PIECE_GRID: vertices where light
-changes, near edges and corners) under TRIANGLE_BUDGET triangles; `lighting: false` gives the
-unlit scenes of generator version 1 (two triangles per rectangle, no COLOR_0).
+changes, near edges and corners) under TRIANGLE_BUDGET triangles; `lighting: false` gives
+unlit scenes as generator version 1 made them (two triangles per rectangle, no COLOR_0).
+Exterior walls get windows (parameter `windows`, default true): an opening from the sill to the
+top with a closed outdoor backdrop behind it (plan_windows, WINDOW_*), so views out end at a
+finite, exact depth and the backdrop's floor is no navigable area (too low to stand in).
 Same seed and params give byte-identical files. Torch-free.
 """
 from __future__ import annotations
@@ -25,6 +29,7 @@ import copy
 import io
 import json
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
@@ -42,7 +47,7 @@ from .textures import TEXTURE_SIZE, TEXTURE_TILE_M, make_texture
 log = logging.getLogger(__name__)
 
 SEMANTIC_HEADER = "HM3D Semantic Annotations"
-GENERATOR_VERSION = "2"  # 2: baked lighting (COLOR_0), subdivided surfaces, indexed meshes
+GENERATOR_VERSION = "3"  # 2: baked lighting (COLOR_0), subdivided surfaces, indexed meshes; 3: windows
 
 _FLOOR_KIND = {"bathroom": ["tiles"], "kitchen": ["tiles", "wood"], "hallway": ["tiles", "wood"],
                "staircase": ["wood", "tiles"], "landing": ["wood", "tiles"], "storage room": ["tiles", "plaster"]}
@@ -193,24 +198,117 @@ class _Object:
 def _wall_side(obj: _Object, axis: str, coord: float, lo: float, hi: float, y: float, height: float,
                normal, openings):
     """Wall at x=coord (axis "x") or z=coord spanning [lo, hi] along the wall, with openings
-    [(s0, s1, h)] from the floor y up to y + h: one grid over the whole side with lines at the
-    openings' edges, the cells inside an opening left out (no T-junctions between pieces)."""
-    ops = [(max(s0, lo), min(s1, hi), h) for s0, s1, h in sorted(openings)]
-    ops = [(s0, s1, h) for s0, s1, h in ops if s1 - s0 > 1e-6]
-    s_lines = obj._lines(lo, hi, required=[c for s0, s1, _ in ops for c in (s0, s1)])
-    h_lines = obj._lines(y, y + height, required=[y + h for *_, h in ops if h < height - 1e-6])
+    [(s0, s1, bottom, top)] from y + bottom to y + top (doors: bottom 0, windows: the sill): one
+    grid over the whole side with lines at the openings' edges, the cells inside an opening left
+    out (no T-junctions between pieces)."""
+    ops = [(max(s0, lo), min(s1, hi), b, t) for s0, s1, b, t in sorted(openings)]
+    ops = [(s0, s1, b, t) for s0, s1, b, t in ops if s1 - s0 > 1e-6]
+    s_lines = obj._lines(lo, hi, required=[c for s0, s1, _, _ in ops for c in (s0, s1)])
+    h_lines = obj._lines(y, y + height, required=[y + v for *_, b, t in ops for v in (b, t)
+                                                  if 1e-6 < v < height - 1e-6])
     sm = 0.5 * (s_lines[:-1] + s_lines[1:])
     hm = 0.5 * (h_lines[:-1] + h_lines[1:])
     keep = np.ones((len(sm), len(hm)), bool)
-    for s0, s1, h in ops:
-        keep &= ~(((sm > s0) & (sm < s1))[:, None] & (hm < y + h)[None, :])
+    for s0, s1, b, t in ops:
+        keep &= ~(((sm > s0) & (sm < s1))[:, None] & ((hm > y + b) & (hm < y + t))[None, :])
     if axis == "x":  # the plane x = coord: in-plane axes y (heights) then z (along the wall)
         obj.rect_grid(0, coord, h_lines, s_lines, normal, keep.T)
     else:  # z = coord: x (along the wall) then y
         obj.rect_grid(2, coord, s_lines, h_lines, normal, keep)
 
 
-def _mesh_layout(layout: Layout, rng: np.random.Generator, subdivide: bool = False, coarser: float = 1.0):
+# Windows: in exterior walls (those whose outside no other room or stair occupies), with an
+# outdoor backdrop: a closed niche WINDOW_BACKDROP_M deep behind the opening, textured as foliage
+# and sky, so every ray through a window ends at a finite depth on recorded geometry.
+WINDOW_SILL_M, WINDOW_TOP_M = 0.9, 2.1  # above the room's floor; the niche's 1.2 m is no headroom
+WINDOW_BACKDROP_M = 1.5
+WINDOW_SHARE = 0.6  # chance that an exterior wall of at least WINDOW_MIN_WALL_M gets a window
+WINDOW_MIN_WALL_M = 2.0
+OUTDOOR_MATERIAL = "outdoor"  # a material key of its own, textured outside the other materials' rng stream
+_NO_GRID = {"edge_steps": (), "max_step": 100.0}  # the backdrop needs no vertices for baked light
+
+
+@dataclass
+class Window:
+    region_id: int
+    floor: int
+    axis: str  # the wall is the plane x = coord ("x") or z = coord ("z")
+    coord: float
+    s0: float  # span along the wall
+    s1: float
+    y0: float  # sill and top, world heights
+    y1: float
+    outward: int  # +1: the outside is towards +axis
+
+    def niche_box(self) -> tuple:
+        """(xmin, ymin, zmin, xmax, ymax, zmax) of the backdrop niche."""
+        a, b = sorted((self.coord, self.coord + self.outward * WINDOW_BACKDROP_M))
+        if self.axis == "x":
+            return (a, self.y0, self.s0, b, self.y1, self.s1)
+        return (self.s0, self.y0, a, self.s1, self.y1, b)
+
+
+def _boxes_overlap(p, q, margin: float = 0.05) -> bool:
+    return all(p[k] < q[k + 3] + margin and q[k] < p[k + 3] + margin for k in range(3))
+
+
+def plan_windows(layout: Layout) -> list[Window]:
+    """The scene's windows (see WINDOW_*), from their own random stream of the layout's seed."""
+    rng = np.random.default_rng([int(layout.seed), 17])
+    doors_of = layout.doors_by_room()
+    h = WALL_T / 2
+    occupied = []  # what a niche must not enter: every room (with its walls) and stair flight
+    for room in layout.rooms:
+        x0, z0, x1, z1 = room.outer
+        occupied.append((room.region_id, (x0, room.y_floor, z0, x1, room.y_floor + room.wall_height, z1)))
+    for st in layout.stairs:
+        x0, z0, x1, z1 = st.rect
+        occupied.append((-1, (x0, st.y0, z0, x1, st.y0 + st.n_steps * st.rise + 2.5, z1)))
+    windows = []
+    for room in layout.rooms:
+        if not room.has_ceiling:  # a stair shaft
+            continue
+        x0, z0, x1, z1 = room.rect
+        for axis, coord, lo, hi, out in (("x", x0, z0, z1, -1), ("x", x1, z0, z1, 1),
+                                          ("z", z0, x0, x1, -1), ("z", z1, x0, x1, 1)):
+            draw, where = rng.random(), rng.random()  # two draws per side, whatever is decided
+            if hi - lo < WINDOW_MIN_WALL_M or draw > WINDOW_SHARE:
+                continue
+            width = min(1.4, hi - lo - 1.0)
+            c = lo + 0.5 + width / 2 + where * (hi - lo - 1.0 - width)
+            w = Window(room.region_id, room.floor, axis, float(coord), float(c - width / 2), float(c + width / 2),
+                       room.y_floor + WINDOW_SILL_M, room.y_floor + WINDOW_TOP_M, out)
+            if any(d.axis == axis and abs(abs(d.coord - coord) - h) < 1e-6 and d.s0 < w.s1 + 0.2 and d.s1 > w.s0 - 0.2
+                   for d in doors_of[room.region_id]):
+                continue
+            box = w.niche_box()
+            # the room's own outer wall band is where the niche starts: only other volumes count
+            if any(_boxes_overlap(box, b) for rid, b in occupied if rid != room.region_id):
+                continue
+            windows.append(w)
+    return windows
+
+
+def _mesh_window(obj: _Object, w: Window) -> None:
+    """The backdrop niche behind a window: five rectangles facing into it."""
+    D = w.coord + w.outward * WINDOW_BACKDROP_M
+    c, y0, y1, s0, s1 = w.coord, w.y0, w.y1, w.s0, w.s1
+    if w.axis == "x":
+        obj.quad([(D, y0, s0), (D, y0, s1), (D, y1, s1), (D, y1, s0)], (-w.outward, 0, 0))
+        obj.quad([(c, y0, s0), (D, y0, s0), (D, y1, s0), (c, y1, s0)], (0, 0, 1))
+        obj.quad([(c, y0, s1), (D, y0, s1), (D, y1, s1), (c, y1, s1)], (0, 0, -1))
+        obj.quad([(c, y0, s0), (D, y0, s0), (D, y0, s1), (c, y0, s1)], (0, 1, 0))
+        obj.quad([(c, y1, s0), (D, y1, s0), (D, y1, s1), (c, y1, s1)], (0, -1, 0))
+    else:
+        obj.quad([(s0, y0, D), (s1, y0, D), (s1, y1, D), (s0, y1, D)], (0, 0, -w.outward))
+        obj.quad([(s0, y0, c), (s0, y0, D), (s0, y1, D), (s0, y1, c)], (1, 0, 0))
+        obj.quad([(s1, y0, c), (s1, y0, D), (s1, y1, D), (s1, y1, c)], (-1, 0, 0))
+        obj.quad([(s0, y0, c), (s1, y0, c), (s1, y0, D), (s0, y0, D)], (0, 1, 0))
+        obj.quad([(s0, y1, c), (s1, y1, c), (s1, y1, D), (s0, y1, D)], (0, -1, 0))
+
+
+def _mesh_layout(layout: Layout, rng: np.random.Generator, subdivide: bool = False, coarser: float = 1.0,
+                 windows: tuple = ()):
     """Layout -> list of _Object (ids from 1, in a fixed order) and the texture kind per material.
     subdivide: rectangles become grids (ROOM_GRID, PIECE_GRID, middle spacings x `coarser`) for
     vertex lighting."""
@@ -257,8 +355,10 @@ def _mesh_layout(layout: Layout, rng: np.random.Generator, subdivide: bool = Fal
         sides = (("x", x0, z0, z1, (1, 0, 0)), ("x", x1, z0, z1, (-1, 0, 0)),
                  ("z", z0, x0, x1, (0, 0, 1)), ("z", z1, x0, x1, (0, 0, -1)))
         for axis, coord, lo, hi, normal in sides:
-            openings = [(d.s0, d.s1, d.height) for d in doors_of[rid]
+            openings = [(d.s0, d.s1, 0.0, d.height) for d in doors_of[rid]
                         if d.axis == axis and abs(abs(d.coord - coord) - h) < 1e-6 and d.s1 > lo and d.s0 < hi]
+            openings += [(w.s0, w.s1, w.y0 - y, w.y1 - y) for w in windows
+                         if w.region_id == rid and w.axis == axis and w.coord == coord]
             _wall_side(wall, axis, coord, lo, hi, y, room.wall_height, normal, openings)
         if room.has_ceiling:
             ceil = new("ceiling", rid, ceiling_mat[room.floor])
@@ -294,6 +394,8 @@ def _mesh_layout(layout: Layout, rng: np.random.Generator, subdivide: bool = Fal
         y_floor = layout.room(fu.region_id).y_floor
         for b in fu.boxes:
             o.box(b, on_floor=abs(b[1] - y_floor) < 1e-6)
+    for w in windows:  # after the furniture: the ids before are those of a scene without windows
+        _mesh_window(new("window", w.region_id, OUTDOOR_MATERIAL, _NO_GRID), w)
     if subdivide:  # the ceiling lights the bake uses, as flat panels (after every other object:
         # the ids of the others are those of the unlit scene)
         for room in layout.rooms:
@@ -360,7 +462,8 @@ def _bake_lighting(layout: Layout, objects: list[_Object], params: LightingParam
     """object id -> (V, 4) uint8 RGBA light per vertex (datagen.scenes.lighting), baked in the
     scene of all objects' triangles."""
     verts, faces, points, normals, n = [], [], [], [], 0
-    lit = [o for o in objects if o.material != LAMP_MATERIAL]
+    glowing = (LAMP_MATERIAL, OUTDOOR_MATERIAL)  # lamp panels, the daylight behind windows
+    lit = [o for o in objects if o.material not in glowing]
     for o in lit:
         v, f, _ = o.arrays()
         verts.append(v)
@@ -369,8 +472,8 @@ def _bake_lighting(layout: Layout, objects: list[_Object], params: LightingParam
         points.append(pts)
         normals.append(nrm)
         n += len(v)
-    # the lamp panels neither cast shadows nor occlude the ceiling (they stand for the light);
-    # they glow at full texture brightness
+    # the lamp panels neither cast shadows nor occlude the ceiling (they stand for the light), the
+    # window backdrops let the sky in; both show at full texture brightness
     linear = bake_vertex_light(np.concatenate(verts), np.concatenate(faces), np.concatenate(points),
                                np.concatenate(normals), scene_lights(layout, params), params,
                                ambient_direction=daylight_direction(layout.seed))
@@ -380,7 +483,7 @@ def _bake_lighting(layout: Layout, objects: list[_Object], params: LightingParam
         out[o.id] = rgba[start:start + len(v)]
         start += len(v)
     for o in objects:
-        if o.material == LAMP_MATERIAL:
+        if o.material in glowing:
             out[o.id] = np.full((o._n, 4), 255, np.uint8)
     return out
 
@@ -390,7 +493,7 @@ def resolve_params(preset: str, rng: np.random.Generator, params: dict) -> dict:
     """Preset defaults overridden by `params`; ranges (lo, hi) are drawn from `rng`."""
     if preset not in PRESET_DEFAULTS:
         raise SceneGenerationError(f"unknown preset '{preset}'; choose one of {list(PRESETS)}")
-    allowed = set(PRESET_DEFAULTS[preset]) | {"texture_size", "min_route_m", "scene_id"}
+    allowed = set(PRESET_DEFAULTS[preset]) | {"texture_size", "min_route_m", "scene_id", "windows"}
     unknown = sorted(set(params) - allowed)
     if unknown:
         raise SceneGenerationError(f"unknown parameter(s) {unknown} for preset '{preset}'; valid: {sorted(allowed)}")
@@ -414,6 +517,10 @@ def resolve_params(preset: str, rng: np.random.Generator, params: dict) -> dict:
     if not isinstance(out["lighting"], (bool, np.bool_)):
         raise SceneGenerationError(f"parameter 'lighting' must be true or false, got {out['lighting']!r}")
     out["lighting"] = bool(out["lighting"])
+    out["windows"] = params.get("windows", True)
+    if not isinstance(out["windows"], (bool, np.bool_)):
+        raise SceneGenerationError(f"parameter 'windows' must be true or false, got {out['windows']!r}")
+    out["windows"] = bool(out["windows"])
     out["texture_size"] = int(params.get("texture_size", TEXTURE_SIZE))
     out["min_route_m"] = float(params.get("min_route_m", 12.0))
     return out
@@ -442,12 +549,13 @@ def plan_scene(seed: int, preset: str, params: dict):
     return layout, p, route, pair, rng
 
 
-def mesh_scene(layout: Layout, rng: np.random.Generator, lighting: bool):
-    """(objects, materials) of a layout; with lighting, subdivided for the bake and meshed again
-    with coarser grids (COARSER_GRIDS) while over TRIANGLE_BUDGET triangles."""
+def mesh_scene(layout: Layout, rng: np.random.Generator, lighting: bool, windows: tuple = ()):
+    """(objects, materials) of a layout with `windows`; with lighting, subdivided for the bake and
+    meshed again with coarser grids (COARSER_GRIDS) while over TRIANGLE_BUDGET triangles."""
     for coarser in COARSER_GRIDS if lighting else (1.0,):
         # a copy of rng per try: every try draws the same materials
-        objects, materials = _mesh_layout(layout, copy.deepcopy(rng), subdivide=lighting, coarser=coarser)
+        objects, materials = _mesh_layout(layout, copy.deepcopy(rng), subdivide=lighting, coarser=coarser,
+                                          windows=windows)
         if sum(len(f) for o in objects for f in o.faces) <= TRIANGLE_BUDGET:
             break
     return objects, materials
@@ -456,17 +564,22 @@ def mesh_scene(layout: Layout, rng: np.random.Generator, lighting: bool):
 def generate(seed: int, out_dir, preset: str = "apartment", **params) -> SceneDescription:
     """Generate one scene (see the module docstring). `params` override PRESET_DEFAULTS[preset]
     (floors, style, rooms, length, depth, ceiling_height, furniture; scalars or (lo, hi) ranges;
-    lighting: bake ambient occlusion and ceiling lights into COLOR_0, true by default)
+    lighting: bake ambient occlusion and ceiling lights into COLOR_0, true by default; windows:
+    windows with an outdoor backdrop in exterior walls, true by default)
     plus texture_size (px), min_route_m (room-graph route the layout must reach; grown until it
     does) and scene_id (default "proc-<preset>-<seed>")."""
     layout, p, route, pair, rng = plan_scene(seed, preset, params)
     scene_id = str(params.get("scene_id", f"proc-{preset}-{seed}"))
-    objects, materials = mesh_scene(layout, rng, p["lighting"])
+    windows = plan_windows(layout) if p["windows"] else []
+    objects, materials = mesh_scene(layout, rng, p["lighting"], windows)
     light_of = _bake_lighting(layout, objects) if p["lighting"] else {}
     tex_rng = np.random.default_rng([int(seed), 7])
     images = {key: _jpeg_image(make_texture(kind, tex_rng, p["texture_size"])) for key, kind in sorted(materials.items())}
     if any(o.material == LAMP_MATERIAL for o in objects):  # near-white, from its own rng
         images[LAMP_MATERIAL] = _jpeg_image(make_texture("lamp", np.random.default_rng([int(seed), 13]), 32))
+    if windows:  # the view out, from its own rng
+        images[OUTDOOR_MATERIAL] = _jpeg_image(make_texture("outdoor", np.random.default_rng([int(seed), 19]),
+                                                            p["texture_size"]))
     mats = {key: trimesh.visual.material.PBRMaterial(name=key, baseColorTexture=img, metallicFactor=0.0,
                                                       roughnessFactor=1.0)
             for key, img in images.items()}
@@ -500,6 +613,9 @@ def generate(seed: int, out_dir, preset: str = "apartment", **params) -> SceneDe
         lines.append(f'{o.id},{col[0]:02X}{col[1]:02X}{col[2]:02X},"{o.category}",{o.region_id}')
     atomic_write_text(sem_txt_path, "\n".join(lines) + "\n")
     rooms_doc = _rooms_json(layout, scene_id, preset, int(seed), p, route, pair, n_tris, len(objects))
+    rooms_doc["windows"] = [{"region_id": w.region_id, "floor": w.floor, "axis": w.axis, "coord": round(w.coord, 4),
+                             "span": _r((w.s0, w.s1)), "sill_y": round(w.y0, 4), "top_y": round(w.y1, 4),
+                             "outward": w.outward, "backdrop_box": _r(w.niche_box())} for w in windows]
     atomic_write_text(rooms_path, json.dumps(rooms_doc, indent=1) + "\n")
     from .preview import render_plan  # matplotlib-free PIL drawing
     with atomic_path(preview_path) as tmp:

@@ -17,7 +17,8 @@ TEXTURE_TILE_M = 2.0  # metres covered by one repeat of a texture image (UV = me
 TEXTURE_SIZE = 256  # pixels per side
 
 KINDS = ("tiles", "wood", "wallpaper_stripes", "wallpaper_damask", "brick", "plaster", "carpet", "fabric", "lacquer")
-# besides KINDS, make_texture draws "lamp": the near-white panel of a ceiling light
+# besides KINDS, make_texture draws "lamp": the near-white panel of a ceiling light, and
+# "outdoor": the view out of a window (foliage and sky)
 
 
 def _value_noise(rng: np.random.Generator, size: int, cells: int) -> np.ndarray:
@@ -238,6 +239,12 @@ def make_texture(kind: str, rng: np.random.Generator, size: int = TEXTURE_SIZE) 
         img = _noise_surface(rng, size, 4, 0.4, (0.0, 0.15), (0.75, 0.97))
     elif kind == "lamp":  # a lit diffuser panel: near-white, warm, faint texture
         img = np.array([1.0, 0.97, 0.9]) * (0.95 + 0.05 * fractal_noise(rng, size, 4, 2))[..., None]
+    elif kind == "outdoor":  # seen through a window: bright foliage with gaps of sky
+        leaves = np.array([[0.16, 0.3, 0.11], [0.55, 0.68, 0.32]]) * rng.uniform(0.85, 1.1)
+        t = fractal_noise(rng, size, 8, 5)
+        img = _mix(leaves, np.clip(1.6 * (t - 0.2), 0, 1))
+        sky = np.clip((fractal_noise(rng, size, 4, 3) - 0.62) * 5.0, 0, 1)[..., None]
+        img = img * (1 - sky) + np.array([0.78, 0.86, 0.95]) * sky
     else:
         raise ValueError(f"unknown texture kind '{kind}'; choose one of {KINDS}")
     return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
