@@ -129,7 +129,7 @@ class TrajectoryConfig:
     keyframe_translation_m: float = 0.1
     keyframe_rotation_deg: float = 10.0
     path_shaping: bool = True
-    path_clearance_m: float = 0.4
+    path_clearance_m: float = 0.5
     end_free_view_m: float = 1.0
     end_max_trim_m: float = 2.0
 
@@ -165,7 +165,7 @@ class PerturbConfig:
     enabled: bool = True
     mode: str = "smooth"
     distribution: str = "gaussian"
-    rotation_deg: List[float] = field(default_factory=lambda: [3.0, 2.0, 1.0])
+    rotation_deg: List[float] = field(default_factory=lambda: [2.5, 2.0, 1.0])
     translation_m: List[float] = field(default_factory=lambda: [0.03, 0.02, 0.03])
     correlation_length_m: float = 0.75
     jitter_fraction: float = 0.15

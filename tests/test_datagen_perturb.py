@@ -141,7 +141,8 @@ def test_perturbation_track_has_the_configured_std_and_correlation_length():
     assert abs(_one_over_e_lag(ang[:, 0], 50) * step - 0.1) < 0.015
     # the mix: std still the magnitude; the fast share j^2 of the variance decorrelates within
     # a few steps (autocorrelation at 0.2 m: ~ (1 - j^2) of the slow part's)
-    cfg_mix = PerturbConfig(jitter_fraction=0.3, correlation_length_m=0.75, jitter_length_m=0.1)
+    cfg_mix = PerturbConfig(rotation_deg=[3.0, 2.0, 1.0], jitter_fraction=0.3, correlation_length_m=0.75,
+                            jitter_length_m=0.1)
     ang, _ = perturbation_track(60000, step, cfg_mix, np.random.default_rng(2))
     assert np.isclose(ang[:, 0].std(), 3.0, rtol=0.02)
     r = _acf(ang[:, 0], 10)

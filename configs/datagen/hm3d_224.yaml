@@ -38,14 +38,14 @@ trajectory:
   look_around_min_free_m: 1.0  # sweeps turn towards open space, only as far as 1 m stays free
   avoid_wall_view_m: 0.8       # turn the view up to 30 deg away from a wall nearer than this
   path_shaping: true           # datagen.path_shaping: walk like a person, not along the walls
-  path_clearance_m: 0.4        # keep this far from walls/furniture where the space allows
+  path_clearance_m: 0.5        # keep this far from walls/furniture where the space allows
   end_free_view_m: 1.0         # the last view has this much free space ahead (end cut back ...)
   end_max_trim_m: 2.0          # ... by at most this much)
 perturb:
   enabled: true
   mode: smooth                 # smooth: camera motion along the path; independent: a draw per keyframe (old)
   distribution: gaussian       # (mode independent only)
-  rotation_deg: [3.0, 2.0, 1.0]      # yaw, pitch, roll std
+  rotation_deg: [2.5, 2.0, 1.0]      # yaw, pitch, roll std
   translation_m: [0.03, 0.02, 0.03]  # world x, y (up), z std
   correlation_length_m: 0.75   # 1/e autocorrelation length of the slow part, metres of path
   jitter_fraction: 0.15        # relative std of the fast part (hand/head jitter) ...
