@@ -43,6 +43,7 @@ sys.path.insert(0, str(REPO))
 
 from slamformer.core.io import atomic_write_json, atomic_write_text  # noqa: E402
 from slamformer.core.logs import add_logging_args, setup_logging  # noqa: E402
+from datagen.sim.camera import look_at  # noqa: E402
 
 log = logging.getLogger("benchmarks.render")
 
@@ -133,17 +134,8 @@ def dense_poses(n: int, seed: int) -> list[np.ndarray]:
         eye = np.array([x0 + rng.uniform(0.5, 7.5), rng.uniform(1.0, 2.0), rng.uniform(0.5, 5.5)])
         yaw, pitch = rng.uniform(0, 2 * np.pi), rng.uniform(-0.4, 0.3)
         fwd = np.array([np.cos(yaw) * np.cos(pitch), np.sin(pitch), np.sin(yaw) * np.cos(pitch)])
-        poses.append(_look(eye, fwd))
+        poses.append(look_at(eye, eye + fwd))
     return poses
-
-
-def _look(eye, fwd):
-    z = fwd / np.linalg.norm(fwd)
-    x = np.cross(z, [0.0, 1.0, 0.0])
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(z, x), z, eye
-    return T
 
 
 def procedural_poses(sim, n: int, seed: int) -> list[np.ndarray]:
@@ -153,7 +145,7 @@ def procedural_poses(sim, n: int, seed: int) -> list[np.ndarray]:
     poses = []
     for eye in eyes:
         yaw, pitch = rng.uniform(0, 2 * np.pi), rng.uniform(-0.4, 0.2)
-        poses.append(_look(eye, np.array([np.cos(yaw) * np.cos(pitch), np.sin(pitch), np.sin(yaw) * np.cos(pitch)])))
+        poses.append(look_at(eye, eye + [np.cos(yaw) * np.cos(pitch), np.sin(pitch), np.sin(yaw) * np.cos(pitch)]))
     return poses
 
 

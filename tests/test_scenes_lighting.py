@@ -12,6 +12,7 @@ import trimesh
 from datagen.scenes import lighting, procedural
 from datagen.scenes.lighting import AreaLight, LightingParams, bake_vertex_light, grid_lines, tone_map
 from datagen.scenes.textures import TEXTURE_TILE_M
+from datagen.sim.camera import look_at
 
 PARAMS = LightingParams()
 
@@ -245,15 +246,6 @@ def test_colour_0_survives_export_and_reload(lit_and_unlit):
     assert json.loads(open(lit.metadata["rooms_json"]).read())["generator_version"] == procedural.GENERATOR_VERSION
 
 
-def _look_at(eye, target):
-    fwd = np.asarray(target, float) - eye
-    fwd /= np.linalg.norm(fwd)
-    x = np.cross(fwd, [0.0, 1.0, 0.0])
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, np.cross(fwd, x), fwd], 1)  # OpenCV: x right, y down, z forward
-    T[:3, 3] = eye
-    return T
 
 
 def _expected_grey(point, normal, lights, daylight):
@@ -291,7 +283,7 @@ def test_rendered_corner_shows_an_edge_only_when_lit(lit_and_unlit):
             lights = lighting.ceiling_lights((x0, z0, x1, z1), y0 + r["ceiling_height"])
             eye = np.array([(x0 + x1) / 2, y0 + 1.3, (z0 + z1) / 2])
             for cx, cz in ((x0, z0), (x0, z1), (x1, z0), (x1, z1)):
-                T = _look_at(eye, (cx, y0 + 1.3, cz))
+                T = look_at(eye, (cx, y0 + 1.3, cz))
                 rgb_l, depth = s_lit.render(K, W, H, T)
                 rgb_u, depth_u = s_unlit.render(K, W, H, T)
                 u, v = np.meshgrid(np.arange(W), np.arange(H))

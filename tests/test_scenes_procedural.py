@@ -10,6 +10,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 
 from datagen.scenes import procedural
 from datagen.scenes.hm3d import parse_semantic_txt
+from datagen.sim.camera import look_at
 from datagen.scenes.procedural import SceneGenerationError, generate
 from datagen.scenes.semantic import RegionLookup
 from datagen.scenes.textures import KINDS, make_texture
@@ -330,14 +331,6 @@ def test_shelf_is_an_open_unit_with_boards(facing):
     assert len(back) == 1
 
 
-def _look_at(eye, target):
-    z = np.asarray(target, float) - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 1.0, 0.0])
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(z, x), z, eye
-    return T
 
 
 def test_windows_show_a_backdrop_at_its_recorded_depth(scenes):
@@ -356,13 +349,13 @@ def test_windows_show_a_backdrop_at_its_recorded_depth(scenes):
             K = make_intrinsics(40.0, 40.0, 15.5, 15.5)
             for w in doc["windows"]:
                 total += 1
-                c, (s0, s1) = 0.5 * (w["span"][0] + w["span"][1]), w["span"]
+                c = 0.5 * (w["span"][0] + w["span"][1])
                 y = 0.5 * (w["sill_y"] + w["top_y"])
                 inward = -w["outward"]
                 along = np.array([1.0, 0.0, 0.0]) if w["axis"] == "x" else np.array([0.0, 0.0, 1.0])
                 centre = np.array([w["coord"], y, c]) if w["axis"] == "x" else np.array([c, y, w["coord"]])
                 eye = centre + inward * 1.0 * along
-                _, depth = sim.render(K, 32, 32, _look_at(eye, centre))
+                _, depth = sim.render(K, 32, 32, look_at(eye, centre))
                 box = np.asarray(w["backdrop_box"]).reshape(2, 3)
                 back = np.abs(box[:, 0 if w["axis"] == "x" else 2] - w["coord"]).max()
                 d = float(depth[15:17, 15:17].mean())

@@ -9,6 +9,7 @@ hand, trimesh's closest-point queries, trimesh's own ray caster for wall clearan
 from __future__ import annotations
 
 import importlib.util
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from PIL import Image
 
 from datagen.scenes.base import SceneDescription
 from datagen.sim import SimulatorError, open_scene
+from datagen.sim.camera import look_at
 from slamformer.core.geometry import depth_to_world_points, make_intrinsics, project_points
 
 HABITAT = importlib.util.find_spec("habitat_sim") is not None
@@ -157,19 +159,6 @@ def build_platform_room(path) -> trimesh.Scene:
         scene.add_geometry(_planar_uv_box(ext, c, tex), geom_name=f"part{i}")
     scene.export(str(path))
     return scene
-
-
-def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
-    """OpenCV cam2world (x right, y down, z forward) looking from eye to target, world Y-up."""
-    eye, target, up = (np.asarray(a, np.float64) for a in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)  # right = forward x up for a y-down camera
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
-    return T
 
 
 # ---------------------------------------------------------------- fixtures
@@ -723,7 +712,7 @@ def test_builtin_rasteriser_culls_clusters_exactly(box_room, tmp_path):
         cl = rast._clusters
         culled.append(np.mean([raster._outside_frustum(cl.bounds, c, np.ascontiguousarray(cam2world[:3, :3]),
                                                        np.ascontiguousarray(cam2world[:3, 3]), 150.0, 140.0, 80.3,
-                                                       61.7, 2.5, 161, 0, 121, np.empty(3))
+                                                       61.7, 2.5, 161, 0, 121)
                                for c in range(len(cl.bounds))]))
     assert max(culled) > 0.2  # the test exercises culling at all
 
@@ -744,7 +733,7 @@ def test_builtin_frustum_test_is_conservative():
         centre = origin + rot @ np.array([rng.uniform(-1.5, 1.5) * abs(z), rng.uniform(-1.5, 1.5) * abs(z), z])
         half = rng.uniform(0.005, 0.5, 3)
         bounds = np.concatenate([centre - half, centre + half])[None]
-        if not raster._outside_frustum(bounds, 0, rot, origin, fx, fy, cx, cy, skew, width, row0, row1, np.empty(3)):
+        if not raster._outside_frustum(bounds, 0, rot, origin, fx, fy, cx, cy, skew, width, row0, row1):
             continue
         rejected += 1
         pts = rng.uniform(bounds[0, :3], bounds[0, 3:], (2000, 3))

@@ -1,5 +1,5 @@
-"""Camera checks shared by the simulator backends, and the mapping of an OpenCV pinhole onto
-habitat-sim's centred, square-pixel camera. Pure numpy (and slamformer.core); imports no backend.
+"""Camera checks shared by the simulator backends, the mapping of an OpenCV pinhole onto
+habitat-sim's centred, square-pixel camera, and `look_at` (a cam2world from eye and target). Pure numpy (and slamformer.core); imports no backend.
 """
 from __future__ import annotations
 
@@ -102,6 +102,18 @@ def centered_crop_for(K: np.ndarray, width: int, height: int, max_side: int = 81
                          f"{render_w}x{render_h} pixels")
     hfov = math.degrees(2.0 * math.atan(render_w / (2.0 * fx)))
     return CenteredCrop(render_w, render_h, hfov, x0, y0, int(width), int(height))
+
+
+def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
+    """OpenCV cam2world (x right, y down, z forward) looking from eye to target, world Y-up."""
+    eye, target, up = (np.asarray(a, np.float64) for a in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)  # right = forward x up for a y-down camera
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(z, x), z, eye
+    return T
 
 
 def centered_pinhole(width: int, height: int, hfov_deg: float) -> np.ndarray:
