@@ -37,7 +37,7 @@ import math
 import numba
 import numpy as np
 
-from .shading import mip_level_squared, sample_bilinear, to_byte
+from .shading import footprint_mip_level, sample_bilinear, to_byte
 
 NEAR = 1e-6  # metres: the clipping plane of the bounding box only (not of the coverage test)
 # pixels: how far outside a projected box or a row's edge interval a pixel centre may lie and
@@ -128,11 +128,8 @@ class Clusters:
         n = len(faces)
         self.start = np.append(np.arange(0, n, size), n).astype(np.int64)
         t = tris[self.order]
-        self.bounds = np.empty((len(self.start) - 1, 6))
-        for c in range(len(self.start) - 1):
-            part = t[self.start[c]:self.start[c + 1]].reshape(-1, 3)
-            self.bounds[c, :3] = part.min(axis=0)
-            self.bounds[c, 3:] = part.max(axis=0)
+        self.bounds = np.concatenate([np.minimum.reduceat(t.min(axis=1), self.start[:-1]),
+                                      np.maximum.reduceat(t.max(axis=1), self.start[:-1])], axis=1)
 
 
 def _morton3(cells: np.ndarray) -> np.ndarray:
@@ -155,7 +152,7 @@ def _to_camera(vertices, i, rot, origin, out):
 
 
 @numba.njit(nogil=True, cache=True)
-def _outside_frustum(bounds, c, rot, origin, fx, fy, cx, cy, skew, width, row0, row1, corner):
+def _outside_frustum(bounds, c, rot, origin, fx, fy, cx, cy, skew, width, row0, row1):
     """True when the box bounds[c] lies wholly outside one half-space of the band's frustum:
     z >= NEAR and, for z > 0, u in [-1, width] and v in [row0 - 1, row1] written without the
     division (fx x + skew y + (cx + 1) z >= 0, ...), one pixel of slack like _box."""
@@ -217,11 +214,10 @@ def render(vertices, faces, cluster_order, cluster_start, cluster_bounds, rot, o
     tri = np.empty((3, 3))
     poly = np.empty((4, 3))
     box = np.empty(4, np.int64)
-    corner = np.empty(3)
     inv_fx = 1.0 / fx
     inv_fy = 1.0 / fy
     for c in range(cluster_start.shape[0] - 1):
-        if _outside_frustum(cluster_bounds, c, rot, origin, fx, fy, cx, cy, skew, width, row0, row1, corner):
+        if _outside_frustum(cluster_bounds, c, rot, origin, fx, fy, cx, cy, skew, width, row0, row1):
             continue
         for j in range(cluster_start[c], cluster_start[c + 1]):
             f = cluster_order[j]
@@ -232,7 +228,10 @@ def render(vertices, faces, cluster_order, cluster_start, cluster_bounds, rot, o
                    + a[2] * (b[0] * c3[1] - b[1] * c3[0]))
             if det == 0.0:  # the triangle's plane passes through the camera centre: seen edge-on
                 continue
-            if min(a[2], b[2], c3[2]) >= NEAR:  # wholly in front (most triangles): project the corners
+            # wholly in front (most triangles): project the corners here; _box (clipping at
+            # z = NEAR) only for the rest: through _box for all, a frame of a 79 k-triangle mesh
+            # took about 1.4x as long
+            if min(a[2], b[2], c3[2]) >= NEAR:
                 umin = vmin = np.inf
                 umax = vmax = -np.inf
                 for k in range(3):
@@ -322,7 +321,7 @@ def render(vertices, faces, cluster_order, cluster_start, cluster_bounds, rot, o
                                        cache_coef[slot], tri)
                     cache_tag[slot] = f
                 co = cache_coef[slot]
-                s0, s1, s2, det = co[0], co[1], co[2], co[COEF_DET]
+                s0, s1, s2, det = co[COEF_SUM], co[COEF_SUM + 1], co[COEF_SUM + 2], co[COEF_DET]
                 u0, u1, u2 = co[COEF_U], co[COEF_U + 1], co[COEF_U + 2]
                 w0, w1, w2 = co[COEF_V], co[COEF_V + 1], co[COEF_V + 2]
                 l0, l1, l2 = co[COEF_RGB], co[COEF_RGB + 1], co[COEF_RGB + 2]
@@ -352,14 +351,12 @@ def render(vertices, faces, cluster_order, cluster_start, cluster_bounds, rot, o
                 continue
             # KIND_TEXTURE, KIND_TEXTURE_VERTEX_COLOR: the texture times (cr, cg, cb)
             lvl = 0
-            if mip > 0.0:  # the footprint of datagen.sim.raycast._shade
-                # texels^2 = fp^2 / cos with cos = |n.d| / |d|, clamped at 0.05; compared
-                # squared again (texels^4) so that a pixel needs no division or square root
+            if mip > 0.0:  # the footprint of datagen.sim.raycast._shade (n is a unit normal)
                 x = (u - cx - skew * y) * inv_fx
                 nd = n0 * x + n1 * y + n2
                 dd = x * x + y * y + 1.0
                 z2 = z * z
-                lvl = mip_level_squared(z2 * z2 * mip * dd, max(nd * nd, 0.0025 * dd), top)
+                lvl = footprint_mip_level(z2 * z2 * mip, dd, nd * nd, top)
             tu = (u0 * u + (u1 * v + u2)) * inv_total
             tv = (w0 * u + (w1 * v + w2)) * inv_total
             r, g, b = sample_bilinear(tex_texels, tex_offset[t, lvl], tex_width[t, lvl], tex_height[t, lvl], tu, tv)
@@ -381,9 +378,9 @@ def _face_coefficients(f, vertices, faces, rot, origin, fx, fy, cx, cy, skew, pi
     A0, B0, C0 = _plane_coefficients(b, c, 1.0 / fx, 1.0 / fy, cx, cy, skew)
     A1, B1, C1 = _plane_coefficients(c, a, 1.0 / fx, 1.0 / fy, cx, cy, skew)
     A2, B2, C2 = _plane_coefficients(a, b, 1.0 / fx, 1.0 / fy, cx, cy, skew)
-    coef[0] = A0 + A1 + A2
-    coef[1] = B0 + B1 + B2
-    coef[2] = C0 + C1 + C2
+    coef[COEF_SUM] = A0 + A1 + A2
+    coef[COEF_SUM + 1] = B0 + B1 + B2
+    coef[COEF_SUM + 2] = C0 + C1 + C2
     coef[COEF_DET] = det
     m = int(face_attr[f, 7])
     kind = material_kind[m]
@@ -415,9 +412,9 @@ def _face_coefficients(f, vertices, faces, rot, origin, fx, fy, cx, cy, skew, pi
         for ch in range(3):
             x = material_factor[m, ch]
             k = COEF_RGB + 3 * ch
-            coef[k] = x * coef[0]
-            coef[k + 1] = x * coef[1]
-            coef[k + 2] = x * coef[2]
+            coef[k] = x * coef[COEF_SUM]
+            coef[k + 1] = x * coef[COEF_SUM + 1]
+            coef[k + 2] = x * coef[COEF_SUM + 2]
     elif kind == 2 or kind == 3:
         i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
         for ch in range(3):

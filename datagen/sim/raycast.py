@@ -21,7 +21,6 @@ Why this design (see reference/RENDERING.md, measured on the 2-core target machi
 from __future__ import annotations
 
 import logging
-import math
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
@@ -31,7 +30,7 @@ import numpy as np
 from . import embree4, raster
 from .camera import check_intrinsics, check_pose
 from .render_mesh import KIND_TEXTURE, KIND_TEXTURE_VERTEX_COLOR, KIND_VERTEX_COLOR, RenderMesh
-from .shading import mip_level_squared, sample_bilinear, to_byte
+from .shading import footprint_mip_level, sample_bilinear, to_byte
 
 log = logging.getLogger(__name__)
 
@@ -87,14 +86,12 @@ def _shade(prim, bu, bv, tfar, dirs, normals, pixel_angle, faces, vertex_colors,
                 nx = normals[i, 0]
                 ny = normals[i, 1]
                 nz = normals[i, 2]
-                # texels^2 = fp^2 / cos, cos = |d.n| / (|d| |n|) clamped at 0.05, compared
-                # squared again (texels^4): no division or square root per pixel
                 dn = dx * nx + dy * ny + dz * nz
                 dd_nn = (dx * dx + dy * dy + dz * dz) * (nx * nx + ny * ny + nz * nz)
                 if dd_nn <= 0.0:  # degenerate triangle: no incidence angle, take a facing one
                     dn = dd_nn = 1.0
                 fp = tfar[i] * pixel_angle * face_attr[f, 6]
-                lvl = mip_level_squared(fp * fp * fp * fp * dd_nn, max(dn * dn, 0.0025 * dd_nn), tex_levels[t] - 1)
+                lvl = footprint_mip_level(fp * fp * fp * fp, dd_nn, dn * dn, tex_levels[t] - 1)
             tu = b0 * face_attr[f, 0] + b1 * face_attr[f, 2] + b2 * face_attr[f, 4]
             tv = b0 * face_attr[f, 1] + b1 * face_attr[f, 3] + b2 * face_attr[f, 5]
             r, g, b = sample_bilinear(tex_texels, tex_offset[t, lvl], tex_width[t, lvl], tex_height[t, lvl], tu, tv)

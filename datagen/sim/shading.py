@@ -2,7 +2,7 @@
 Torch-free.
 
 Both kernels shade a hit the same way, so an image does not depend on which engine found the
-surface: the mip level nearest to the pixel's footprint in texels (`mip_level_squared`), then a
+surface: the mip level nearest to the pixel's footprint in texels (`footprint_mip_level`), then a
 bilinear lookup with wrap-around (glTF's default REPEAT), texel centres at half-integers, row =
 (1 - v) * height (trimesh's V points up, images start at the top). Texels are packed one per
 uint32 (datagen.sim.render_mesh.pack_texels).
@@ -27,6 +27,18 @@ def mip_level_squared(num, den, top_level):
         lvl += 1
         bound2 *= 16.0
     return lvl
+
+
+MIN_COS2_INCIDENCE = 0.0025  # cos^2 of the incidence clamped here (cos >= 0.05): grazing views
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def footprint_mip_level(fp4, dd, dn2, top_level):
+    """The mip level of a pixel whose footprint on a fronto-parallel plane is fp level-0 texels
+    (fp4 = fp^4), seen at incidence cos = |d.n| / sqrt(dd) (dn2 = (d.n)^2, dd = |d|^2 |n|^2): an
+    isotropic footprint texels^2 = fp^2 / cos, cos^2 clamped at MIN_COS2_INCIDENCE, compared as
+    texels^4 so that neither a division nor a square root is needed."""
+    return mip_level_squared(fp4 * dd, max(dn2, MIN_COS2_INCIDENCE * dd), top_level)
 
 
 SUBTEXEL_BITS = 6  # bilinear weights in 1/64 of a texel, as GPUs filter (D3D asks for >= 6 bits)
