@@ -290,21 +290,20 @@ def plan_windows(layout: Layout) -> list[Window]:
 
 
 def _mesh_window(obj: _Object, w: Window) -> None:
-    """The backdrop niche behind a window: five rectangles facing into it."""
-    D = w.coord + w.outward * WINDOW_BACKDROP_M
-    c, y0, y1, s0, s1 = w.coord, w.y0, w.y1, w.s0, w.s1
-    if w.axis == "x":
-        obj.quad([(D, y0, s0), (D, y0, s1), (D, y1, s1), (D, y1, s0)], (-w.outward, 0, 0))
-        obj.quad([(c, y0, s0), (D, y0, s0), (D, y1, s0), (c, y1, s0)], (0, 0, 1))
-        obj.quad([(c, y0, s1), (D, y0, s1), (D, y1, s1), (c, y1, s1)], (0, 0, -1))
-        obj.quad([(c, y0, s0), (D, y0, s0), (D, y0, s1), (c, y0, s1)], (0, 1, 0))
-        obj.quad([(c, y1, s0), (D, y1, s0), (D, y1, s1), (c, y1, s1)], (0, -1, 0))
-    else:
-        obj.quad([(s0, y0, D), (s1, y0, D), (s1, y1, D), (s0, y1, D)], (0, 0, -w.outward))
-        obj.quad([(s0, y0, c), (s0, y0, D), (s0, y1, D), (s0, y1, c)], (1, 0, 0))
-        obj.quad([(s1, y0, c), (s1, y0, D), (s1, y1, D), (s1, y1, c)], (-1, 0, 0))
-        obj.quad([(s0, y0, c), (s1, y0, c), (s1, y0, D), (s0, y0, D)], (0, 1, 0))
-        obj.quad([(s0, y1, c), (s1, y1, c), (s1, y1, D), (s0, y1, D)], (0, -1, 0))
+    """The backdrop niche behind a window: five rectangles facing into it, written in (across the
+    wall, height, along the wall) and mapped to world axes."""
+    def world(a, y, s):
+        return (a, y, s) if w.axis == "x" else (s, y, a)
+
+    c, D = w.coord, w.coord + w.outward * WINDOW_BACKDROP_M
+    y0, y1, s0, s1 = w.y0, w.y1, w.s0, w.s1
+    for corners, normal in (
+            ([(D, y0, s0), (D, y0, s1), (D, y1, s1), (D, y1, s0)], (-w.outward, 0, 0)),  # the backdrop
+            ([(c, y0, s0), (D, y0, s0), (D, y1, s0), (c, y1, s0)], (0, 0, 1)),  # the two sides
+            ([(c, y0, s1), (D, y0, s1), (D, y1, s1), (c, y1, s1)], (0, 0, -1)),
+            ([(c, y0, s0), (D, y0, s0), (D, y0, s1), (c, y0, s1)], (0, 1, 0)),  # sill and lintel
+            ([(c, y1, s0), (D, y1, s0), (D, y1, s1), (c, y1, s1)], (0, -1, 0))):
+        obj.quad([world(*p) for p in corners], world(*normal))
 
 
 def _mesh_layout(layout: Layout, rng: np.random.Generator, subdivide: bool = False, coarser: float = 1.0,

@@ -53,15 +53,12 @@ def _open_free_dicts(node) -> None:
     if isinstance(node, DictConfig):
         if node._metadata.object_type in (None, dict):
             OmegaConf.set_struct(node, False)
-        for key in node.keys():
-            child = node._get_node(key)
-            if isinstance(child, (DictConfig, ListConfig)) and not child._is_missing() and not child._is_none():
-                _open_free_dicts(child)
-    elif isinstance(node, ListConfig):
-        for i in range(len(node)):
-            child = node._get_node(i)
-            if isinstance(child, (DictConfig, ListConfig)) and not child._is_missing() and not child._is_none():
-                _open_free_dicts(child)
+        children = [node._get_node(key) for key in node.keys()]
+    else:
+        children = [node._get_node(i) for i in range(len(node))]
+    for child in children:
+        if isinstance(child, (DictConfig, ListConfig)) and not child._is_missing() and not child._is_none():
+            _open_free_dicts(child)
 
 
 def load_config(schema: type[T], path: str | Path | None = None, overrides: Sequence[str] = ()) -> T:
