@@ -596,6 +596,24 @@ def test_builtin_rasteriser_matches_ray_casting(scene, request):
     rays.close()
 
 
+def test_builtin_auto_engine_follows_triangles_per_pixel(box_room):
+    """"auto" rasterises small meshes at any size and large ones at high resolution (where a
+    ray caster's per-pixel cost exceeds the rasteriser's per-triangle cost), and decides at the
+    first render, building only the chosen engine's structure."""
+    from datagen.sim import raycast
+    from datagen.sim.render_mesh import load_render_mesh
+
+    rays = "packets" if raycast.embree4.available() else "embreex"
+    assert raycast.auto_engine(12_000, 64 * 64) == "raster"
+    assert raycast.auto_engine(1_000_000, 224 * 224) == rays
+    assert raycast.auto_engine(1_000_000, 518 * 392) == "raster"
+    caster = raycast.RayCaster(load_render_mesh(box_room[0].mesh_path))
+    assert caster.engine is None and caster._clusters is None
+    caster.render(make_intrinsics(60.0, 60.0, 31.5, 31.5), 64, 64, np.eye(4))
+    assert caster.engine == "raster" and caster._clusters is not None and caster._packets is None
+    caster.close()
+
+
 def test_builtin_ray_engines_agree(box_room):
     """Embree 4 packets (the default) and embreex's single rays find the same surfaces: depth
     equal to float32 rounding except where a ray grazes an edge between two parts."""
@@ -687,34 +705,92 @@ def _subdivided_copy(src: Path, dst: Path, times: int) -> int:
     return int(sum(len(g.faces) for g in scene.geometry.values()))
 
 
-def test_builtin_rasteriser_culls_clusters_exactly(box_room, tmp_path):
-    """On a mesh of many small triangles (several culling clusters, more triangles than the
-    shading cache has slots, so slots collide), the rasteriser still finds what Embree's rays
-    find: the frustum culling drops no visible triangle and the cache serves no stale one."""
+def test_builtin_rasteriser_culls_clusters_exactly(box_room, two_rooms, tmp_path):
+    """On meshes of many small triangles (hundreds of culling clusters), the rasteriser still
+    finds what Embree's rays find: neither the frustum culling nor the occlusion culling
+    (clusters drawn nearest first, one hidden behind what is drawn is skipped) drops a visible
+    triangle; both are exercised (the second room behind the dividing wall is hidden)."""
     from datagen.sim import raster
     from datagen.sim.raycast import RayCaster
     from datagen.sim.render_mesh import load_render_mesh
 
-    path = tmp_path / "dense_room.glb"
-    n_faces = _subdivided_copy(box_room[0].mesh_path, path, times=4)
-    assert n_faces > raster.CACHE_SLOTS
+    K = np.array([[150.0, 2.5, 80.3], [0.0, 140.0, 61.7], [0.0, 0.0, 1.0]])
+    close_to_wall = look_at([0.0, 1.2, 2.6], [0.3, 1.0, 4.0])  # 0.4 m from the z = 3 wall
+    cases = [(box_room, _random_room_poses(3, np.random.default_rng(5)) + [close_to_wall]),
+             # in the room x < 0, facing the dividing wall x = 0 beside and through the doorway
+             (two_rooms, [look_at([-2.0, 1.2, 1.0], [2.0, 1.0, 0.8]), look_at([-3.0, 1.5, 0.5], [1.0, 1.2, -1.0])])]
+    culled, hidden = [], []
+    for (scene, _), poses in cases:
+        path = tmp_path / f"{scene.scene_id}-dense.glb"
+        n_faces = _subdivided_copy(scene.mesh_path, path, times=4)
+        assert n_faces > 100 * raster.CLUSTER_SIZE
+        mesh = load_render_mesh(path)
+        rast, rays = RayCaster(mesh, engine="raster"), RayCaster(mesh, engine="packets")
+        for cam2world in poses:
+            rgb_r, depth_r = rast.render(K, 161, 121, cam2world)
+            rgb_e, depth_e = rays.render(K, 161, 121, cam2world)
+            same = np.abs(depth_r - depth_e) <= 1e-5 * np.maximum(depth_e, 1.0)
+            assert same.mean() > 0.995
+            assert ((depth_r > 0) == (depth_e > 0)).mean() > 0.999
+            assert np.abs(rgb_r.astype(int) - rgb_e.astype(int))[same].mean() < 0.5
+            cl = rast._clusters
+            outside = np.array([raster._outside_frustum(cl.bounds, c, np.ascontiguousarray(cam2world[:3, :3]),
+                                                        np.ascontiguousarray(cam2world[:3, 3]), 150.0, 140.0, 80.3,
+                                                        61.7, 2.5, 161, 0, 121)
+                                for c in range(len(cl.bounds))])
+            culled.append(outside.mean())
+            hidden.append(1.0 - rast.clusters_drawn / (~outside).sum())
+        rast.close()
+        rays.close()
+    assert max(culled) > 0.2  # the test exercises frustum culling at all
+    assert max(hidden) > 0.2  # and occlusion culling
+
+
+def test_builtin_occlusion_culling_keeps_what_is_in_front(tmp_path):
+    """Depth complexity the room scenes lack: a ground plane of two big triangles (one cluster,
+    nearest corner under the camera, so drawn first and covering every tile of the view) with
+    spheres standing on it, one behind the other, and a rug lying on it. The front sphere's and
+    the rug's tiles are all covered by the ground before they are drawn, yet they are in front of
+    the ground there and must be drawn; the sphere wholly behind the other is skipped. Both
+    against Embree's rays."""
+    from datagen.sim.raycast import RayCaster
+    from datagen.sim.render_mesh import load_render_mesh
+
+    ground = trimesh.Trimesh([[-20, 0, -20], [20, 0, -20], [20, 0, 20], [-20, 0, 20]], [[0, 2, 1], [0, 3, 2]],
+                             process=False)
+    front = trimesh.creation.icosphere(subdivisions=3, radius=0.8)  # 1280 triangles: 20 clusters
+    front.apply_translation([0.0, 0.8, 3.0])
+    behind = trimesh.creation.icosphere(subdivisions=3, radius=0.15)
+    behind.apply_translation([0.0, 0.15, 3.9])
+    # a rug 1 cm high: the ground just behind it is only a little farther than the rug's clusters
+    rug = trimesh.creation.box(extents=[1.5, 0.01, 1.5])
+    for _ in range(4):
+        rug = rug.subdivide()
+    rug.apply_translation([1.4, 0.005, 4.0])
+    scene = trimesh.Scene()
+    for name, part, colour in [("ground", ground, [90, 160, 90, 255]), ("front", front, [200, 60, 60, 255]),
+                               ("behind", behind, [60, 60, 200, 255]), ("rug", rug, [230, 230, 40, 255])]:
+        part.visual = trimesh.visual.ColorVisuals(part, face_colors=np.tile(colour, (len(part.faces), 1)))
+        scene.add_geometry(part, geom_name=name)
+    path = tmp_path / "spheres.glb"
+    scene.export(str(path))
     mesh = load_render_mesh(path)
     rast, rays = RayCaster(mesh, engine="raster"), RayCaster(mesh, engine="packets")
-    K = np.array([[150.0, 2.5, 80.3], [0.0, 140.0, 61.7], [0.0, 0.0, 1.0]])
-    culled = []
-    close_to_wall = look_at([0.0, 1.2, 2.6], [0.3, 1.0, 4.0])  # 0.4 m from the z = 3 wall
-    for cam2world in _random_room_poses(3, np.random.default_rng(5)) + [close_to_wall]:
-        rgb_r, depth_r = rast.render(K, 161, 121, cam2world)
-        rgb_e, depth_e = rays.render(K, 161, 121, cam2world)
-        same = np.abs(depth_r - depth_e) <= 1e-5 * np.maximum(depth_e, 1.0)
-        assert same.mean() > 0.995
-        assert np.abs(rgb_r.astype(int) - rgb_e.astype(int))[same].mean() < 0.5
-        cl = rast._clusters
-        culled.append(np.mean([raster._outside_frustum(cl.bounds, c, np.ascontiguousarray(cam2world[:3, :3]),
-                                                       np.ascontiguousarray(cam2world[:3, 3]), 150.0, 140.0, 80.3,
-                                                       61.7, 2.5, 161, 0, 121)
-                               for c in range(len(cl.bounds))]))
-    assert max(culled) > 0.2  # the test exercises culling at all
+    K = make_intrinsics(120.0, 120.0, 63.5, 47.5)
+    cam2world = look_at([0.0, 2.5, 0.0], [0.0, 0.4, 3.0])  # looking down: the ground fills the view
+    rgb_r, depth_r = rast.render(K, 128, 96, cam2world)
+    rgb_e, depth_e = rays.render(K, 128, 96, cam2world)
+    assert (depth_e > 0).all()  # every tile is covered by the ground
+    same = np.abs(depth_r - depth_e) <= 1e-5 * np.maximum(depth_e, 1.0)
+    assert same.mean() > 0.995
+    red = (rgb_e[..., 0] > 150) & (rgb_e[..., 1] < 100)
+    assert red.mean() > 0.05 and (rgb_r[red] == rgb_e[red]).all()  # the front sphere is drawn
+    yellow = (rgb_e[..., 0] > 150) & (rgb_e[..., 1] > 150)
+    assert yellow.mean() > 0.02 and (rgb_r[yellow] == rgb_e[yellow]).all()  # and the rug
+    assert not ((rgb_e[..., 2] > 150) & (rgb_e[..., 0] < 100)).any()  # the one behind it is hidden
+    assert rast.clusters_drawn < len(rast._clusters.bounds) - 5  # and skipped (no frustum culls it)
+    rast.close()
+    rays.close()
 
 
 def test_builtin_frustum_test_is_conservative():

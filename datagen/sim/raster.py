@@ -1,5 +1,6 @@
-"""Primary visibility by homogeneous rasterisation (z-buffer), with the shading fused in, for
-meshes up to ~10^5 triangles (datagen.sim.raycast.RASTER_MAX_FACES). Torch-free.
+"""Primary visibility by homogeneous rasterisation (z-buffer), with the shading fused in. Used
+for every mesh up to ~10^5 triangles and for larger ones at high resolution (datagen.sim.raycast.
+auto_engine). Torch-free.
 
 For the thousands of triangles of a procedural scene, testing the pixels of each triangle's
 screen bounding box is cheaper than tracing one ray per pixel through a BVH (Embree's cost per
@@ -22,13 +23,18 @@ values give the hit: z = a.(b x c) / (sum of the three), barycentric of c = d.(a
 The screen bounding box comes from the triangle clipped to z >= NEAR (only for the box: a
 triangle reaching behind the camera is still tested exactly).
 
-Meshes of many triangles (lit procedural scenes are subdivided for their vertex lighting) need
-two more things, both exact: triangles are
-grouped into spatially compact clusters (`Clusters`: Morton order of the centroids, CLUSTER_SIZE
-each, with a bounding box), and a cluster whose box lies outside the band's view frustum is
-skipped whole (its triangles cannot cover a pixel centre); and the shading coefficients are
-computed only for the triangles that end up visible, when the shading pass first meets them,
-into a small direct-mapped cache (storing them for every triangle would cost 176 bytes each).
+Meshes of many triangles (lit procedural scenes are subdivided for their vertex lighting, scanned
+scenes have ~10^6) need more, all exact:
+- triangles are grouped into spatially compact clusters (`Clusters`: Morton order of the
+  centroids, CLUSTER_SIZE each, with a bounding box and their own vertex list, a meshlet), and
+  the mesh is stored in that order, so a frame reads it in sequential sweeps and moves each
+  vertex into the camera frame once per cluster;
+- a cluster whose box lies outside the band's view frustum is skipped whole (frustum culling);
+- the others are drawn nearest first, and one whose box is farther than everything already drawn
+  under it is skipped whole (occlusion culling: the farthest depth of each TILE x TILE pixel tile,
+  kept up to date lazily, against the nearest point of the box);
+- the shading coefficients are computed only for the triangles that end up visible, when the
+  shading pass first meets them, into a small direct-mapped cache.
 """
 from __future__ import annotations
 
@@ -37,6 +43,7 @@ import math
 import numba
 import numpy as np
 
+from .render_mesh import RenderMesh
 from .shading import footprint_mip_level, sample_bilinear, to_byte
 
 NEAR = 1e-6  # metres: the clipping plane of the bounding box only (not of the coverage test)
@@ -47,12 +54,12 @@ SLACK = 1e-3
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _plane_coefficients(p, q, inv_fx, inv_fy, cx, cy, skew):
+def _plane_coefficients(px, py, pz, qx, qy, qz, inv_fx, inv_fy, cx, cy, skew):
     """d.(p x q) = A u + B v + C for the pixel ray d = ((u - cx - skew y) / fx, y, 1), y = (v - cy) / fy
     (given 1 / fx and 1 / fy: no division per triangle)."""
-    w0 = p[1] * q[2] - p[2] * q[1]
-    w1 = p[2] * q[0] - p[0] * q[2]
-    w2 = p[0] * q[1] - p[1] * q[0]
+    w0 = py * qz - pz * qy
+    w1 = pz * qx - px * qz
+    w2 = px * qy - py * qx
     A = w0 * inv_fx
     B = (w1 - w0 * skew * inv_fx) * inv_fy
     C = w2 - w0 * cx * inv_fx - B * cy
@@ -115,11 +122,23 @@ CLUSTER_SIZE = 64  # triangles per culling cluster
 
 
 class Clusters:
-    """Triangles in spatially compact groups for frustum culling: `order` (F,) int32 face ids,
+    """A mesh's triangles in spatially compact groups for culling: `order` (F,) int32 face ids,
     cluster c holding order[start[c]:start[c + 1]], its world-frame bounding box bounds[c] =
-    (xmin, ymin, zmin, xmax, ymax, zmax)."""
+    (xmin, ymin, zmin, xmax, ymax, zmax). Triangle j (of face order[j]) is what the rasteriser's
+    buffers call j.
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, size: int = CLUSTER_SIZE):
+    Each cluster also has its own copy of its vertices (a meshlet): local_vertices[
+    vertex_start[c]:vertex_start[c + 1]] (float32, world frame), and the triangle at order[j]
+    has corners local_corners[j] (uint8) in that list, rows corner_vertices[j] of local_vertices
+    (vertex_colors is indexed alike; face_colors and face_attr by j). A frame then reads each cluster's data
+    in one sequential sweep and moves each vertex into the camera frame once (a vertex of a
+    mesh of small triangles is shared by about six), instead of three scattered reads through
+    `faces` per triangle."""
+
+    def __init__(self, mesh: RenderMesh, size: int = CLUSTER_SIZE):
+        if 3 * size > 256:
+            raise ValueError(f"cluster size {size}: local corner indices are uint8 (at most 85 triangles)")
+        vertices, faces = mesh.vertices, mesh.faces
         tris = vertices[faces].astype(np.float64)  # (F, 3, 3)
         centre = tris.mean(axis=1)
         lo, hi = centre.min(axis=0), centre.max(axis=0)
@@ -130,6 +149,21 @@ class Clusters:
         t = tris[self.order]
         self.bounds = np.concatenate([np.minimum.reduceat(t.min(axis=1), self.start[:-1]),
                                       np.maximum.reduceat(t.max(axis=1), self.start[:-1])], axis=1)
+        # meshlets: the distinct vertices of each cluster, sorted by (cluster, vertex id)
+        n_vertices = max(len(vertices), 1)
+        cluster_of = np.repeat(np.arange(len(self.start) - 1, dtype=np.int64), np.diff(self.start))
+        keys = cluster_of[:, None] * n_vertices + faces[self.order].astype(np.int64)
+        unique, corner = np.unique(keys.ravel(), return_inverse=True)
+        vertex_id = unique % n_vertices
+        self.vertex_start = np.searchsorted(unique // n_vertices, np.arange(len(self.start))).astype(np.int64)
+        self.local_vertices = np.ascontiguousarray(vertices[vertex_id], dtype=np.float32)
+        self.corner_vertices = corner.reshape(-1, 3).astype(np.int32)  # rows of local_vertices
+        self.local_corners = (self.corner_vertices - self.vertex_start[cluster_of][:, None]).astype(np.uint8)
+        # what the shading reads, in the same order: a pixel's neighbours mostly hit triangles of
+        # the same cluster, whose records then lie side by side in memory
+        self.vertex_colors = np.ascontiguousarray(mesh.vertex_colors[vertex_id])
+        self.face_colors = np.ascontiguousarray(mesh.face_colors[self.order])
+        self.face_attr = np.ascontiguousarray(mesh.face_attr[self.order])
 
 
 def _morton3(cells: np.ndarray) -> np.ndarray:
@@ -142,13 +176,14 @@ def _morton3(cells: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _to_camera(vertices, i, rot, origin, out):
-    """out = R^T (vertices[i] - origin): a world point in the camera frame."""
+def _camera_point(vertices, i, rot, origin):
+    """R^T (vertices[i] - origin): a world point in the camera frame, as three scalars."""
     px = vertices[i, 0] - origin[0]
     py = vertices[i, 1] - origin[1]
     pz = vertices[i, 2] - origin[2]
-    for k in range(3):
-        out[k] = rot[0, k] * px + rot[1, k] * py + rot[2, k] * pz
+    return (rot[0, 0] * px + rot[1, 0] * py + rot[2, 0] * pz,
+            rot[0, 1] * px + rot[1, 1] * py + rot[2, 1] * pz,
+            rot[0, 2] * px + rot[1, 2] * py + rot[2, 2] * pz)
 
 
 @numba.njit(nogil=True, cache=True)
@@ -190,12 +225,74 @@ COEF_KIND = 22  # material kind, texture index, (pixel_angle x texels per metre)
 COEF_TEX = 23
 COEF_MIP = 24
 N_COEF = 25
-CACHE_SLOTS = 16384  # direct-mapped by face id (a power of two): every face of a procedural scene
+CACHE_SLOTS = 16384  # direct-mapped by triangle j (a power of two): every triangle of a procedural scene
+
+
+TILE = 8  # pixels on a side of an occlusion tile
+# A cluster is skipped as hidden only when every tile under it already holds a hit nearer than
+# the cluster's nearest point by this relative margin (above the rounding of the computed 1 / z).
+OCCLUSION_MARGIN = 1e-6
 
 
 @numba.njit(nogil=True, cache=True)
-def render(vertices, faces, cluster_order, cluster_start, cluster_bounds, rot, origin, fx, fy, cx, cy, skew,
-           width, row0, row1, pixel_angle, vertex_colors, face_colors, face_attr, material_kind,
+def _cluster_rect(bounds, c, rot, origin, fx, fy, cx, cy, skew, width, row0, row1, rects, k_out):
+    """The nearest camera z of box bounds[c] (at a corner: z is affine), and when that is
+    >= NEAR the pixel rectangle rects[k_out] = (u0, u1, v0, v1) holding every pixel centre a point of
+    the box can project to (the box of its eight projected corners, one pixel of slack, clipped
+    to the band; empty when u0 > u1 or v0 > v1). Below NEAR, rect is the whole band."""
+    zmin = np.inf
+    umin = vmin = np.inf
+    umax = vmax = -np.inf
+    for k in range(8):
+        px = (bounds[c, 3] if k & 1 else bounds[c, 0]) - origin[0]
+        py = (bounds[c, 4] if k & 2 else bounds[c, 1]) - origin[1]
+        pz = (bounds[c, 5] if k & 4 else bounds[c, 2]) - origin[2]
+        x = rot[0, 0] * px + rot[1, 0] * py + rot[2, 0] * pz
+        y = rot[0, 1] * px + rot[1, 1] * py + rot[2, 1] * pz
+        z = rot[0, 2] * px + rot[1, 2] * py + rot[2, 2] * pz
+        zmin = min(zmin, z)
+        if z >= NEAR:
+            y /= z
+            u = fx * x / z + skew * y + cx
+            v = fy * y + cy
+            umin = min(umin, u)
+            umax = max(umax, u)
+            vmin = min(vmin, v)
+            vmax = max(vmax, v)
+    if zmin < NEAR:
+        rects[k_out, 0], rects[k_out, 1], rects[k_out, 2], rects[k_out, 3] = 0, width - 1, row0, row1 - 1
+        return zmin
+    rects[k_out, 0] = max(0, int(np.floor(umin)) - 1)
+    rects[k_out, 1] = min(width - 1, int(np.ceil(umax)) + 1)
+    rects[k_out, 2] = max(row0, int(np.floor(vmin)) - 1)
+    rects[k_out, 3] = min(row1 - 1, int(np.ceil(vmax)) + 1)
+    return zmin
+
+
+@numba.njit(nogil=True, cache=True)
+def _hidden(u0, u1, v0, v1, limit, inv_zbuf, tile_min, tile_dirty, n_tiles_u, width, row0, row1):
+    """True when every pixel of [u0, u1] x [v0, v1] (band rows) already holds a hit with 1 / z > limit: the
+    tiles' minimum of inv_zbuf, recomputed for a tile drawn into since it was last read."""
+    for ty in range((v0 - row0) // TILE, (v1 - row0) // TILE + 1):
+        for tx in range(u0 // TILE, u1 // TILE + 1):
+            t = ty * n_tiles_u + tx
+            if tile_dirty[t]:
+                least = np.inf
+                for v in range(row0 + ty * TILE, min(row1, row0 + (ty + 1) * TILE)):
+                    base = (v - row0) * width
+                    for u in range(tx * TILE, min(width, (tx + 1) * TILE)):
+                        least = min(least, inv_zbuf[base + u])
+                tile_min[t] = least
+                tile_dirty[t] = False
+            if tile_min[t] <= limit:
+                return False
+    return True
+
+
+@numba.njit(nogil=True, cache=True)
+def render(cluster_start, cluster_bounds, vertex_start, local_vertices, local_corners, corner_vertices,
+           vertex_colors, face_colors, face_attr, rot, origin, fx, fy, cx, cy, skew,
+           width, row0, row1, pixel_angle, material_kind,
            material_texture, material_factor, tex_texels, tex_offset, tex_width, tex_height, tex_levels,
            prim, inv_zbuf, cache_tag, cache_coef, rgb_out, depth_out):
     """RGB and z-depth of pixel rows [row0, row1) (pixel (u, v) at index (v - row0) * width + u
@@ -203,46 +300,82 @@ def render(vertices, faces, cluster_order, cluster_start, cluster_bounds, rot, o
     triangle of each pixel ray by a z-buffer (see the module docstring), then shaded as the ray
     caster shades a hit (datagen.sim.raycast._shade, datagen.sim.shading).
 
-    vertices (V, 3) world frame; rot, origin: cam2world rotation and camera centre; clusters as
-    in `Clusters`. Scratch buffers, reused between frames: prim (n,) int32, inv_zbuf (n,)
-    float64, cache_tag (CACHE_SLOTS,) int64, cache_coef (CACHE_SLOTS, N_COEF) float64."""
+    rot, origin: cam2world rotation and camera centre; the mesh as `Clusters` holds it (world
+    frame, triangles numbered j in cluster order). Scratch buffers, reused between frames: prim
+    (n,) int32 (the nearest triangle j), inv_zbuf (n,) float64 (its 1 / z), cache_tag
+    (CACHE_SLOTS,) int64 and cache_coef (CACHE_SLOTS, N_COEF) float64. Returns the number of
+    clusters drawn (not culled)."""
     n_pix = (row1 - row0) * width
     # 1 / z of the nearest hit so far (0 = none): the depth test needs no division per pixel
     for i in range(n_pix):
         inv_zbuf[i] = 0.0
         prim[i] = -1
+    n_clusters = cluster_start.shape[0] - 1
+    # the clusters in the band's frustum, nearest first: drawn in that order, a cluster behind
+    # what is already drawn is found hidden by its box alone (occlusion culling)
+    near_z = np.empty(n_clusters)
+    visible = np.empty(n_clusters, np.int64)
+    rects = np.empty((n_clusters, 4), np.int64)
+    n_visible = 0
+    for c in range(n_clusters):
+        if _outside_frustum(cluster_bounds, c, rot, origin, fx, fy, cx, cy, skew, width, row0, row1):
+            continue
+        near_z[n_visible] = _cluster_rect(cluster_bounds, c, rot, origin, fx, fy, cx, cy, skew, width, row0, row1,
+                                          rects, n_visible)
+        visible[n_visible] = c
+        n_visible += 1
+    n_tiles_u = (width + TILE - 1) // TILE
+    n_tiles = n_tiles_u * ((row1 - row0 + TILE - 1) // TILE)
+    tile_min = np.zeros(n_tiles)  # min of inv_zbuf over the tile's pixels, valid where not dirty
+    tile_dirty = np.zeros(n_tiles, np.bool_)
+    max_local = 0
+    for c in range(n_clusters):
+        max_local = max(max_local, vertex_start[c + 1] - vertex_start[c])
+    cam = np.empty((max_local, 3))  # the cluster's vertices in the camera frame
+    screen = np.empty((max_local, 2))  # and projected (for those at z >= NEAR)
     tri = np.empty((3, 3))
     poly = np.empty((4, 3))
     box = np.empty(4, np.int64)
     inv_fx = 1.0 / fx
     inv_fy = 1.0 / fy
-    for c in range(cluster_start.shape[0] - 1):
-        if _outside_frustum(cluster_bounds, c, rot, origin, fx, fy, cx, cy, skew, width, row0, row1):
+    n_drawn = 0
+    for k in np.argsort(near_z[:n_visible]):
+        c = visible[k]
+        ru0, ru1, rv0, rv1 = rects[k, 0], rects[k, 1], rects[k, 2], rects[k, 3]
+        if ru0 > ru1 or rv0 > rv1:
             continue
+        if near_z[k] >= NEAR and _hidden(ru0, ru1, rv0, rv1, (1.0 + OCCLUSION_MARGIN) / near_z[k], inv_zbuf,
+                                         tile_min, tile_dirty, n_tiles_u, width, row0, row1):
+            continue
+        n_drawn += 1
+        # the tiles under the cluster change
+        for ty in range((rv0 - row0) // TILE, (rv1 - row0) // TILE + 1):
+            for tx in range(ru0 // TILE, ru1 // TILE + 1):
+                tile_dirty[ty * n_tiles_u + tx] = True
+        l0 = vertex_start[c]
+        for l in range(vertex_start[c + 1] - l0):
+            x, y, z = _camera_point(local_vertices, l0 + l, rot, origin)
+            cam[l, 0], cam[l, 1], cam[l, 2] = x, y, z
+            if z >= NEAR:
+                iz = 1.0 / z
+                y *= iz
+                screen[l, 0] = fx * x * iz + skew * y + cx
+                screen[l, 1] = fy * y + cy
         for j in range(cluster_start[c], cluster_start[c + 1]):
-            f = cluster_order[j]
-            for k in range(3):
-                _to_camera(vertices, faces[f, k], rot, origin, tri[k])
-            a, b, c3 = tri[0], tri[1], tri[2]
-            det = (a[0] * (b[1] * c3[2] - b[2] * c3[1]) + a[1] * (b[2] * c3[0] - b[0] * c3[2])
-                   + a[2] * (b[0] * c3[1] - b[1] * c3[0]))
+            ia, ib, ic = local_corners[j, 0], local_corners[j, 1], local_corners[j, 2]
+            ax, ay, az = cam[ia, 0], cam[ia, 1], cam[ia, 2]
+            bx, by, bz = cam[ib, 0], cam[ib, 1], cam[ib, 2]
+            qx, qy, qz = cam[ic, 0], cam[ic, 1], cam[ic, 2]
+            det = ax * (by * qz - bz * qy) + ay * (bz * qx - bx * qz) + az * (bx * qy - by * qx)
             if det == 0.0:  # the triangle's plane passes through the camera centre: seen edge-on
                 continue
-            # wholly in front (most triangles): project the corners here; _box (clipping at
-            # z = NEAR) only for the rest: through _box for all, a frame of a 79 k-triangle mesh
-            # took about 1.4x as long
-            if min(a[2], b[2], c3[2]) >= NEAR:
-                umin = vmin = np.inf
-                umax = vmax = -np.inf
-                for k in range(3):
-                    iz = 1.0 / tri[k, 2]
-                    y = tri[k, 1] * iz
-                    uu = fx * tri[k, 0] * iz + skew * y + cx
-                    vv = fy * y + cy
-                    umin = min(umin, uu)
-                    umax = max(umax, uu)
-                    vmin = min(vmin, vv)
-                    vmax = max(vmax, vv)
+            # wholly in front (most triangles): the box of the projected corners; _box (clipping
+            # at z = NEAR) only for the rest
+            if min(az, bz, qz) >= NEAR:
+                umin = min(screen[ia, 0], screen[ib, 0], screen[ic, 0])
+                umax = max(screen[ia, 0], screen[ib, 0], screen[ic, 0])
+                vmin = min(screen[ia, 1], screen[ib, 1], screen[ic, 1])
+                vmax = max(screen[ia, 1], screen[ib, 1], screen[ic, 1])
                 # the pixel centres (integers) in the projected box, with SLACK for rounding
                 box[0] = max(0, int(np.ceil(umin - SLACK)))
                 box[1] = min(width - 1, int(np.floor(umax + SLACK)))
@@ -250,11 +383,16 @@ def render(vertices, faces, cluster_order, cluster_start, cluster_bounds, rot, o
                 box[3] = min(row1 - 1, int(np.floor(vmax + SLACK)))
                 if box[0] > box[1] or box[2] > box[3]:
                     continue
-            elif not _box(tri, fx, fy, cx, cy, skew, width, row0, row1, poly, box):
-                continue
-            A0, B0, C0 = _plane_coefficients(b, c3, inv_fx, inv_fy, cx, cy, skew)  # weight of a (vertex 0)
-            A1, B1, C1 = _plane_coefficients(c3, a, inv_fx, inv_fy, cx, cy, skew)  # weight of b (vertex 1)
-            A2, B2, C2 = _plane_coefficients(a, b, inv_fx, inv_fy, cx, cy, skew)  # weight of c (vertex 2)
+            else:
+                for m in range(3):
+                    tri[0, m] = cam[ia, m]
+                    tri[1, m] = cam[ib, m]
+                    tri[2, m] = cam[ic, m]
+                if not _box(tri, fx, fy, cx, cy, skew, width, row0, row1, poly, box):
+                    continue
+            A0, B0, C0 = _plane_coefficients(bx, by, bz, qx, qy, qz, inv_fx, inv_fy, cx, cy, skew)  # weight of a
+            A1, B1, C1 = _plane_coefficients(qx, qy, qz, ax, ay, az, inv_fx, inv_fy, cx, cy, skew)  # weight of b
+            A2, B2, C2 = _plane_coefficients(ax, ay, az, bx, by, bz, inv_fx, inv_fy, cx, cy, skew)  # weight of c
             # With the sign s of det folded in (exact: a negation), a pixel is covered iff all
             # three e >= 0, and 1 / z = (e0 + e1 + e2) / |det|.
             if det < 0.0:
@@ -294,7 +432,7 @@ def render(vertices, faces, cluster_order, cluster_start, cluster_bounds, rot, o
                     hit = (e0 >= 0.0) & (e1 >= 0.0) & (e2 >= 0.0) & (inv_z > inv_zbuf[i])
                     # selects instead of a branch: the row loop compiles to vector code
                     inv_zbuf[i] = inv_z if hit else inv_zbuf[i]
-                    prim[i] = f if hit else prim[i]
+                    prim[i] = j if hit else prim[i]
     for k in range(cache_tag.shape[0]):
         cache_tag[k] = -1
     slot_mask = cache_tag.shape[0] - 1  # a power of two
@@ -316,22 +454,22 @@ def render(vertices, faces, cluster_order, cluster_start, cluster_bounds, rot, o
             if f != prev:
                 slot = f & slot_mask
                 if cache_tag[slot] != f:
-                    _face_coefficients(f, vertices, faces, rot, origin, fx, fy, cx, cy, skew, pixel_angle,
-                                       vertex_colors, face_attr, material_kind, material_texture, material_factor,
-                                       cache_coef[slot], tri)
+                    _face_coefficients(f, local_vertices, corner_vertices, vertex_colors, face_attr, rot, origin,
+                                       fx, fy, cx, cy, skew, pixel_angle, material_kind, material_texture,
+                                       material_factor, cache_coef, slot)
                     cache_tag[slot] = f
-                co = cache_coef[slot]
-                s0, s1, s2, det = co[COEF_SUM], co[COEF_SUM + 1], co[COEF_SUM + 2], co[COEF_DET]
-                u0, u1, u2 = co[COEF_U], co[COEF_U + 1], co[COEF_U + 2]
-                w0, w1, w2 = co[COEF_V], co[COEF_V + 1], co[COEF_V + 2]
-                l0, l1, l2 = co[COEF_RGB], co[COEF_RGB + 1], co[COEF_RGB + 2]
-                l3, l4, l5 = co[COEF_RGB + 3], co[COEF_RGB + 4], co[COEF_RGB + 5]
-                l6, l7, l8 = co[COEF_RGB + 6], co[COEF_RGB + 7], co[COEF_RGB + 8]
-                n0, n1, n2 = co[COEF_NORMAL], co[COEF_NORMAL + 1], co[COEF_NORMAL + 2]
-                kind = int(co[COEF_KIND])
-                t = int(co[COEF_TEX])
+                co = cache_coef  # read as co[slot, k]: no row view (see _face_coefficients)
+                s0, s1, s2, det = co[slot, COEF_SUM], co[slot, COEF_SUM + 1], co[slot, COEF_SUM + 2], co[slot, COEF_DET]
+                u0, u1, u2 = co[slot, COEF_U], co[slot, COEF_U + 1], co[slot, COEF_U + 2]
+                w0, w1, w2 = co[slot, COEF_V], co[slot, COEF_V + 1], co[slot, COEF_V + 2]
+                l0, l1, l2 = co[slot, COEF_RGB], co[slot, COEF_RGB + 1], co[slot, COEF_RGB + 2]
+                l3, l4, l5 = co[slot, COEF_RGB + 3], co[slot, COEF_RGB + 4], co[slot, COEF_RGB + 5]
+                l6, l7, l8 = co[slot, COEF_RGB + 6], co[slot, COEF_RGB + 7], co[slot, COEF_RGB + 8]
+                n0, n1, n2 = co[slot, COEF_NORMAL], co[slot, COEF_NORMAL + 1], co[slot, COEF_NORMAL + 2]
+                kind = int(co[slot, COEF_KIND])
+                t = int(co[slot, COEF_TEX])
                 top = tex_levels[t] - 1 if t >= 0 else 0
-                mip = co[COEF_MIP]
+                mip = co[slot, COEF_MIP]
                 prev = f
             inv_total = 1.0 / (s0 * u + (s1 * v + s2))
             z = det * inv_total  # the ray's intersection with the triangle's plane
@@ -363,58 +501,64 @@ def render(vertices, faces, cluster_order, cluster_start, cluster_bounds, rot, o
             rgb_out[i, 0] = to_byte(r * cr)
             rgb_out[i, 1] = to_byte(g * cg)
             rgb_out[i, 2] = to_byte(b * cb)
+    return n_drawn
 
 
 @numba.njit(nogil=True, cache=True)
-def _face_coefficients(f, vertices, faces, rot, origin, fx, fy, cx, cy, skew, pixel_angle, vertex_colors,
-                       face_attr, material_kind, material_texture, material_factor, coef, tri):
-    """coef (N_COEF,) of face f for the shading pass: an attribute with corner values x0, x1,
-    x2 is (x0 e0 + x1 e1 + x2 e2) / (e0 + e1 + e2) at a pixel, its numerator affine like each e
-    (the same e as the z-buffer pass computes). tri: (3, 3) scratch."""
-    for k in range(3):
-        _to_camera(vertices, faces[f, k], rot, origin, tri[k])
-    a, b, c = tri[0], tri[1], tri[2]
-    det = a[0] * (b[1] * c[2] - b[2] * c[1]) + a[1] * (b[2] * c[0] - b[0] * c[2]) + a[2] * (b[0] * c[1] - b[1] * c[0])
-    A0, B0, C0 = _plane_coefficients(b, c, 1.0 / fx, 1.0 / fy, cx, cy, skew)
-    A1, B1, C1 = _plane_coefficients(c, a, 1.0 / fx, 1.0 / fy, cx, cy, skew)
-    A2, B2, C2 = _plane_coefficients(a, b, 1.0 / fx, 1.0 / fy, cx, cy, skew)
-    coef[COEF_SUM] = A0 + A1 + A2
-    coef[COEF_SUM + 1] = B0 + B1 + B2
-    coef[COEF_SUM + 2] = C0 + C1 + C2
-    coef[COEF_DET] = det
+def _face_coefficients(f, vertices, faces, vertex_colors, face_attr, rot, origin, fx, fy, cx, cy, skew, pixel_angle,
+                       material_kind, material_texture, material_factor, coef, slot):
+    """coef[slot] (N_COEF values) of triangle f (corners faces[f] of vertices and vertex_colors)
+    for the shading pass: an attribute with corner values x0, x1, x2 is
+    (x0 e0 + x1 e1 + x2 e2) / (e0 + e1 + e2) at a pixel, its numerator affine like each e (the
+    same e as the z-buffer pass computes). Scalars and 2-D indexing only: a row view of an array
+    costs two atomic reference-count updates."""
+    ax, ay, az = _camera_point(vertices, faces[f, 0], rot, origin)
+    bx, by, bz = _camera_point(vertices, faces[f, 1], rot, origin)
+    qx, qy, qz = _camera_point(vertices, faces[f, 2], rot, origin)
+    det = ax * (by * qz - bz * qy) + ay * (bz * qx - bx * qz) + az * (bx * qy - by * qx)
+    inv_fx, inv_fy = 1.0 / fx, 1.0 / fy
+    A0, B0, C0 = _plane_coefficients(bx, by, bz, qx, qy, qz, inv_fx, inv_fy, cx, cy, skew)
+    A1, B1, C1 = _plane_coefficients(qx, qy, qz, ax, ay, az, inv_fx, inv_fy, cx, cy, skew)
+    A2, B2, C2 = _plane_coefficients(ax, ay, az, bx, by, bz, inv_fx, inv_fy, cx, cy, skew)
+    sa, sb, sc = A0 + A1 + A2, B0 + B1 + B2, C0 + C1 + C2
+    coef[slot, COEF_SUM] = sa
+    coef[slot, COEF_SUM + 1] = sb
+    coef[slot, COEF_SUM + 2] = sc
+    coef[slot, COEF_DET] = det
     m = int(face_attr[f, 7])
     kind = material_kind[m]
-    coef[COEF_KIND] = kind
-    coef[COEF_TEX] = material_texture[m] if (kind == 1 or kind == 3) else -1
-    coef[COEF_MIP] = 0.0
+    coef[slot, COEF_KIND] = kind
+    coef[slot, COEF_TEX] = material_texture[m] if (kind == 1 or kind == 3) else -1
+    coef[slot, COEF_MIP] = 0.0
     if kind == 1 or kind == 3:
         for j in range(2):  # u at face_attr[f, 0, 2, 4], v at [1, 3, 5]
             x0 = face_attr[f, j]
             x1 = face_attr[f, 2 + j]
             x2 = face_attr[f, 4 + j]
             k = COEF_U + 3 * j
-            coef[k] = x0 * A0 + x1 * A1 + x2 * A2
-            coef[k + 1] = x0 * B0 + x1 * B1 + x2 * B2
-            coef[k + 2] = x0 * C0 + x1 * C1 + x2 * C2
-        ux, uy, uz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
-        wx, wy, wz = c[0] - a[0], c[1] - a[1], c[2] - a[2]
+            coef[slot, k] = x0 * A0 + x1 * A1 + x2 * A2
+            coef[slot, k + 1] = x0 * B0 + x1 * B1 + x2 * B2
+            coef[slot, k + 2] = x0 * C0 + x1 * C1 + x2 * C2
+        ux, uy, uz = bx - ax, by - ay, bz - az
+        wx, wy, wz = qx - ax, qy - ay, qz - az
         nx = uy * wz - uz * wy
         ny = uz * wx - ux * wz
         nz = ux * wy - uy * wx
         norm = math.sqrt(nx * nx + ny * ny + nz * nz)
         inv = 1.0 / norm if norm > 0.0 else 0.0
-        coef[COEF_NORMAL] = nx * inv
-        coef[COEF_NORMAL + 1] = ny * inv
-        coef[COEF_NORMAL + 2] = nz * inv
+        coef[slot, COEF_NORMAL] = nx * inv
+        coef[slot, COEF_NORMAL + 1] = ny * inv
+        coef[slot, COEF_NORMAL + 2] = nz * inv
         texels_per_rad = pixel_angle * face_attr[f, 6]  # pixel footprint in texels per metre of depth
-        coef[COEF_MIP] = texels_per_rad ** 4 if pixel_angle > 0.0 else 0.0
+        t2 = texels_per_rad * texels_per_rad
+        coef[slot, COEF_MIP] = t2 * t2 if pixel_angle > 0.0 else 0.0
     if kind == 1:  # constant multiplier: the factor at all three corners
         for ch in range(3):
             x = material_factor[m, ch]
             k = COEF_RGB + 3 * ch
-            coef[k] = x * coef[COEF_SUM]
-            coef[k + 1] = x * coef[COEF_SUM + 1]
-            coef[k + 2] = x * coef[COEF_SUM + 2]
+            coef[slot, k] = x * sa
+            coef[slot, k + 1] = x * sb
+            coef[slot, k + 2] = x * sc
     elif kind == 2 or kind == 3:
         i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
         for ch in range(3):
@@ -424,6 +568,6 @@ def _face_coefficients(f, vertices, faces, rot, origin, fx, fy, cx, cy, skew, pi
             x1 = vertex_colors[i1, ch] * scale
             x2 = vertex_colors[i2, ch] * scale
             k = COEF_RGB + 3 * ch
-            coef[k] = x0 * A0 + x1 * A1 + x2 * A2
-            coef[k + 1] = x0 * B0 + x1 * B1 + x2 * B2
-            coef[k + 2] = x0 * C0 + x1 * C1 + x2 * C2
+            coef[slot, k] = x0 * A0 + x1 * A1 + x2 * A2
+            coef[slot, k + 1] = x0 * B0 + x1 * B1 + x2 * B2
+            coef[slot, k + 2] = x0 * C0 + x1 * C1 + x2 * C2

@@ -122,14 +122,23 @@ def _shade(prim, bu, bv, tfar, dirs, normals, pixel_angle, faces, vertex_colors,
 
 assert (KIND_TEXTURE, KIND_VERTEX_COLOR, KIND_TEXTURE_VERTEX_COLOR) == (1, 2, 3)  # the kernels' literal branches
 
-# Up to this many triangles the builtin rasterises instead of casting rays: a rasteriser's cost
-# grows with the triangles in the view frustum (datagen.sim.raster culls whole clusters outside
-# it), a ray caster's with the pixel count times a BVH traversal that hardly shrinks with the
-# mesh. Measured on one core (benchmarks/render.py scenes): the rasteriser is 1.2x faster at
-# 224x224 and 1.7x at 518x392 on a subdivided procedural house of 79 k triangles, 3x slower at
-# 224x224 and 1.25x slower at 518x392 on the 1 M-triangle dense mesh; the limit sits below the
-# crossover, which lies between the two.
-RASTER_MAX_FACES = 100_000
+# Which engine "auto" picks. A rasteriser's cost grows with the triangles it draws (datagen.sim.raster
+# culls the clusters outside the view frustum and those hidden behind nearer ones) plus a little
+# per pixel; a ray caster's with the pixel count times a BVH traversal that hardly shrinks with
+# the mesh. So the rasteriser wins on small meshes at any resolution and on large meshes at high
+# resolution. Measured on one core (benchmarks/render.py scenes, this machine): on the 1 M-triangle
+# dense mesh the packets take ~0.5 us per pixel, the rasteriser ~37 ms + 0.15 us per pixel (so
+# 1.5x slower at 224x224 and 1.4x faster at 518x392); on procedural scenes (<= 12 k triangles) the
+# rasteriser is the faster at every size.
+RASTER_MAX_FACES = 100_000  # rasterise meshes up to this many triangles at any resolution
+RASTER_FACES_PER_PIXEL = 9  # and larger ones up to this many triangles per pixel of the frame
+
+
+def auto_engine(num_faces: int, pixels: int) -> str:
+    """The engine "auto" uses for a mesh of num_faces triangles rendered at `pixels` per frame."""
+    if num_faces <= max(RASTER_MAX_FACES, RASTER_FACES_PER_PIXEL * pixels):
+        return "raster"
+    return "packets" if embree4.available() else "embreex"
 
 
 class RayCaster:
@@ -138,25 +147,32 @@ class RayCaster:
     threads: row bands rendered in parallel (1 = the calling thread only).
     mipmaps: pick the texture level from the pixel footprint (False: always full resolution).
     engine: "raster" (z-buffer rasterisation of the same rays, datagen.sim.raster), "packets"
-    (Embree 4 ray packets), "embreex" (single rays) or "auto" (raster up to RASTER_MAX_FACES
-    triangles, else packets where the Embree 4 library is found).
+    (Embree 4 ray packets), "embreex" (single rays) or "auto" (`auto_engine`, chosen at the
+    first render from its resolution: the engines build different structures, so only one is
+    built and later frames keep it).
     """
 
     def __init__(self, mesh: RenderMesh, threads: int = 1, mipmaps: bool = True, engine: str = "auto"):
         if engine not in ("auto", "raster", "packets", "embreex"):
             raise ValueError(f"unknown ray engine '{engine}'; choose auto, raster, packets or embreex")
-        if engine == "auto":
-            if mesh.num_faces <= RASTER_MAX_FACES:
-                engine = "raster"
-            else:
-                engine = "packets" if embree4.available() else "embreex"
         self.mesh = mesh
-        self.engine = engine
+        self.engine = None if engine == "auto" else engine  # "auto": set by the first render
         self.threads = max(1, int(threads))
         self.mipmaps = bool(mipmaps)
         self._scene = self._geometry = self._packets = self._clusters = None
+        if self.engine is not None:
+            self._build(self.engine)
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self._buffers: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._lock = threading.Lock()
+        self._committed = False
+        self.clusters_drawn = 0  # raster engine: clusters not culled in the last frame (a diagnostic)
+
+    def _build(self, engine: str) -> None:
+        """The acceleration structure of `engine` for self.mesh."""
+        mesh = self.mesh
         if engine == "raster":
-            self._clusters = raster.Clusters(mesh.vertices, mesh.faces)
+            self._clusters = raster.Clusters(mesh)
         elif engine == "packets":
             self._packets = embree4.PacketScene(mesh.vertices, mesh.faces)
         elif engine == "embreex":
@@ -166,10 +182,6 @@ class RayCaster:
             # edges (the conformance tests check surface accuracy).
             self._scene = rtcore_scene.EmbreeScene()
             self._geometry = mesh_construction.TriangleMesh(self._scene, mesh.vertices, mesh.faces)
-        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
-        self._buffers: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}
-        self._lock = threading.Lock()
-        self._committed = False
 
     def _band_buffers(self, band: int, rows: int, width: int) -> dict:
         key = (band, rows, width)
@@ -183,6 +195,7 @@ class RayCaster:
         return buf
 
     def _render_band(self, band, row0, row1, width, K, cam2world, rgb, depth):
+        """Render rows [row0, row1) into rgb, depth; the raster engine returns the clusters it drew."""
         buf = self._band_buffers(band, row1 - row0, width)
         dirs = buf["dirs"]
         m = self.mesh
@@ -193,14 +206,14 @@ class RayCaster:
                 buf["cache_tag"] = np.empty(raster.CACHE_SLOTS, np.int64)
                 buf["cache_coef"] = np.empty((raster.CACHE_SLOTS, raster.N_COEF))
             cl = self._clusters
-            raster.render(m.vertices, m.faces, cl.order, cl.start, cl.bounds, np.ascontiguousarray(cam2world[:3, :3]),
-                          np.ascontiguousarray(cam2world[:3, 3]), K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1],
-                          width, row0, row1, pixel_angle, m.vertex_colors, m.face_colors, m.face_attr,
-                          m.material_kind, m.material_texture, m.material_factor, m.tex_texels, m.tex_offset,
-                          m.tex_width, m.tex_height, m.tex_levels, buf["primID"], buf["inv_zbuf"],
-                          buf["cache_tag"], buf["cache_coef"], rgb[row0 * width:row1 * width],
-                          depth[row0 * width:row1 * width])
-            return
+            return raster.render(cl.start, cl.bounds, cl.vertex_start, cl.local_vertices, cl.local_corners,
+                                 cl.corner_vertices, cl.vertex_colors, cl.face_colors, cl.face_attr,
+                                 np.ascontiguousarray(cam2world[:3, :3]), np.ascontiguousarray(cam2world[:3, 3]),
+                                 K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1], width, row0, row1, pixel_angle,
+                                 m.material_kind, m.material_texture, m.material_factor, m.tex_texels, m.tex_offset,
+                                 m.tex_width, m.tex_height, m.tex_levels, buf["primID"], buf["inv_zbuf"],
+                                 buf["cache_tag"], buf["cache_coef"], rgb[row0 * width:row1 * width],
+                                 depth[row0 * width:row1 * width])
         if self._packets is not None:
             embree4.trace_camera(self._packets, K, width, row0, row1, cam2world[:3, :3], cam2world[:3, 3], buf)
             hit = buf
@@ -224,6 +237,10 @@ class RayCaster:
         rgb = np.empty((height * width, 3), np.uint8)
         depth = np.empty(height * width, np.float32)
         with self._lock:  # the ray buffers are reused between calls
+            if self.engine is None:
+                self.engine = auto_engine(self.mesh.num_faces, width * height)
+                log.debug("%d triangles at %dx%d: %s engine", self.mesh.num_faces, width, height, self.engine)
+                self._build(self.engine)
             if not self._committed:
                 # Embree builds its BVH on the first query; do it once, on one thread.
                 self._render_band(0, 0, 1, width, K, cam2world, rgb, depth)
@@ -231,12 +248,13 @@ class RayCaster:
             n_bands = min(self.threads, height)
             edges = np.linspace(0, height, n_bands + 1).astype(int)
             if self._pool is None or n_bands == 1:
-                self._render_band(0, 0, height, width, K, cam2world, rgb, depth)
+                drawn = [self._render_band(0, 0, height, width, K, cam2world, rgb, depth)]
             else:
                 futures = [self._pool.submit(self._render_band, b, edges[b], edges[b + 1], width, K,
                                              cam2world, rgb, depth) for b in range(n_bands)]
-                for fut in futures:
-                    fut.result()
+                drawn = [fut.result() for fut in futures]
+            if self.engine == "raster":  # what the culling left to draw (per band, summed)
+                self.clusters_drawn = int(sum(drawn))
         return rgb.reshape(height, width, 3), depth.reshape(height, width)
 
     def close(self) -> None:
