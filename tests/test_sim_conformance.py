@@ -596,10 +596,10 @@ def test_builtin_rasteriser_matches_ray_casting(scene, request):
     rays.close()
 
 
-def test_builtin_auto_engine_follows_triangles_per_pixel(box_room):
+def test_builtin_auto_engine_follows_triangles_per_pixel(box_room, monkeypatch):
     """"auto" rasterises small meshes at any size and large ones at high resolution (where a
-    ray caster's per-pixel cost exceeds the rasteriser's per-triangle cost), and decides at the
-    first render, building only the chosen engine's structure."""
+    ray caster's per-pixel cost exceeds the rasteriser's per-triangle cost), chosen per frame,
+    each engine's structure built when a frame first needs it."""
     from datagen.sim import raycast
     from datagen.sim.render_mesh import load_render_mesh
 
@@ -607,10 +607,22 @@ def test_builtin_auto_engine_follows_triangles_per_pixel(box_room):
     assert raycast.auto_engine(12_000, 64 * 64) == "raster"
     assert raycast.auto_engine(1_000_000, 224 * 224) == rays
     assert raycast.auto_engine(1_000_000, 518 * 392) == "raster"
-    caster = raycast.RayCaster(load_render_mesh(box_room[0].mesh_path))
+    mesh = load_render_mesh(box_room[0].mesh_path)
+    # the box room stands in for a large mesh: rays at 48x48, the rasteriser at 96x96
+    monkeypatch.setattr(raycast, "RASTER_MAX_FACES", 0)
+    monkeypatch.setattr(raycast, "RASTER_FACES_PER_PIXEL", mesh.num_faces / (64 * 64))
+    caster = raycast.RayCaster(mesh)
     assert caster.engine is None and caster._clusters is None
-    caster.render(make_intrinsics(60.0, 60.0, 31.5, 31.5), 64, 64, np.eye(4))
-    assert caster.engine == "raster" and caster._clusters is not None and caster._packets is None
+    pose = look_at([0.3, 1.2, -1.0], [0.0, 1.0, 3.0])
+    _, small = caster.render(make_intrinsics(40.0, 40.0, 23.5, 23.5), 48, 48, pose)
+    assert caster.engine == rays and caster._clusters is None
+    _, large = caster.render(make_intrinsics(80.0, 80.0, 47.5, 47.5), 96, 96, pose)
+    assert caster.engine == "raster" and caster._clusters is not None
+    # the same surfaces: the 48x48 pixel centres are every other 96x96 pixel centre shifted by
+    # half a pixel, so compare the image means of the depth instead
+    assert abs(small.mean() - large.mean()) < 0.02 * large.mean()
+    _, again = caster.render(make_intrinsics(40.0, 40.0, 23.5, 23.5), 48, 48, pose)
+    assert caster.engine == rays and np.array_equal(again, small)
     caster.close()
 
 

@@ -147,19 +147,21 @@ class RayCaster:
     threads: row bands rendered in parallel (1 = the calling thread only).
     mipmaps: pick the texture level from the pixel footprint (False: always full resolution).
     engine: "raster" (z-buffer rasterisation of the same rays, datagen.sim.raster), "packets"
-    (Embree 4 ray packets), "embreex" (single rays) or "auto" (`auto_engine`, chosen at the
-    first render from its resolution: the engines build different structures, so only one is
-    built and later frames keep it).
+    (Embree 4 ray packets), "embreex" (single rays) or "auto" (`auto_engine`, chosen for each
+    frame from its resolution; each engine's structure is built when a frame first needs it).
+    `engine` then names the engine of the last frame.
     """
 
     def __init__(self, mesh: RenderMesh, threads: int = 1, mipmaps: bool = True, engine: str = "auto"):
         if engine not in ("auto", "raster", "packets", "embreex"):
             raise ValueError(f"unknown ray engine '{engine}'; choose auto, raster, packets or embreex")
         self.mesh = mesh
-        self.engine = None if engine == "auto" else engine  # "auto": set by the first render
+        self.requested_engine = engine
+        self.engine = None if engine == "auto" else engine
         self.threads = max(1, int(threads))
         self.mipmaps = bool(mipmaps)
         self._scene = self._geometry = self._packets = self._clusters = None
+        self._built: set[str] = set()
         if self.engine is not None:
             self._build(self.engine)
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
@@ -169,7 +171,9 @@ class RayCaster:
         self.clusters_drawn = 0  # raster engine: clusters not culled in the last frame (a diagnostic)
 
     def _build(self, engine: str) -> None:
-        """The acceleration structure of `engine` for self.mesh."""
+        """The acceleration structure of `engine` for self.mesh (once)."""
+        if engine in self._built:
+            return
         mesh = self.mesh
         if engine == "raster":
             self._clusters = raster.Clusters(mesh)
@@ -182,6 +186,9 @@ class RayCaster:
             # edges (the conformance tests check surface accuracy).
             self._scene = rtcore_scene.EmbreeScene()
             self._geometry = mesh_construction.TriangleMesh(self._scene, mesh.vertices, mesh.faces)
+        self._built.add(engine)
+        if engine != "raster":
+            self._committed = False  # Embree builds its BVH on the first query (see render)
 
     def _band_buffers(self, band: int, rows: int, width: int) -> dict:
         key = (band, rows, width)
@@ -194,13 +201,14 @@ class RayCaster:
             self._buffers[key] = buf
         return buf
 
-    def _render_band(self, band, row0, row1, width, K, cam2world, rgb, depth):
-        """Render rows [row0, row1) into rgb, depth; the raster engine returns the clusters it drew."""
+    def _render_band(self, engine, band, row0, row1, width, K, cam2world, rgb, depth):
+        """Render rows [row0, row1) into rgb, depth with `engine`; the raster engine returns the
+        clusters it drew."""
         buf = self._band_buffers(band, row1 - row0, width)
         dirs = buf["dirs"]
         m = self.mesh
         pixel_angle = 1.0 / np.sqrt(K[0, 0] * K[1, 1]) if self.mipmaps else 0.0
-        if self.engine == "raster":
+        if engine == "raster":
             if "inv_zbuf" not in buf:
                 buf["inv_zbuf"] = np.empty(buf["tfar"].shape[0])
                 buf["cache_tag"] = np.empty(raster.CACHE_SLOTS, np.int64)
@@ -214,7 +222,7 @@ class RayCaster:
                                  m.tex_width, m.tex_height, m.tex_levels, buf["primID"], buf["inv_zbuf"],
                                  buf["cache_tag"], buf["cache_coef"], rgb[row0 * width:row1 * width],
                                  depth[row0 * width:row1 * width])
-        if self._packets is not None:
+        if engine == "packets":
             embree4.trace_camera(self._packets, K, width, row0, row1, cam2world[:3, :3], cam2world[:3, 3], buf)
             hit = buf
         else:
@@ -237,23 +245,26 @@ class RayCaster:
         rgb = np.empty((height * width, 3), np.uint8)
         depth = np.empty(height * width, np.float32)
         with self._lock:  # the ray buffers are reused between calls
-            if self.engine is None:
-                self.engine = auto_engine(self.mesh.num_faces, width * height)
-                log.debug("%d triangles at %dx%d: %s engine", self.mesh.num_faces, width, height, self.engine)
-                self._build(self.engine)
-            if not self._committed:
+            engine = self.requested_engine
+            if engine == "auto":
+                engine = auto_engine(self.mesh.num_faces, width * height)
+                if engine != self.engine:
+                    log.debug("%d triangles at %dx%d: %s engine", self.mesh.num_faces, width, height, engine)
+            self.engine = engine
+            self._build(engine)
+            if not self._committed and engine != "raster":
                 # Embree builds its BVH on the first query; do it once, on one thread.
-                self._render_band(0, 0, 1, width, K, cam2world, rgb, depth)
+                self._render_band(engine, 0, 0, 1, width, K, cam2world, rgb, depth)
                 self._committed = True
             n_bands = min(self.threads, height)
             edges = np.linspace(0, height, n_bands + 1).astype(int)
             if self._pool is None or n_bands == 1:
-                drawn = [self._render_band(0, 0, height, width, K, cam2world, rgb, depth)]
+                drawn = [self._render_band(engine, 0, 0, height, width, K, cam2world, rgb, depth)]
             else:
-                futures = [self._pool.submit(self._render_band, b, edges[b], edges[b + 1], width, K,
+                futures = [self._pool.submit(self._render_band, engine, b, edges[b], edges[b + 1], width, K,
                                              cam2world, rgb, depth) for b in range(n_bands)]
                 drawn = [fut.result() for fut in futures]
-            if self.engine == "raster":  # what the culling left to draw (per band, summed)
+            if engine == "raster":  # what the culling left to draw (per band, summed)
                 self.clusters_drawn = int(sum(drawn))
         return rgb.reshape(height, width, 3), depth.reshape(height, width)
 
@@ -267,3 +278,5 @@ class RayCaster:
             self._packets = None
         self._scene = None
         self._geometry = None
+        self._clusters = None
+        self._built.clear()
