@@ -183,6 +183,18 @@ def two_rooms(tmp_path_factory):
     return SceneDescription(scene_id="test-two-rooms", mesh_path=path), scene.to_geometry()
 
 
+@pytest.fixture(params=["coefficients", "per_pixel"])
+def raster_shading(request, monkeypatch):
+    """The rasteriser's two ways to shade (datagen.sim.raster.render's per_pixel): per-triangle
+    coefficients (meshes up to RASTER_MAX_FACES) or per-pixel barycentrics (larger ones); a
+    limit of 0 sends the small test meshes down the second."""
+    from datagen.sim import raycast
+
+    if request.param == "per_pixel":
+        monkeypatch.setattr(raycast, "RASTER_MAX_FACES", 0)
+    return request.param
+
+
 _SIMS: dict = {}
 
 
@@ -416,7 +428,7 @@ def test_builtin_rejects_bad_camera(box_room):
         sim.render(make_intrinsics(10, 10, 5, 5), 10, 10, np.diag([1.0, 2.0, 1.0, 1.0]))
 
 
-def test_builtin_untextured_materials(tmp_path):
+def test_builtin_untextured_materials(tmp_path, raster_shading):
     """Base-colour-only and vertex-coloured parts render their own colours."""
     a = trimesh.creation.box((1, 1, 0.1))
     a.apply_translation([-0.6, 0, 2])
@@ -572,7 +584,7 @@ def test_builtin_mipmaps_filter_distant_texture(tmp_path):
 
 
 @pytest.mark.parametrize("scene", ["box_room", "two_rooms", "platform_room"])
-def test_builtin_rasteriser_matches_ray_casting(scene, request):
+def test_builtin_rasteriser_matches_ray_casting(scene, request, raster_shading):
     """The z-buffer rasteriser (the builtin default for small meshes) finds the surfaces Embree's
     rays find: the same depth to float32 rounding and the same colours, except where a pixel
     centre lies on an edge between two triangles; cameras inside the rooms, so triangles reach
@@ -675,7 +687,7 @@ def test_builtin_bilinear_lookup_matches_float_reference():
     assert np.mean(errors) < 1.5
 
 
-def test_builtin_texture_times_vertex_colour(tmp_path):
+def test_builtin_texture_times_vertex_colour(tmp_path, raster_shading):
     """A textured primitive with glTF COLOR_0 (how baked lighting is stored) renders texture x
     colour / 255, by both engines: half-dark on one side, full on the other."""
     from datagen.sim.raycast import RayCaster
@@ -758,7 +770,7 @@ def test_builtin_rasteriser_culls_clusters_exactly(box_room, two_rooms, tmp_path
     assert max(hidden) > 0.2  # and occlusion culling
 
 
-def test_builtin_occlusion_culling_keeps_what_is_in_front(tmp_path):
+def test_builtin_occlusion_culling_keeps_what_is_in_front(tmp_path, raster_shading):
     """Depth complexity the room scenes lack: a ground plane of two big triangles (one cluster,
     nearest corner under the camera, so drawn first and covering every tile of the view) with
     spheres standing on it, one behind the other, and a rug lying on it. The front sphere's and

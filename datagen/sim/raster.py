@@ -164,6 +164,9 @@ class Clusters:
         self.vertex_colors = np.ascontiguousarray(mesh.vertex_colors[vertex_id])
         self.face_colors = np.ascontiguousarray(mesh.face_colors[self.order])
         self.face_attr = np.ascontiguousarray(mesh.face_attr[self.order])
+        # world-frame geometric normals, for the mip level (any length, as Embree's Ng)
+        t32 = vertices[faces[self.order]]
+        self.face_normals = np.cross(t32[:, 1] - t32[:, 0], t32[:, 2] - t32[:, 0]).astype(np.float32)
 
 
 def _morton3(cells: np.ndarray) -> np.ndarray:
@@ -294,17 +297,17 @@ def render(cluster_start, cluster_bounds, vertex_start, local_vertices, local_co
            vertex_colors, face_colors, face_attr, rot, origin, fx, fy, cx, cy, skew,
            width, row0, row1, pixel_angle, material_kind,
            material_texture, material_factor, tex_texels, tex_offset, tex_width, tex_height, tex_levels,
-           prim, inv_zbuf, cache_tag, cache_coef, rgb_out, depth_out):
+           face_normals, per_pixel, prim, inv_zbuf, bary1, bary2, cache_tag, cache_coef, rgb_out, depth_out):
     """RGB and z-depth of pixel rows [row0, row1) (pixel (u, v) at index (v - row0) * width + u
     of rgb_out (n, 3) uint8 and depth_out (n,) float32; misses black with depth 0): the nearest
     triangle of each pixel ray by a z-buffer (see the module docstring), then shaded as the ray
     caster shades a hit (datagen.sim.raycast._shade, datagen.sim.shading).
 
     rot, origin: cam2world rotation and camera centre; the mesh as `Clusters` holds it (world
-    frame, triangles numbered j in cluster order). Scratch buffers, reused between frames: prim
-    (n,) int32 (the nearest triangle j), inv_zbuf (n,) float64 (its 1 / z), cache_tag
-    (CACHE_SLOTS,) int64 and cache_coef (CACHE_SLOTS, N_COEF) float64. Returns the number of
-    clusters drawn (not culled)."""
+    frame, triangles numbered j in cluster order; face_normals (F, 3) their world-frame normals).
+    Scratch buffers, reused between frames: prim (n,) int32 (the nearest triangle j), inv_zbuf
+    (n,) float64 (its 1 / z), and those of the shading (per_pixel: `_shade_barycentric`'s, else
+    `_shade_coefficients`'). Returns the number of clusters drawn (not culled)."""
     n_pix = (row1 - row0) * width
     # 1 / z of the nearest hit so far (0 = none): the depth test needs no division per pixel
     for i in range(n_pix):
@@ -421,7 +424,21 @@ def render(cluster_start, cluster_bounds, vertex_start, local_vertices, local_co
                     u_first += 1
                 u_last = min(box[1], int(hi + SLACK))
                 base = (v - row0) * width
-                # the exact test decides
+                # the exact test decides; selects instead of branches, so the row compiles to
+                # vector code (two copies: with and without the barycentrics kept)
+                if per_pixel:
+                    for u in range(u_first, u_last + 1):
+                        e0 = A0 * u + r0
+                        e1 = A1 * u + r1
+                        e2 = A2 * u + r2
+                        inv_z = (e0 + e1 + e2) * inv_det
+                        i = base + u
+                        hit = (e0 >= 0.0) & (e1 >= 0.0) & (e2 >= 0.0) & (inv_z > inv_zbuf[i])
+                        inv_zbuf[i] = inv_z if hit else inv_zbuf[i]
+                        prim[i] = j if hit else prim[i]
+                        bary1[i] = e1 * inv_det if hit else bary1[i]
+                        bary2[i] = e2 * inv_det if hit else bary2[i]
+                    continue
                 for u in range(u_first, u_last + 1):
                     e0 = A0 * u + r0
                     e1 = A1 * u + r1
@@ -430,9 +447,22 @@ def render(cluster_start, cluster_bounds, vertex_start, local_vertices, local_co
                     inv_z = (e0 + e1 + e2) * inv_det
                     i = base + u
                     hit = (e0 >= 0.0) & (e1 >= 0.0) & (e2 >= 0.0) & (inv_z > inv_zbuf[i])
-                    # selects instead of a branch: the row loop compiles to vector code
                     inv_zbuf[i] = inv_z if hit else inv_zbuf[i]
                     prim[i] = j if hit else prim[i]
+    if per_pixel:
+        _shade_barycentric(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pixel_angle, local_vertices, corner_vertices, vertex_colors, face_colors, face_attr, material_kind, material_texture, material_factor, tex_texels, tex_offset, tex_width, tex_height, tex_levels, prim, rgb_out, depth_out, face_normals, inv_zbuf, bary1, bary2)
+    else:
+        _shade_coefficients(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pixel_angle, local_vertices, corner_vertices, vertex_colors, face_colors, face_attr, material_kind, material_texture, material_factor, tex_texels, tex_offset, tex_width, tex_height, tex_levels, prim, rgb_out, depth_out, cache_tag, cache_coef)
+    return n_drawn
+
+
+@numba.njit(nogil=True, cache=True)
+def _shade_coefficients(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pixel_angle, local_vertices, corner_vertices, vertex_colors, face_colors, face_attr, material_kind, material_texture, material_factor, tex_texels, tex_offset, tex_width, tex_height, tex_levels, prim, rgb_out, depth_out, cache_tag, cache_coef):
+    """Shade rows [row0, row1) (see `render`) from the nearest triangle prim[i] of each pixel:
+    its shading coefficients (the cache's columns above) computed once, when the pass first meets
+    it, into cache_tag (CACHE_SLOTS,) int64 / cache_coef (CACHE_SLOTS, N_COEF) float64, then a
+    few multiply-adds per pixel. Best where triangles cover many pixels."""
+    inv_fx = 1.0 / fx
     for k in range(cache_tag.shape[0]):
         cache_tag[k] = -1
     slot_mask = cache_tag.shape[0] - 1  # a power of two
@@ -501,7 +531,98 @@ def render(cluster_start, cluster_bounds, vertex_start, local_vertices, local_co
             rgb_out[i, 0] = to_byte(r * cr)
             rgb_out[i, 1] = to_byte(g * cg)
             rgb_out[i, 2] = to_byte(b * cb)
-    return n_drawn
+
+
+@numba.njit(nogil=True, cache=True)
+def _shade_barycentric(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pixel_angle, local_vertices, corner_vertices, vertex_colors, face_colors, face_attr, material_kind, material_texture, material_factor, tex_texels, tex_offset, tex_width, tex_height, tex_levels, prim, rgb_out, depth_out, face_normals, inv_zbuf, bary1, bary2):
+    """Shade rows [row0, row1) (see `render`) from each pixel's barycentrics: bary1, bary2 (n,)
+    float32, those of corners 1 and 2 times 1 / z, as the z-buffer pass left them for the nearest
+    triangle prim[i] at 1 / z = inv_zbuf[i]; face_normals (F, 3) for the mip level. Best where
+    most visible triangles cover a pixel or two (scanned meshes): shading coefficients would then
+    cost more than they save."""
+    # pixel i sees triangle j = prim[i] at z = 1 / inv_zbuf[i], with barycentrics
+    # (e0, e1, e2) / (e0 + e1 + e2) = (1 - b1 - b2, b1, b2); what the triangle contributes is read
+    # into locals when j changes along the row. Written out here rather than through a per-hit
+    # helper shared with the ray caster: numba compiled that 2.7x slower.
+    inv_fx = 1.0 / fx
+    inv_fy = 1.0 / fy
+    for v in range(row0, row1):
+        y = (v - cy) * inv_fy
+        prev = -1
+        kind = t = top = 0
+        fr = fg = fb = tu0 = tu1 = tu2 = tv0 = tv1 = tv2 = mip = nx = ny = nz = nn = 0.0
+        c00 = c01 = c02 = c10 = c11 = c12 = c20 = c21 = c22 = 0.0
+        for u in range(width):
+            i = (v - row0) * width + u
+            j = prim[i]
+            if j < 0:
+                depth_out[i] = 0.0
+                rgb_out[i, 0] = 0
+                rgb_out[i, 1] = 0
+                rgb_out[i, 2] = 0
+                continue
+            if j != prev:
+                prev = j
+                m = int(face_attr[j, 7])
+                kind = material_kind[m]
+                if kind == 0:  # KIND_FACE_COLOR
+                    fr, fg, fb = face_colors[j, 0], face_colors[j, 1], face_colors[j, 2]
+                else:
+                    # the multiplier: the material factor (texture), and / or the corner colours
+                    fr, fg, fb = material_factor[m, 0], material_factor[m, 1], material_factor[m, 2]
+                    if kind == 2:
+                        fr = fg = fb = 1.0
+                    if kind == 2 or kind == 3:
+                        i0, i1, i2 = corner_vertices[j, 0], corner_vertices[j, 1], corner_vertices[j, 2]
+                        scale = 1.0 if kind == 2 else 1.0 / 255.0
+                        c00, c01, c02 = vertex_colors[i0, 0] * scale, vertex_colors[i0, 1] * scale, vertex_colors[i0, 2] * scale
+                        c10, c11, c12 = vertex_colors[i1, 0] * scale, vertex_colors[i1, 1] * scale, vertex_colors[i1, 2] * scale
+                        c20, c21, c22 = vertex_colors[i2, 0] * scale, vertex_colors[i2, 1] * scale, vertex_colors[i2, 2] * scale
+                    if kind == 1 or kind == 3:  # KIND_TEXTURE, KIND_TEXTURE_VERTEX_COLOR
+                        t = material_texture[m]
+                        top = tex_levels[t] - 1
+                        tu0, tv0 = face_attr[j, 0], face_attr[j, 1]
+                        tu1, tv1 = face_attr[j, 2], face_attr[j, 3]
+                        tu2, tv2 = face_attr[j, 4], face_attr[j, 5]
+                        mip = pixel_angle * face_attr[j, 6]  # footprint in texels per metre of depth
+                        nx, ny, nz = face_normals[j, 0], face_normals[j, 1], face_normals[j, 2]
+                        nn = nx * nx + ny * ny + nz * nz
+            z = 1.0 / inv_zbuf[i]
+            depth_out[i] = z
+            if kind == 0:
+                rgb_out[i, 0] = fr
+                rgb_out[i, 1] = fg
+                rgb_out[i, 2] = fb
+                continue
+            b1 = bary1[i] * z
+            b2 = bary2[i] * z
+            b0 = 1.0 - b1 - b2
+            r, g, b = fr, fg, fb
+            if kind == 2 or kind == 3:
+                r *= b0 * c00 + b1 * c10 + b2 * c20
+                g *= b0 * c01 + b1 * c11 + b2 * c21
+                b *= b0 * c02 + b1 * c12 + b2 * c22
+            if kind == 1 or kind == 3:
+                lvl = 0
+                if pixel_angle > 0.0:  # as datagen.sim.raycast._shade, the ray (x, y, 1) in the world frame
+                    x = (u - cx - skew * y) * inv_fx
+                    dx = rot[0, 0] * x + rot[0, 1] * y + rot[0, 2]
+                    dy = rot[1, 0] * x + rot[1, 1] * y + rot[1, 2]
+                    dz = rot[2, 0] * x + rot[2, 1] * y + rot[2, 2]
+                    dn = dx * nx + dy * ny + dz * nz
+                    dd_nn = (dx * dx + dy * dy + dz * dz) * nn
+                    if dd_nn <= 0.0:  # degenerate triangle: no incidence angle, take a facing one
+                        dn = dd_nn = 1.0
+                    fp = z * mip
+                    lvl = footprint_mip_level(fp * fp * fp * fp, dd_nn, dn * dn, top)
+                tr, tg, tb = sample_bilinear(tex_texels, tex_offset[t, lvl], tex_width[t, lvl], tex_height[t, lvl],
+                                             b0 * tu0 + b1 * tu1 + b2 * tu2, b0 * tv0 + b1 * tv1 + b2 * tv2)
+                r *= tr
+                g *= tg
+                b *= tb
+            rgb_out[i, 0] = to_byte(r)
+            rgb_out[i, 1] = to_byte(g)
+            rgb_out[i, 2] = to_byte(b)
 
 
 @numba.njit(nogil=True, cache=True)

@@ -12,9 +12,9 @@ Why this design (see reference/RENDERING.md, measured on the 2-core target machi
   BLAS call wakes OpenBLAS worker threads that then spin on the other core.
 - Camera rays are coherent: on large meshes they are traced in 4x2-pixel packets through
   Embree 4's C API (datagen.sim.embree4, ~1.5x faster than single rays); embreex's single-ray
-  `run` is the fallback. Meshes up to RASTER_MAX_FACES triangles (procedural scenes) are
-  rasterised instead (datagen.sim.raster: the same rays and depths from a z-buffer with
-  frustum culling and the shading fused in, 1.2-2x faster there than the packets).
+  `run` is the fallback. Most frames are rasterised instead (datagen.sim.raster: the same rays
+  and depths from a z-buffer with frustum and occlusion culling and the shading fused in):
+  procedural scenes always, large meshes at high resolution (`auto_engine`).
 - Threads split the image into row bands (both Embree and the kernels drop the GIL). For the
   highest throughput run one single-threaded renderer per process instead.
 """
@@ -126,12 +126,13 @@ assert (KIND_TEXTURE, KIND_VERTEX_COLOR, KIND_TEXTURE_VERTEX_COLOR) == (1, 2, 3)
 # culls the clusters outside the view frustum and those hidden behind nearer ones) plus a little
 # per pixel; a ray caster's with the pixel count times a BVH traversal that hardly shrinks with
 # the mesh. So the rasteriser wins on small meshes at any resolution and on large meshes at high
-# resolution. Measured on one core (benchmarks/render.py scenes, this machine): on the 1 M-triangle
-# dense mesh the packets take ~0.5 us per pixel, the rasteriser ~37 ms + 0.15 us per pixel (so
-# 1.5x slower at 224x224 and 1.4x faster at 518x392); on procedural scenes (<= 12 k triangles) the
-# rasteriser is the faster at every size.
-RASTER_MAX_FACES = 100_000  # rasterise meshes up to this many triangles at any resolution
-RASTER_FACES_PER_PIXEL = 9  # and larger ones up to this many triangles per pixel of the frame
+# resolution. Measured on one core (the 1 M-triangle dense mesh of benchmarks/render.py, 20
+# poses, this machine): ray packets ~0.5 us per pixel; the rasteriser ~23 ms + 0.1 us per pixel
+# (28 vs 29 ms at 224x224, 43 vs 85 ms at 518x392): the crossover near 17 triangles per pixel.
+# On procedural scenes (<= 12 k triangles) the rasteriser is the faster at every size.
+RASTER_MAX_FACES = 100_000  # rasterise meshes up to this many triangles at any resolution (larger
+# ones are shaded from per-pixel barycentrics: datagen.sim.raster.render's per_pixel)
+RASTER_FACES_PER_PIXEL = 16  # and larger ones up to this many triangles per pixel of the frame
 
 
 def auto_engine(num_faces: int, pixels: int) -> str:
@@ -213,15 +214,17 @@ class RayCaster:
                 buf["inv_zbuf"] = np.empty(buf["tfar"].shape[0])
                 buf["cache_tag"] = np.empty(raster.CACHE_SLOTS, np.int64)
                 buf["cache_coef"] = np.empty((raster.CACHE_SLOTS, raster.N_COEF))
+            # large (scanned) meshes: triangles of a pixel or two, shaded from barycentrics
+            per_pixel = m.num_faces > RASTER_MAX_FACES
             cl = self._clusters
             return raster.render(cl.start, cl.bounds, cl.vertex_start, cl.local_vertices, cl.local_corners,
                                  cl.corner_vertices, cl.vertex_colors, cl.face_colors, cl.face_attr,
                                  np.ascontiguousarray(cam2world[:3, :3]), np.ascontiguousarray(cam2world[:3, 3]),
                                  K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1], width, row0, row1, pixel_angle,
                                  m.material_kind, m.material_texture, m.material_factor, m.tex_texels, m.tex_offset,
-                                 m.tex_width, m.tex_height, m.tex_levels, buf["primID"], buf["inv_zbuf"],
-                                 buf["cache_tag"], buf["cache_coef"], rgb[row0 * width:row1 * width],
-                                 depth[row0 * width:row1 * width])
+                                 m.tex_width, m.tex_height, m.tex_levels, cl.face_normals, per_pixel,
+                                 buf["primID"], buf["inv_zbuf"], buf["u"], buf["v"], buf["cache_tag"],
+                                 buf["cache_coef"], rgb[row0 * width:row1 * width], depth[row0 * width:row1 * width])
         if engine == "packets":
             embree4.trace_camera(self._packets, K, width, row0, row1, cam2world[:3, :3], cam2world[:3, 3], buf)
             hit = buf
