@@ -450,14 +450,23 @@ def render(cluster_start, cluster_bounds, vertex_start, local_vertices, local_co
                     inv_zbuf[i] = inv_z if hit else inv_zbuf[i]
                     prim[i] = j if hit else prim[i]
     if per_pixel:
-        _shade_barycentric(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pixel_angle, local_vertices, corner_vertices, vertex_colors, face_colors, face_attr, material_kind, material_texture, material_factor, tex_texels, tex_offset, tex_width, tex_height, tex_levels, prim, rgb_out, depth_out, face_normals, inv_zbuf, bary1, bary2)
+        _shade_barycentric(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pixel_angle, local_vertices,
+                           corner_vertices, vertex_colors, face_colors, face_attr, material_kind,
+                           material_texture, material_factor, tex_texels, tex_offset, tex_width, tex_height,
+                           tex_levels, prim, rgb_out, depth_out, face_normals, inv_zbuf, bary1, bary2)
     else:
-        _shade_coefficients(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pixel_angle, local_vertices, corner_vertices, vertex_colors, face_colors, face_attr, material_kind, material_texture, material_factor, tex_texels, tex_offset, tex_width, tex_height, tex_levels, prim, rgb_out, depth_out, cache_tag, cache_coef)
+        _shade_coefficients(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pixel_angle, local_vertices,
+                            corner_vertices, vertex_colors, face_colors, face_attr, material_kind,
+                            material_texture, material_factor, tex_texels, tex_offset, tex_width, tex_height,
+                            tex_levels, prim, rgb_out, depth_out, cache_tag, cache_coef)
     return n_drawn
 
 
 @numba.njit(nogil=True, cache=True)
-def _shade_coefficients(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pixel_angle, local_vertices, corner_vertices, vertex_colors, face_colors, face_attr, material_kind, material_texture, material_factor, tex_texels, tex_offset, tex_width, tex_height, tex_levels, prim, rgb_out, depth_out, cache_tag, cache_coef):
+def _shade_coefficients(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pixel_angle, local_vertices,
+                        corner_vertices, vertex_colors, face_colors, face_attr, material_kind,
+                        material_texture, material_factor, tex_texels, tex_offset, tex_width, tex_height,
+                        tex_levels, prim, rgb_out, depth_out, cache_tag, cache_coef):
     """Shade rows [row0, row1) (see `render`) from the nearest triangle prim[i] of each pixel:
     its shading coefficients (the cache's columns above) computed once, when the pass first meets
     it, into cache_tag (CACHE_SLOTS,) int64 / cache_coef (CACHE_SLOTS, N_COEF) float64, then a
@@ -534,7 +543,10 @@ def _shade_coefficients(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pi
 
 
 @numba.njit(nogil=True, cache=True)
-def _shade_barycentric(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pixel_angle, local_vertices, corner_vertices, vertex_colors, face_colors, face_attr, material_kind, material_texture, material_factor, tex_texels, tex_offset, tex_width, tex_height, tex_levels, prim, rgb_out, depth_out, face_normals, inv_zbuf, bary1, bary2):
+def _shade_barycentric(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pixel_angle, local_vertices,
+                       corner_vertices, vertex_colors, face_colors, face_attr, material_kind,
+                       material_texture, material_factor, tex_texels, tex_offset, tex_width, tex_height,
+                       tex_levels, prim, rgb_out, depth_out, face_normals, inv_zbuf, bary1, bary2):
     """Shade rows [row0, row1) (see `render`) from each pixel's barycentrics: bary1, bary2 (n,)
     float32, those of corners 1 and 2 times 1 / z, as the z-buffer pass left them for the nearest
     triangle prim[i] at 1 / z = inv_zbuf[i]; face_normals (F, 3) for the mip level. Best where
@@ -575,9 +587,15 @@ def _shade_barycentric(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pix
                     if kind == 2 or kind == 3:
                         i0, i1, i2 = corner_vertices[j, 0], corner_vertices[j, 1], corner_vertices[j, 2]
                         scale = 1.0 if kind == 2 else 1.0 / 255.0
-                        c00, c01, c02 = vertex_colors[i0, 0] * scale, vertex_colors[i0, 1] * scale, vertex_colors[i0, 2] * scale
-                        c10, c11, c12 = vertex_colors[i1, 0] * scale, vertex_colors[i1, 1] * scale, vertex_colors[i1, 2] * scale
-                        c20, c21, c22 = vertex_colors[i2, 0] * scale, vertex_colors[i2, 1] * scale, vertex_colors[i2, 2] * scale
+                        c00 = vertex_colors[i0, 0] * scale
+                        c01 = vertex_colors[i0, 1] * scale
+                        c02 = vertex_colors[i0, 2] * scale
+                        c10 = vertex_colors[i1, 0] * scale
+                        c11 = vertex_colors[i1, 1] * scale
+                        c12 = vertex_colors[i1, 2] * scale
+                        c20 = vertex_colors[i2, 0] * scale
+                        c21 = vertex_colors[i2, 1] * scale
+                        c22 = vertex_colors[i2, 2] * scale
                     if kind == 1 or kind == 3:  # KIND_TEXTURE, KIND_TEXTURE_VERTEX_COLOR
                         t = material_texture[m]
                         top = tex_levels[t] - 1
