@@ -130,10 +130,10 @@ class Clusters:
     Each cluster also has its own copy of its vertices (a meshlet): local_vertices[
     vertex_start[c]:vertex_start[c + 1]] (float32, world frame), and the triangle at order[j]
     has corners local_corners[j] (uint8) in that list, rows corner_vertices[j] of local_vertices
-    (vertex_colors is indexed alike; face_colors and face_attr by j). A frame then reads each cluster's data
-    in one sequential sweep and moves each vertex into the camera frame once (a vertex of a
-    mesh of small triangles is shared by about six), instead of three scattered reads through
-    `faces` per triangle."""
+    (vertex_colors is indexed alike; face_colors, face_attr and face_normals by j). A frame then
+    reads each cluster's data in one sequential sweep and moves each vertex into the camera frame
+    once (a vertex of a mesh of small triangles is shared by about six), instead of three
+    scattered reads through `faces` per triangle."""
 
     def __init__(self, mesh: RenderMesh, size: int = CLUSTER_SIZE):
         if 3 * size > 256:
@@ -240,9 +240,9 @@ OCCLUSION_MARGIN = 1e-6
 @numba.njit(nogil=True, cache=True)
 def _cluster_rect(bounds, c, rot, origin, fx, fy, cx, cy, skew, width, row0, row1, rects, k_out):
     """The nearest camera z of box bounds[c] (at a corner: z is affine), and when that is
-    >= NEAR the pixel rectangle rects[k_out] = (u0, u1, v0, v1) holding every pixel centre a point of
-    the box can project to (the box of its eight projected corners, one pixel of slack, clipped
-    to the band; empty when u0 > u1 or v0 > v1). Below NEAR, rect is the whole band."""
+    >= NEAR the pixel rectangle rects[k_out] = (u0, u1, v0, v1) holding every pixel centre a
+    point of the box can project to (the box of its eight projected corners, one pixel of slack,
+    clipped to the band; empty when u0 > u1 or v0 > v1). Below NEAR, the whole band."""
     zmin = np.inf
     umin = vmin = np.inf
     umax = vmax = -np.inf
@@ -274,8 +274,9 @@ def _cluster_rect(bounds, c, rot, origin, fx, fy, cx, cy, skew, width, row0, row
 
 @numba.njit(nogil=True, cache=True)
 def _hidden(u0, u1, v0, v1, limit, inv_zbuf, tile_min, tile_dirty, n_tiles_u, width, row0, row1):
-    """True when every pixel of [u0, u1] x [v0, v1] (band rows) already holds a hit with 1 / z > limit: the
-    tiles' minimum of inv_zbuf, recomputed for a tile drawn into since it was last read."""
+    """True when every pixel of [u0, u1] x [v0, v1] (band rows) already holds a hit with
+    1 / z > limit: the tiles' minimum of inv_zbuf, recomputed for a tile drawn into since it was
+    last read."""
     for ty in range((v0 - row0) // TILE, (v1 - row0) // TILE + 1):
         for tx in range(u0 // TILE, u1 // TILE + 1):
             t = ty * n_tiles_u + tx
@@ -450,10 +451,10 @@ def render(cluster_start, cluster_bounds, vertex_start, local_vertices, local_co
                     inv_zbuf[i] = inv_z if hit else inv_zbuf[i]
                     prim[i] = j if hit else prim[i]
     if per_pixel:
-        _shade_barycentric(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pixel_angle, local_vertices,
-                           corner_vertices, vertex_colors, face_colors, face_attr, material_kind,
-                           material_texture, material_factor, tex_texels, tex_offset, tex_width, tex_height,
-                           tex_levels, prim, rgb_out, depth_out, face_normals, inv_zbuf, bary1, bary2)
+        _shade_barycentric(row0, row1, width, fx, fy, cx, cy, skew, rot, pixel_angle, corner_vertices,
+                           vertex_colors, face_colors, face_attr, material_kind, material_texture, material_factor,
+                           tex_texels, tex_offset, tex_width, tex_height, tex_levels, prim, rgb_out, depth_out,
+                           face_normals, inv_zbuf, bary1, bary2)
     else:
         _shade_coefficients(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pixel_angle, local_vertices,
                             corner_vertices, vertex_colors, face_colors, face_attr, material_kind,
@@ -543,10 +544,10 @@ def _shade_coefficients(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pi
 
 
 @numba.njit(nogil=True, cache=True)
-def _shade_barycentric(row0, row1, width, fx, fy, cx, cy, skew, rot, origin, pixel_angle, local_vertices,
-                       corner_vertices, vertex_colors, face_colors, face_attr, material_kind,
-                       material_texture, material_factor, tex_texels, tex_offset, tex_width, tex_height,
-                       tex_levels, prim, rgb_out, depth_out, face_normals, inv_zbuf, bary1, bary2):
+def _shade_barycentric(row0, row1, width, fx, fy, cx, cy, skew, rot, pixel_angle, corner_vertices, vertex_colors,
+                       face_colors, face_attr, material_kind, material_texture, material_factor, tex_texels,
+                       tex_offset, tex_width, tex_height, tex_levels, prim, rgb_out, depth_out, face_normals,
+                       inv_zbuf, bary1, bary2):
     """Shade rows [row0, row1) (see `render`) from each pixel's barycentrics: bary1, bary2 (n,)
     float32, those of corners 1 and 2 times 1 / z, as the z-buffer pass left them for the nearest
     triangle prim[i] at 1 / z = inv_zbuf[i]; face_normals (F, 3) for the mip level. Best where
@@ -649,8 +650,8 @@ def _face_coefficients(f, vertices, faces, vertex_colors, face_attr, rot, origin
     """coef[slot] (N_COEF values) of triangle f (corners faces[f] of vertices and vertex_colors)
     for the shading pass: an attribute with corner values x0, x1, x2 is
     (x0 e0 + x1 e1 + x2 e2) / (e0 + e1 + e2) at a pixel, its numerator affine like each e (the
-    same e as the z-buffer pass computes). Scalars and 2-D indexing only: a row view of an array
-    costs two atomic reference-count updates."""
+    same e as the z-buffer pass computes). Scalars and 2-D indexing only: through row views of
+    the arrays (the earlier form) a call measured about 1.5x slower."""
     ax, ay, az = _camera_point(vertices, faces[f, 0], rot, origin)
     bx, by, bz = _camera_point(vertices, faces[f, 1], rot, origin)
     qx, qy, qz = _camera_point(vertices, faces[f, 2], rot, origin)
