@@ -583,6 +583,22 @@ def test_builtin_mipmaps_filter_distant_texture(tmp_path):
     assert aliased.astype(float).std() > 25 and np.ptp(aliased) > 150  # moire between black and white
 
 
+def _same_depth(depth, reference):
+    """Pixels whose depth equals the reference's to float32 rounding (relative 1e-5, at least 1e-5 m)."""
+    return np.abs(depth - reference) <= 1e-5 * np.maximum(reference, 1.0)
+
+
+def _assert_renders_agree(rgb, depth, rgb_ref, depth_ref, min_same, hit_masks=True):
+    """Two engines' renders of one view: the same depth on more than min_same of the pixels (the
+    rest lie on edges between triangles), the same hit masks (unless hit_masks is False) and,
+    where the depth agrees, colours equal on average to within half a level."""
+    same = _same_depth(depth, depth_ref)
+    assert same.mean() > min_same
+    if hit_masks:
+        assert ((depth > 0) == (depth_ref > 0)).mean() > 0.999
+    assert np.abs(rgb.astype(int) - rgb_ref.astype(int))[same].mean() < 0.5
+
+
 @pytest.mark.parametrize("scene", ["box_room", "two_rooms", "platform_room"])
 def test_builtin_rasteriser_matches_ray_casting(scene, request, raster_shading):
     """The z-buffer rasteriser (the builtin default for small meshes) finds the surfaces Embree's
@@ -600,10 +616,7 @@ def test_builtin_rasteriser_matches_ray_casting(scene, request, raster_shading):
     for cam2world in poses:
         rgb_r, depth_r = raster.render(K, 161, 121, cam2world)
         rgb_e, depth_e = rays.render(K, 161, 121, cam2world)
-        same = np.abs(depth_r - depth_e) <= 1e-5 * np.maximum(depth_e, 1.0)
-        assert same.mean() > 0.999
-        assert ((depth_r > 0) == (depth_e > 0)).mean() > 0.999
-        assert np.abs(rgb_r.astype(int) - rgb_e.astype(int))[same].mean() < 0.5
+        _assert_renders_agree(rgb_r, depth_r, rgb_e, depth_e, min_same=0.999)
     raster.close()
     rays.close()
 
@@ -653,9 +666,7 @@ def test_builtin_ray_engines_agree(box_room):
     for cam2world in _random_room_poses(3, np.random.default_rng(7)):
         rgb_p, depth_p = packets.render(K, 161, 121, cam2world)  # odd sizes: partial packets
         rgb_s, depth_s = single.render(K, 161, 121, cam2world)
-        same = np.abs(depth_p - depth_s) <= 1e-5 * np.maximum(depth_s, 1.0)
-        assert same.mean() > 0.999
-        assert np.abs(rgb_p.astype(int) - rgb_s.astype(int))[same].mean() < 0.5
+        _assert_renders_agree(rgb_p, depth_p, rgb_s, depth_s, min_same=0.999, hit_masks=False)
     packets.close()
     single.close()
 
@@ -753,10 +764,7 @@ def test_builtin_rasteriser_culls_clusters_exactly(box_room, two_rooms, tmp_path
         for cam2world in poses:
             rgb_r, depth_r = rast.render(K, 161, 121, cam2world)
             rgb_e, depth_e = rays.render(K, 161, 121, cam2world)
-            same = np.abs(depth_r - depth_e) <= 1e-5 * np.maximum(depth_e, 1.0)
-            assert same.mean() > 0.995
-            assert ((depth_r > 0) == (depth_e > 0)).mean() > 0.999
-            assert np.abs(rgb_r.astype(int) - rgb_e.astype(int))[same].mean() < 0.5
+            _assert_renders_agree(rgb_r, depth_r, rgb_e, depth_e, min_same=0.995)
             cl = rast._clusters
             outside = np.array([raster._outside_frustum(cl.bounds, c, np.ascontiguousarray(cam2world[:3, :3]),
                                                         np.ascontiguousarray(cam2world[:3, 3]), 150.0, 140.0, 80.3,
@@ -805,8 +813,7 @@ def test_builtin_occlusion_culling_keeps_what_is_in_front(tmp_path, raster_shadi
     rgb_r, depth_r = rast.render(K, 128, 96, cam2world)
     rgb_e, depth_e = rays.render(K, 128, 96, cam2world)
     assert (depth_e > 0).all()  # every tile is covered by the ground
-    same = np.abs(depth_r - depth_e) <= 1e-5 * np.maximum(depth_e, 1.0)
-    assert same.mean() > 0.995
+    assert _same_depth(depth_r, depth_e).mean() > 0.995
     red = (rgb_e[..., 0] > 150) & (rgb_e[..., 1] < 100)
     assert red.mean() > 0.05 and (rgb_r[red] == rgb_e[red]).all()  # the front sphere is drawn
     yellow = (rgb_e[..., 0] > 150) & (rgb_e[..., 1] > 150)
