@@ -1,5 +1,6 @@
 """Camera checks shared by the simulator backends, the mapping of an OpenCV pinhole onto
-habitat-sim's centred, square-pixel camera, and `look_at` (a cam2world from eye and target). Pure numpy (and slamformer.core); imports no backend.
+habitat-sim's centred, square-pixel camera, and `look_at` (a cam2world from eye and target).
+Pure numpy (and slamformer.core); imports no backend.
 """
 from __future__ import annotations
 
