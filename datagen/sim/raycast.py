@@ -126,10 +126,10 @@ assert (KIND_TEXTURE, KIND_VERTEX_COLOR, KIND_TEXTURE_VERTEX_COLOR) == (1, 2, 3)
 # culls the clusters outside the view frustum and those hidden behind nearer ones) plus a little
 # per pixel; a ray caster's with the pixel count times a BVH traversal that hardly shrinks with
 # the mesh. So the rasteriser wins on small meshes at any resolution and on large meshes at high
-# resolution. Measured on one core (the 1 M-triangle dense mesh of benchmarks/render.py, 20
-# poses, this machine): ray packets ~0.5 us per pixel; the rasteriser ~23 ms + 0.1 us per pixel
-# (28 vs 29 ms at 224x224, 43 vs 85 ms at 518x392): the crossover near 17 triangles per pixel.
-# On procedural scenes (<= 12 k triangles) the rasteriser is the faster at every size.
+# resolution. benchmarks/render_engines.py (one core, this machine): on the 1 M-triangle dense mesh
+# the packets take ~0.4-0.5 us per pixel, the rasteriser ~19 ms + 0.1 us per pixel (24 vs 26 ms
+# at 224x224, i.e. 20 triangles per pixel, roughly equal within this machine's noise; 39 vs 79 ms
+# at 518x392); on procedural scenes (<= 12 k triangles) the rasteriser is 2-2.7x the faster.
 RASTER_MAX_FACES = 100_000  # rasterise meshes up to this many triangles at any resolution (larger
 # ones are shaded from per-pixel barycentrics: datagen.sim.raster.render's per_pixel)
 RASTER_FACES_PER_PIXEL = 16  # and larger ones up to this many triangles per pixel of the frame
