@@ -766,10 +766,10 @@ def test_builtin_rasteriser_culls_clusters_exactly(box_room, two_rooms, tmp_path
             rgb_e, depth_e = rays.render(K, 161, 121, cam2world)
             _assert_renders_agree(rgb_r, depth_r, rgb_e, depth_e, min_same=0.995)
             cl = rast._clusters
-            outside = np.array([raster._outside_frustum(cl.bounds, c, np.ascontiguousarray(cam2world[:3, :3]),
-                                                        np.ascontiguousarray(cam2world[:3, 3]), 150.0, 140.0, 80.3,
-                                                        61.7, 2.5, 161, 0, 121)
-                                for c in range(len(cl.bounds))])
+            planes = raster.frustum_planes(np.ascontiguousarray(cam2world[:3, :3]),
+                                           np.ascontiguousarray(cam2world[:3, 3]), 150.0, 140.0, 80.3, 61.7, 2.5,
+                                           161, 0, 121)
+            outside = np.array([raster._outside_frustum(cl.bounds, c, planes) for c in range(len(cl.bounds))])
             culled.append(outside.mean())
             hidden.append(1.0 - rast.clusters_drawn / (~outside).sum())
         rast.close()
@@ -826,7 +826,10 @@ def test_builtin_occlusion_culling_keeps_what_is_in_front(tmp_path, raster_shadi
 
 def test_builtin_frustum_test_is_conservative():
     """A box the frustum test rejects has no point that projects inside the band in front of
-    the camera (checked on random points of random boxes, against the pinhole projection)."""
+    the camera (checked on random points of random boxes, against the pinhole projection); and
+    it rejects exactly the boxes whose eight corners all lie outside one of the five
+    half-spaces (z >= NEAR, and u, v within the band plus one pixel, written without the
+    division), the rule the centre-and-extent form computes with less arithmetic."""
     from datagen.sim import raster
 
     rng = np.random.default_rng(8)
@@ -840,7 +843,15 @@ def test_builtin_frustum_test_is_conservative():
         centre = origin + rot @ np.array([rng.uniform(-1.5, 1.5) * abs(z), rng.uniform(-1.5, 1.5) * abs(z), z])
         half = rng.uniform(0.005, 0.5, 3)
         bounds = np.concatenate([centre - half, centre + half])[None]
-        if not raster._outside_frustum(bounds, 0, rot, origin, fx, fy, cx, cy, skew, width, row0, row1):
+        planes = raster.frustum_planes(rot, origin, fx, fy, cx, cy, skew, width, row0, row1)
+        corners = np.array([[bounds[0, 3 * (k >> a & 1) + a] for a in range(3)] for k in range(8)])
+        x, y, zc = ((corners - origin) @ rot).T
+        su, sv = fx * x + skew * y, fy * y
+        margins = np.stack([zc - raster.NEAR, su + (cx + 1) * zc, -su + (width - cx) * zc,
+                            sv + (cy - row0 + 1) * zc, -sv + (row1 - cy) * zc])  # (5 half-spaces, 8 corners)
+        if np.abs(margins.max(axis=1)).min() > 1e-9:  # away from ties
+            assert raster._outside_frustum(bounds, 0, planes) == bool((margins.max(axis=1) < 0).any())
+        if not raster._outside_frustum(bounds, 0, planes):
             continue
         rejected += 1
         pts = rng.uniform(bounds[0, :3], bounds[0, 3:], (2000, 3))

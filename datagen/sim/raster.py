@@ -119,6 +119,10 @@ def _box(tri, fx, fy, cx, cy, skew, width, row0, row1, poly, out):
 
 
 CLUSTER_SIZE = 64  # triangles per culling cluster
+# A triangle whose pixel box holds at most this many pixel centres is tested at every one of them
+# instead of through the rows' edge intervals (see render). On the 1 M-triangle dense mesh of
+# benchmarks/render.py (most boxes 1-9 pixels) 9 to 64 all beat the intervals, 16 best.
+SMALL_BOX = 16
 
 
 class Clusters:
@@ -190,29 +194,39 @@ def _camera_point(vertices, i, rot, origin):
 
 
 @numba.njit(nogil=True, cache=True)
-def _outside_frustum(bounds, c, rot, origin, fx, fy, cx, cy, skew, width, row0, row1):
-    """True when the box bounds[c] lies wholly outside one half-space of the band's frustum:
-    z >= NEAR and, for z > 0, u in [-1, width] and v in [row0 - 1, row1] written without the
-    division (fx x + skew y + (cx + 1) z >= 0, ...), one pixel of slack like _box."""
-    out_near = out_left = out_right = out_top = out_bottom = True
-    for k in range(8):
-        wx = bounds[c, 3] if k & 1 else bounds[c, 0]
-        wy = bounds[c, 4] if k & 2 else bounds[c, 1]
-        wz = bounds[c, 5] if k & 4 else bounds[c, 2]
-        px = wx - origin[0]
-        py = wy - origin[1]
-        pz = wz - origin[2]
-        x = rot[0, 0] * px + rot[1, 0] * py + rot[2, 0] * pz
-        y = rot[0, 1] * px + rot[1, 1] * py + rot[2, 1] * pz
-        z = rot[0, 2] * px + rot[1, 2] * py + rot[2, 2] * pz
-        su = fx * x + skew * y
-        sv = fy * y
-        out_near &= z < NEAR
-        out_left &= su + (cx + 1.0) * z < 0.0
-        out_right &= -su + (width - cx) * z < 0.0
-        out_top &= sv + (cy - row0 + 1.0) * z < 0.0
-        out_bottom &= -sv + (row1 - cy) * z < 0.0
-    return out_near | out_left | out_right | out_top | out_bottom
+def frustum_planes(rot, origin, fx, fy, cx, cy, skew, width, row0, row1):
+    """The band's view frustum as five world-frame half-spaces n . p + d >= 0 (rows of a (5, 4)
+    array: nx, ny, nz, d): z >= NEAR and, for z > 0, u in [-1, width] and v in [row0 - 1, row1]
+    written without the division (fx x + skew y + (cx + 1) z >= 0, ...), one pixel of slack like
+    _box. A camera-frame normal n_c gives the world one R n_c, since (x, y, z) = R^T (p - origin)."""
+    cam = np.array([[0.0, 0.0, 1.0], [fx, skew, cx + 1.0], [-fx, -skew, width - cx],
+                    [0.0, fy, cy - row0 + 1.0], [0.0, -fy, row1 - cy]])
+    planes = np.empty((5, 4))
+    for k in range(5):
+        for a in range(3):
+            planes[k, a] = rot[a, 0] * cam[k, 0] + rot[a, 1] * cam[k, 1] + rot[a, 2] * cam[k, 2]
+        planes[k, 3] = -(planes[k, 0] * origin[0] + planes[k, 1] * origin[1] + planes[k, 2] * origin[2])
+    planes[0, 3] -= NEAR
+    return planes
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _outside_frustum(bounds, c, planes):
+    """True when the box bounds[c] lies wholly outside one of the half-spaces `planes`
+    (frustum_planes): the box's largest n . p + d, at its centre plus |n| . half extent, is
+    negative. The same test as every corner outside, at a quarter of the arithmetic."""
+    mx = 0.5 * (bounds[c, 0] + bounds[c, 3])
+    my = 0.5 * (bounds[c, 1] + bounds[c, 4])
+    mz = 0.5 * (bounds[c, 2] + bounds[c, 5])
+    hx = 0.5 * (bounds[c, 3] - bounds[c, 0])
+    hy = 0.5 * (bounds[c, 4] - bounds[c, 1])
+    hz = 0.5 * (bounds[c, 5] - bounds[c, 2])
+    out = False
+    for k in range(5):
+        nx, ny, nz = planes[k, 0], planes[k, 1], planes[k, 2]
+        reach = nx * mx + ny * my + nz * mz + planes[k, 3] + abs(nx) * hx + abs(ny) * hy + abs(nz) * hz
+        out |= reach < 0.0
+    return out
 
 
 # Per-face shading coefficients (the cache's columns): each is affine in the pixel (u, v), as
@@ -321,8 +335,9 @@ def render(cluster_start, cluster_bounds, vertex_start, local_vertices, local_co
     visible = np.empty(n_clusters, np.int64)
     rects = np.empty((n_clusters, 4), np.int64)
     n_visible = 0
+    planes = frustum_planes(rot, origin, fx, fy, cx, cy, skew, width, row0, row1)
     for c in range(n_clusters):
-        if _outside_frustum(cluster_bounds, c, rot, origin, fx, fy, cx, cy, skew, width, row0, row1):
+        if _outside_frustum(cluster_bounds, c, planes):
             continue
         near_z[n_visible] = _cluster_rect(cluster_bounds, c, rot, origin, fx, fy, cx, cy, skew, width, row0, row1,
                                           rects, n_visible)
@@ -402,6 +417,37 @@ def render(cluster_start, cluster_bounds, vertex_start, local_vertices, local_co
             if det < 0.0:
                 A0, B0, C0, A1, B1, C1, A2, B2, C2 = -A0, -B0, -C0, -A1, -B1, -C1, -A2, -B2, -C2
             inv_det = 1.0 / abs(det)
+            if (box[1] - box[0] + 1) * (box[3] - box[2] + 1) <= SMALL_BOX:
+                # a small box: the exact test at each of its pixel centres, which costs less than
+                # the edge intervals' three divisions and per-row work (the loops as below)
+                for v in range(box[2], box[3] + 1):
+                    r0 = B0 * v + C0
+                    r1 = B1 * v + C1
+                    r2 = B2 * v + C2
+                    base = (v - row0) * width
+                    if per_pixel:
+                        for u in range(box[0], box[1] + 1):
+                            e0 = A0 * u + r0
+                            e1 = A1 * u + r1
+                            e2 = A2 * u + r2
+                            inv_z = (e0 + e1 + e2) * inv_det
+                            i = base + u
+                            hit = (e0 >= 0.0) & (e1 >= 0.0) & (e2 >= 0.0) & (inv_z > inv_zbuf[i])
+                            inv_zbuf[i] = inv_z if hit else inv_zbuf[i]
+                            prim[i] = j if hit else prim[i]
+                            bary1[i] = e1 * inv_det if hit else bary1[i]
+                            bary2[i] = e2 * inv_det if hit else bary2[i]
+                        continue
+                    for u in range(box[0], box[1] + 1):
+                        e0 = A0 * u + r0
+                        e1 = A1 * u + r1
+                        e2 = A2 * u + r2
+                        inv_z = (e0 + e1 + e2) * inv_det
+                        i = base + u
+                        hit = (e0 >= 0.0) & (e1 >= 0.0) & (e2 >= 0.0) & (inv_z > inv_zbuf[i])
+                        inv_zbuf[i] = inv_z if hit else inv_zbuf[i]
+                        prim[i] = j if hit else prim[i]
+                continue
             # a row's pixels inside edge k: A u + r >= 0, i.e. u >= -r / A where A > 0, u <= -r / A
             # where A < 0, none where A = 0 and r < 0
             n0 = -1.0 / A0 if A0 != 0.0 else 0.0
