@@ -630,8 +630,11 @@ def test_builtin_auto_engine_follows_triangles_per_pixel(box_room, monkeypatch):
 
     rays = "packets" if raycast.embree4.available() else "embreex"
     assert raycast.auto_engine(12_000, 64 * 64) == "raster"
-    assert raycast.auto_engine(1_000_000, 224 * 224) == rays
-    assert raycast.auto_engine(1_000_000, 518 * 392) == "raster"
+    assert raycast.auto_engine(2_000_000, 224 * 224) == rays
+    assert raycast.auto_engine(2_000_000, 518 * 392) == "raster"
+    crossover = raycast.RASTER_FACES_PER_PIXEL * 224 * 224
+    assert raycast.auto_engine(crossover, 224 * 224) == "raster"
+    assert raycast.auto_engine(crossover + 1, 224 * 224) == rays
     mesh = load_render_mesh(box_room[0].mesh_path)
     # the box room stands in for a large mesh: rays at 48x48, the rasteriser at 96x96
     monkeypatch.setattr(raycast, "RASTER_MAX_FACES", 0)
