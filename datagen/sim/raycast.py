@@ -126,11 +126,11 @@ assert (KIND_TEXTURE, KIND_VERTEX_COLOR, KIND_TEXTURE_VERTEX_COLOR) == (1, 2, 3)
 # culls the clusters outside the view frustum and those hidden behind nearer ones) plus a little
 # per pixel; a ray caster's with the pixel count times a BVH traversal that hardly shrinks with
 # the mesh. So the rasteriser wins on small meshes at any resolution and on large meshes at high
-# resolution. benchmarks/render_engines.py (one core, this machine): on the 1 M-triangle dense mesh
-# the packets take ~0.21-0.26 us per pixel, the rasteriser ~8 ms (8 ns per triangle of the mesh)
-# + 0.07 us per pixel (11.3 vs 13.2 ms at 224x224, i.e. 20 triangles per pixel; 21 vs 42 ms at
-# 518x392), so they cross at about 22 triangles per pixel; on procedural scenes (<= 12 k
-# triangles) the rasteriser is 2.4-2.8x the faster.
+# resolution. benchmarks/render_engines.py (one core, this machine; its committed results): on the
+# 1 M-triangle dense mesh the packets take ~0.19-0.25 us per pixel, the rasteriser ~7.5 ms (7.5 ns
+# per triangle of the mesh) + 0.06 us per pixel (10.5 vs 12.5 ms at 224x224, i.e. 20 triangles
+# per pixel; 20 vs 39 ms at 518x392), so they cross at about 17-25 triangles per pixel; on
+# procedural scenes (<= 12 k triangles) the rasteriser is 2.4-2.8x the faster.
 RASTER_MAX_FACES = 100_000  # rasterise meshes up to this many triangles at any resolution (larger
 # ones are shaded from per-pixel barycentrics: datagen.sim.raster.render's per_pixel)
 RASTER_FACES_PER_PIXEL = 22  # and larger ones up to this many triangles per pixel of the frame
