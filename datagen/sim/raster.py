@@ -29,10 +29,13 @@ scenes have ~10^6) need more, all exact:
   centroids, CLUSTER_SIZE each, with a bounding box and their own vertex list, a meshlet), and
   the mesh is stored in that order, so a frame reads it in sequential sweeps and moves each
   vertex into the camera frame once per cluster;
-- a cluster whose box lies outside the band's view frustum is skipped whole (frustum culling);
+- a cluster whose box lies outside the band's view frustum is skipped whole (frustum culling:
+  five planes per frame against the box's centre and half extent);
 - the others are drawn nearest first, and one whose box is farther than everything already drawn
   under it is skipped whole (occlusion culling: the farthest depth of each TILE x TILE pixel tile,
   kept up to date lazily, against the nearest point of the box);
+- a triangle whose pixel box holds at most SMALL_BOX pixel centres (most of a scanned mesh's) is
+  tested at each of them, without the rows' edge intervals;
 - the shading coefficients are computed only for the triangles that end up visible, when the
   shading pass first meets them, into a small direct-mapped cache.
 """
