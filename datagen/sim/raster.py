@@ -475,7 +475,9 @@ def render(cluster_start, cluster_bounds, vertex_start, local_vertices, local_co
                 u_last = min(box[1], int(hi + SLACK))
                 base = (v - row0) * width
                 # the exact test decides; selects instead of branches, so the row compiles to
-                # vector code (two copies: with and without the barycentrics kept)
+                # vector code (two copies: with and without the barycentrics kept; the same two
+                # loops as in the small-box case above, written out: as one inline="always" helper
+                # per copy the dense mesh rendered 8-10 % slower in a same-process A/B)
                 if per_pixel:
                     for u in range(u_first, u_last + 1):
                         e0 = A0 * u + r0
