@@ -420,64 +420,39 @@ def render(cluster_start, cluster_bounds, vertex_start, local_vertices, local_co
             if det < 0.0:
                 A0, B0, C0, A1, B1, C1, A2, B2, C2 = -A0, -B0, -C0, -A1, -B1, -C1, -A2, -B2, -C2
             inv_det = 1.0 / abs(det)
-            if (box[1] - box[0] + 1) * (box[3] - box[2] + 1) <= SMALL_BOX:
-                # a small box: the exact test at each of its pixel centres, which costs less than
-                # the edge intervals' three divisions and per-row work (the loops as below)
-                for v in range(box[2], box[3] + 1):
-                    r0 = B0 * v + C0
-                    r1 = B1 * v + C1
-                    r2 = B2 * v + C2
-                    base = (v - row0) * width
-                    if per_pixel:
-                        for u in range(box[0], box[1] + 1):
-                            e0 = A0 * u + r0
-                            e1 = A1 * u + r1
-                            e2 = A2 * u + r2
-                            inv_z = (e0 + e1 + e2) * inv_det
-                            i = base + u
-                            hit = (e0 >= 0.0) & (e1 >= 0.0) & (e2 >= 0.0) & (inv_z > inv_zbuf[i])
-                            inv_zbuf[i] = inv_z if hit else inv_zbuf[i]
-                            prim[i] = j if hit else prim[i]
-                            bary1[i] = e1 * inv_det if hit else bary1[i]
-                            bary2[i] = e2 * inv_det if hit else bary2[i]
-                        continue
-                    for u in range(box[0], box[1] + 1):
-                        e0 = A0 * u + r0
-                        e1 = A1 * u + r1
-                        e2 = A2 * u + r2
-                        inv_z = (e0 + e1 + e2) * inv_det
-                        i = base + u
-                        hit = (e0 >= 0.0) & (e1 >= 0.0) & (e2 >= 0.0) & (inv_z > inv_zbuf[i])
-                        inv_zbuf[i] = inv_z if hit else inv_zbuf[i]
-                        prim[i] = j if hit else prim[i]
-                continue
+            # a small box: the exact test at each of its pixel centres, which costs less than the
+            # edge intervals' three divisions and per-row work
+            small = (box[1] - box[0] + 1) * (box[3] - box[2] + 1) <= SMALL_BOX
             # a row's pixels inside edge k: A u + r >= 0, i.e. u >= -r / A where A > 0, u <= -r / A
             # where A < 0, none where A = 0 and r < 0
-            n0 = -1.0 / A0 if A0 != 0.0 else 0.0
-            n1 = -1.0 / A1 if A1 != 0.0 else 0.0
-            n2 = -1.0 / A2 if A2 != 0.0 else 0.0
+            n0 = n1 = n2 = 0.0
+            if not small:
+                n0 = -1.0 / A0 if A0 != 0.0 else 0.0
+                n1 = -1.0 / A1 if A1 != 0.0 else 0.0
+                n2 = -1.0 / A2 if A2 != 0.0 else 0.0
             for v in range(box[2], box[3] + 1):
                 r0 = B0 * v + C0
                 r1 = B1 * v + C1
                 r2 = B2 * v + C2
-                lo, hi = float(box[0]), float(box[1])
-                lo, hi = _edge_interval(A0, r0, r0 * n0, lo, hi)
-                lo, hi = _edge_interval(A1, r1, r1 * n1, lo, hi)
-                lo, hi = _edge_interval(A2, r2, r2 * n2, lo, hi)
-                if lo > hi:
-                    continue
-                # pixel centres in [lo, hi] with SLACK; lo >= 0, so truncation rounds as
-                # ceil / floor would (a libm call each costs more than the rest of a short row)
-                x = lo - SLACK
-                u_first = int(x)
-                if u_first < x:
-                    u_first += 1
-                u_last = min(box[1], int(hi + SLACK))
+                u_first, u_last = box[0], box[1]
+                if not small:
+                    lo, hi = float(box[0]), float(box[1])
+                    lo, hi = _edge_interval(A0, r0, r0 * n0, lo, hi)
+                    lo, hi = _edge_interval(A1, r1, r1 * n1, lo, hi)
+                    lo, hi = _edge_interval(A2, r2, r2 * n2, lo, hi)
+                    if lo > hi:
+                        continue
+                    # pixel centres in [lo, hi] with SLACK; lo >= 0, so truncation rounds as
+                    # ceil / floor would (a libm call each costs more than the rest of a short row)
+                    x = lo - SLACK
+                    u_first = int(x)
+                    if u_first < x:
+                        u_first += 1
+                    u_last = min(box[1], int(hi + SLACK))
                 base = (v - row0) * width
                 # the exact test decides; selects instead of branches, so the row compiles to
-                # vector code (two copies: with and without the barycentrics kept; the same two
-                # loops as in the small-box case above, written out: as one inline="always" helper
-                # per copy the dense mesh rendered 8-10 % slower in a same-process A/B)
+                # vector code (two copies: with and without the barycentrics kept, written out: as
+                # inline="always" helpers the dense mesh rendered 8-10 % slower in a same-process A/B)
                 if per_pixel:
                     for u in range(u_first, u_last + 1):
                         e0 = A0 * u + r0
