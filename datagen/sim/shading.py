@@ -5,7 +5,8 @@ Both kernels shade a hit the same way, so an image does not depend on which engi
 surface: the mip level nearest to the pixel's footprint in texels (`footprint_mip_level`), then a
 bilinear lookup with wrap-around (glTF's default REPEAT), texel centres at half-integers, row =
 (1 - v) * height (trimesh's V points up, images start at the top). Texels are packed one per
-uint32 (datagen.sim.render_mesh.pack_texels).
+int64 with each channel in its own TEXEL_LANE-bit lane (datagen.sim.render_mesh.pack_texels), so
+the filter weights all three channels with one integer multiply-add per texel.
 """
 from __future__ import annotations
 
@@ -43,22 +44,17 @@ def footprint_mip_level(fp4, dd, dn2, top_level):
 
 SUBTEXEL_BITS = 6  # bilinear weights in 1/64 of a texel, as GPUs filter (D3D asks for >= 6 bits)
 _ONE = 1 << SUBTEXEL_BITS
-_LANE = 21  # bits per channel in the spread texel: 255 * 64 * 64 < 2^21, so lanes never carry
-
-
-@numba.njit(nogil=True, cache=True, inline="always")
-def _spread(texel):
-    """r | g << 8 | b << 16 -> r | g << 21 | b << 42: one integer multiply-add filters all three."""
-    t = np.int64(texel)
-    return (t & 255) | ((t & 0xFF00) << (_LANE - 8)) | ((t & 0xFF0000) << (2 * _LANE - 16))
+# bits per channel in a packed texel: 255 * 64 * 64 < 2^21, so the weighted sum of four texels
+# never carries from one channel into the next
+TEXEL_LANE = 21
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
 def sample_bilinear(tex_texels, off, w, h, tu, tv):
     """(r, g, b) as floats in [0, 255] at UV (tu, tv) of the level of w x h texels starting at
-    texel index `off`. Fixed point: the four texels are weighted with integer weights summing
-    to 64 * 64, all three channels in one int64 (21 bits each), so a lookup costs four loads and
-    four multiplies."""
+    texel index `off` of tex_texels (int64, r | g << 21 | b << 42). Fixed point: the four texels
+    are weighted with integer weights summing to 64 * 64, all three channels at once, so a lookup
+    costs four loads and four multiplies."""
     # Wrap in floating point first (an integer modulo per pixel costs a slow division), then
     # shift by one texture width so the sub-texel position is positive and truncation floors.
     tu = tu - math.floor(tu)
@@ -82,11 +78,11 @@ def sample_bilinear(tex_texels, off, w, h, tu, tv):
         y1 -= h
     row0 = off + y0 * w
     row1 = off + y1 * w
-    acc = ((_spread(tex_texels[row0 + x0]) * (_ONE - ax) + _spread(tex_texels[row0 + x1]) * ax) * (_ONE - ay)
-           + (_spread(tex_texels[row1 + x0]) * (_ONE - ax) + _spread(tex_texels[row1 + x1]) * ax) * ay)
+    acc = ((tex_texels[row0 + x0] * (_ONE - ax) + tex_texels[row0 + x1] * ax) * (_ONE - ay)
+           + (tex_texels[row1 + x0] * (_ONE - ax) + tex_texels[row1 + x1] * ax) * ay)
     scale = 1.0 / (_ONE * _ONE)
-    mask = (1 << _LANE) - 1
-    return ((acc & mask) * scale, ((acc >> _LANE) & mask) * scale, ((acc >> (2 * _LANE)) & mask) * scale)
+    mask = (1 << TEXEL_LANE) - 1
+    return ((acc & mask) * scale, ((acc >> TEXEL_LANE) & mask) * scale, ((acc >> (2 * TEXEL_LANE)) & mask) * scale)
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
