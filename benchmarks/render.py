@@ -7,14 +7,17 @@ backends (best of trials: other work on a shared machine only ever slows a run d
 ratio divides two numbers measured here. Where habitat_sim does not import, only the builtin
 numbers are written and the ratios are missing (the run says so).
 
-Scenes: procedural scenes (datagen.scenes.procedural: small, textured) and dense textured meshes
-of >= 1 M triangles built here (tessellated rooms with many textured parts, like HM3D's glb
-release). Resolutions 224x224 and 518x392; a centred square-pixel K (habitat renders no other
+Scenes: procedural scenes (datagen.scenes.procedural: small, textured) and two kinds of mesh of
+>= 1 M triangles built here: dense textured meshes (tessellated rooms in many textured parts, like
+HM3D's glb release: habitat culls whole parts outside the view) and the procedural house
+subdivided into one untextured mesh (the scene of issue 12's table; one part, as a scan's single
+PLY mesh, so habitat draws every triangle). Resolutions 224x224 and 518x392; a centred square-pixel K (habitat renders no other
 without a crop), ~70 degree horizontal field of view. A few frames of both backends are also
 compared (median z-depth difference where both hit) so the ratio is known to compare the same
 work.
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/render.py [--frames 30] [--trials 3] [--sizes 1000000]
+        [--subdivided 1300000]
 
 Targets (issue 12): builtin >= 1.5x habitat-sim on the procedural scenes, >= 4x on meshes of
 1 M triangles or more. Writes benchmarks/results/render.json and render.md.
@@ -123,6 +126,36 @@ def build_dense_scene(path: Path, target_faces: int, seed: int = 0) -> int:
         scene.add_geometry(p, geom_name=f"part{i:03d}")
     scene.export(str(path))
     return int(sum(len(p.faces) for p in parts))
+
+
+def build_subdivided_scene(source: Path, path: Path, target_faces: int) -> int:
+    """`source`'s geometry as one mesh, its edges split until it has at least target_faces
+    triangles (the fewest above that that a bisection on the longest edge finds: splitting is in
+    steps), in one plain grey material (no texture). Returns the count."""
+    import trimesh
+
+    mesh = trimesh.load(str(source), force="mesh")
+    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    # the longest edge allowed: ~area / e^2 triangles, so bracket sqrt(area / target) by 4x
+    guess = float(np.sqrt(mesh.area / target_faces))
+    short, long = guess / 4, guess * 4  # too many and too few triangles
+    best = None
+    for _ in range(10):
+        edge = float(np.sqrt(short * long))
+        v, f = trimesh.remesh.subdivide_to_size(vertices, faces, max_edge=edge, max_iter=40)
+        if len(f) >= target_faces:
+            short = edge
+            if best is None or len(f) < len(best[1]):
+                best = (v, f)
+        else:
+            long = edge
+    if best is None:
+        raise RuntimeError(f"could not subdivide {source} to {target_faces} triangles")
+    v, f = best
+    material = trimesh.visual.material.PBRMaterial(baseColorFactor=[180, 170, 160, 255])
+    out = trimesh.Trimesh(v, f, visual=trimesh.visual.TextureVisuals(material=material), process=False)
+    trimesh.Scene(out).export(str(path))
+    return len(f)
 
 
 def dense_poses(n: int, seed: int) -> list[np.ndarray]:
@@ -244,7 +277,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=30, help="frames per measurement")
     parser.add_argument("--trials", type=int, default=3, help="repeat each measurement, keep the best")
-    parser.add_argument("--sizes", default="1000000", help="dense mesh triangle counts (comma-separated)")
+    parser.add_argument("--sizes", default="1000000", help="dense textured mesh triangle counts (comma-separated)")
+    parser.add_argument("--subdivided", type=int, default=1_300_000,
+                        help="triangles of the subdivided untextured procedural house (0: leave it out)")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     add_logging_args(parser)
     args = parser.parse_args(argv)
@@ -280,6 +315,13 @@ def main(argv=None) -> int:
             n_faces = build_dense_scene(path, target, seed=2)
             log.info("built %s (%d triangles) in %.1f s", path.name, n_faces, time.perf_counter() - t0)
             scenes.append((f"dense-{n_faces / 1e6:.1f}M", "dense", path, n_faces, dense_poses(20, seed=2)))
+        if args.subdivided:
+            house = next(s for s in scenes if s[0] == "procedural-house")
+            path = tmp / "subdivided-house.glb"
+            t0 = time.perf_counter()
+            n_faces = build_subdivided_scene(house[2], path, args.subdivided)
+            log.info("built %s (%d triangles) in %.1f s", path.name, n_faces, time.perf_counter() - t0)
+            scenes.append((f"subdivided-house-{n_faces / 1e6:.1f}M", "dense", path, n_faces, house[4]))
 
         for name, kind, path, n_faces, poses in scenes:
             measured = measure_scene(path, poses, backends, args.frames, args.trials)
