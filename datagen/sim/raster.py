@@ -385,25 +385,21 @@ def render(cluster_start, cluster_bounds, vertex_start, local_vertices, local_co
                 screen[l, 1] = fy * y + cy
         for j in range(cluster_start[c], cluster_start[c + 1]):
             ia, ib, ic = local_corners[j, 0], local_corners[j, 1], local_corners[j, 2]
-            ax, ay, az = cam[ia, 0], cam[ia, 1], cam[ia, 2]
-            bx, by, bz = cam[ib, 0], cam[ib, 1], cam[ib, 2]
-            qx, qy, qz = cam[ic, 0], cam[ic, 1], cam[ic, 2]
-            det = ax * (by * qz - bz * qy) + ay * (bz * qx - bx * qz) + az * (bx * qy - by * qx)
-            if det == 0.0:  # the triangle's plane passes through the camera centre: seen edge-on
-                continue
-            # wholly in front (most triangles): the box of the projected corners; _box (clipping
-            # at z = NEAR) only for the rest
+            az, bz, qz = cam[ia, 2], cam[ib, 2], cam[ic, 2]
+            # wholly in front (most triangles): the box of the projected corners, and nothing more
+            # read for the many tiny triangles with no pixel centre in it; _box (clipping at
+            # z = NEAR) only for the rest
             if min(az, bz, qz) >= NEAR:
                 umin = min(screen[ia, 0], screen[ib, 0], screen[ic, 0])
                 umax = max(screen[ia, 0], screen[ib, 0], screen[ic, 0])
                 vmin = min(screen[ia, 1], screen[ib, 1], screen[ic, 1])
                 vmax = max(screen[ia, 1], screen[ib, 1], screen[ic, 1])
                 # the pixel centres (integers) in the projected box, with SLACK for rounding
-                box[0] = max(0, int(np.ceil(umin - SLACK)))
-                box[1] = min(width - 1, int(np.floor(umax + SLACK)))
-                box[2] = max(row0, int(np.ceil(vmin - SLACK)))
-                box[3] = min(row1 - 1, int(np.floor(vmax + SLACK)))
-                if box[0] > box[1] or box[2] > box[3]:
+                bu0 = max(0, int(np.ceil(umin - SLACK)))
+                bu1 = min(width - 1, int(np.floor(umax + SLACK)))
+                bv0 = max(row0, int(np.ceil(vmin - SLACK)))
+                bv1 = min(row1 - 1, int(np.floor(vmax + SLACK)))
+                if bu0 > bu1 or bv0 > bv1:
                     continue
             else:
                 for m in range(3):
@@ -412,6 +408,13 @@ def render(cluster_start, cluster_bounds, vertex_start, local_vertices, local_co
                     tri[2, m] = cam[ic, m]
                 if not _box(tri, fx, fy, cx, cy, skew, width, row0, row1, poly, box):
                     continue
+                bu0, bu1, bv0, bv1 = box[0], box[1], box[2], box[3]
+            ax, ay = cam[ia, 0], cam[ia, 1]
+            bx, by = cam[ib, 0], cam[ib, 1]
+            qx, qy = cam[ic, 0], cam[ic, 1]
+            det = ax * (by * qz - bz * qy) + ay * (bz * qx - bx * qz) + az * (bx * qy - by * qx)
+            if det == 0.0:  # the triangle's plane passes through the camera centre: seen edge-on
+                continue
             A0, B0, C0 = _plane_coefficients(bx, by, bz, qx, qy, qz, inv_fx, inv_fy, cx, cy, skew)  # weight of a
             A1, B1, C1 = _plane_coefficients(qx, qy, qz, ax, ay, az, inv_fx, inv_fy, cx, cy, skew)  # weight of b
             A2, B2, C2 = _plane_coefficients(ax, ay, az, bx, by, bz, inv_fx, inv_fy, cx, cy, skew)  # weight of c
@@ -422,7 +425,7 @@ def render(cluster_start, cluster_bounds, vertex_start, local_vertices, local_co
             inv_det = 1.0 / abs(det)
             # a small box: the exact test at each of its pixel centres, which costs less than the
             # edge intervals' three divisions and per-row work
-            small = (box[1] - box[0] + 1) * (box[3] - box[2] + 1) <= SMALL_BOX
+            small = (bu1 - bu0 + 1) * (bv1 - bv0 + 1) <= SMALL_BOX
             # a row's pixels inside edge k: A u + r >= 0, i.e. u >= -r / A where A > 0, u <= -r / A
             # where A < 0, none where A = 0 and r < 0
             n0 = n1 = n2 = 0.0
@@ -430,13 +433,13 @@ def render(cluster_start, cluster_bounds, vertex_start, local_vertices, local_co
                 n0 = -1.0 / A0 if A0 != 0.0 else 0.0
                 n1 = -1.0 / A1 if A1 != 0.0 else 0.0
                 n2 = -1.0 / A2 if A2 != 0.0 else 0.0
-            for v in range(box[2], box[3] + 1):
+            for v in range(bv0, bv1 + 1):
                 r0 = B0 * v + C0
                 r1 = B1 * v + C1
                 r2 = B2 * v + C2
-                u_first, u_last = box[0], box[1]
+                u_first, u_last = bu0, bu1
                 if not small:
-                    lo, hi = float(box[0]), float(box[1])
+                    lo, hi = float(bu0), float(bu1)
                     lo, hi = _edge_interval(A0, r0, r0 * n0, lo, hi)
                     lo, hi = _edge_interval(A1, r1, r1 * n1, lo, hi)
                     lo, hi = _edge_interval(A2, r2, r2 * n2, lo, hi)
@@ -448,7 +451,7 @@ def render(cluster_start, cluster_bounds, vertex_start, local_vertices, local_co
                     u_first = int(x)
                     if u_first < x:
                         u_first += 1
-                    u_last = min(box[1], int(hi + SLACK))
+                    u_last = min(bu1, int(hi + SLACK))
                 base = (v - row0) * width
                 # the exact test decides; selects instead of branches, so the row compiles to
                 # vector code (two copies: with and without the barycentrics kept, written out: as
