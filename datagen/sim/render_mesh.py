@@ -285,6 +285,6 @@ def load_render_mesh(path: str | Path) -> RenderMesh:
         mesh = from_trimesh_scene(scene)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from exc
-    log.info("%s: %d triangles, %d materials, %d textures", path.name, mesh.num_faces,
-             len(mesh.material_kind), len(mesh.tex_levels))
+    log.info("%s: %d triangles, %d materials, %d textures (%.0f MB with their mip levels)", path.name,
+             mesh.num_faces, len(mesh.material_kind), len(mesh.tex_levels), mesh.tex_texels.nbytes / 1e6)
     return mesh
