@@ -9,7 +9,8 @@ import pytest
 
 from datagen.scenes.base import SceneDescription
 from datagen.sim import SimulatorError, open_scene
-from datagen.sim.camera import cam2world_from_habitat, centered_crop_for, centered_intrinsics, habitat_agent_pose
+from datagen.sim.camera import (cam2world_from_habitat, centered_crop_for, centered_intrinsics, check_pose,
+                                habitat_agent_pose)
 from slamformer.core.geometry import crop_intrinsics, make_intrinsics
 
 
@@ -82,6 +83,37 @@ def test_habitat_agent_pose_puts_the_opengl_camera_on_the_opencv_axes(cam2world)
 def test_habitat_agent_pose_refuses_a_non_rigid_pose():
     with pytest.raises(ValueError, match="rigid"):
         habitat_agent_pose(np.diag([1.0, 1.0, -1.0, 1.0]))
+
+
+def _rotation(seed):
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+@pytest.mark.parametrize("change,rigid", [
+    (lambda T: T, True),
+    (lambda T: T + np.pad(np.full((3, 3), 2e-6), ((0, 1), (0, 1))), True),  # float noise within tolerance
+    (lambda T: T @ np.diag([1.0, 1.0, -1.0, 1.0]), False),  # a reflection: det -1
+    (lambda T: T @ np.diag([1.001, 1.0, 1.0, 1.0]), False),  # a scaled axis
+    (lambda T: T + np.pad(np.array([[0.0, 1e-3, 0], [0, 0, 0], [0, 0, 0]]), ((0, 1), (0, 1))), False),  # sheared
+    (lambda T: T + np.array([[0.0] * 4] * 3 + [[0.0, 0.0, 1e-3, 0.0]]), False),  # last row not 0 0 0 1
+    (lambda T: T * np.array([[1.0] * 4] * 3 + [[1.0, 1.0, 1.0, 0.5]]), False),
+])
+def test_check_pose_accepts_rigid_transforms_only(change, rigid):
+    """np.allclose's rule, written out for speed, on either side of its tolerance."""
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = _rotation(4), [1.0, -2.0, 0.5]
+    T = change(T)
+    R = T[:3, :3]
+    assert rigid == (np.allclose(R.T @ R, np.eye(3), atol=1e-5) and np.linalg.det(R) > 0
+                     and np.allclose(T[3], [0, 0, 0, 1]))  # the case is what it says
+    if rigid:
+        np.testing.assert_array_equal(check_pose(T), T)
+    else:
+        with pytest.raises(ValueError, match="rigid"):
+            check_pose(T)
+    with pytest.raises(ValueError, match="finite"):
+        check_pose(np.where(np.eye(4) > 0, np.nan, T))
 
 
 def test_habitat_module_imports_without_habitat_sim():

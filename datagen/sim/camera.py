@@ -12,6 +12,10 @@ import numpy as np
 from slamformer.core.geometry import GL_TO_CV, make_intrinsics, matrix_to_quat_xyzw, quat_xyzw_to_matrix
 
 
+_EYE3 = np.eye(3)
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+
+
 def check_intrinsics(K: np.ndarray, width: int, height: int) -> np.ndarray:
     """Validate a 3x3 pinhole matrix and image size; returns K as float64."""
     K = np.asarray(K, dtype=np.float64)
@@ -30,7 +34,15 @@ def check_pose(cam2world: np.ndarray) -> np.ndarray:
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise ValueError(f"cam2world must be a finite 4x4 matrix, got shape {T.shape}")
     R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
+    # np.allclose's rule |a - b| <= atol + 1e-5 |b| and the determinant, written out: this runs
+    # for every rendered frame, and allclose twice plus linalg.det cost ~80 us (~3 % of a
+    # procedural frame at 224x224), this ~10 us
+    r = R.tolist()
+    det = (r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1]) - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+           + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]))
+    orthonormal = (np.abs(R.T @ R - _EYE3) <= 1e-5 + 1e-5 * _EYE3).all()
+    last_row = (np.abs(T[3] - _LAST_ROW) <= 1e-8 + 1e-5 * _LAST_ROW).all()
+    if not orthonormal or det < 0 or not last_row:
         raise ValueError("cam2world is not a rigid transform (rotation must be orthonormal, det +1, last row 0 0 0 1)")
     return T
 
