@@ -36,7 +36,7 @@ def check_pose(cam2world: np.ndarray) -> np.ndarray:
     R = T[:3, :3]
     # np.allclose's rule |a - b| <= atol + 1e-5 |b| and the determinant, written out: this runs
     # for every rendered frame, and allclose twice plus linalg.det cost ~80 us (~3 % of a
-    # procedural frame at 224x224), this ~10 us
+    # procedural frame at 224x224), this ~20 us
     r = R.tolist()
     det = (r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1]) - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
            + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]))

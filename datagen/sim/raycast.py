@@ -127,10 +127,10 @@ assert (KIND_TEXTURE, KIND_VERTEX_COLOR, KIND_TEXTURE_VERTEX_COLOR) == (1, 2, 3)
 # per pixel; a ray caster's with the pixel count times a BVH traversal that hardly shrinks with
 # the mesh. So the rasteriser wins on small meshes at any resolution and on large meshes at high
 # resolution. benchmarks/render_engines.py (one core, this machine; its committed results): on the
-# 1 M-triangle dense mesh the packets take ~0.19-0.25 us per pixel, the rasteriser ~7.5 ms (7.5 ns
-# per triangle of the mesh) + 0.06 us per pixel (10.5 vs 12.5 ms at 224x224, i.e. 20 triangles
-# per pixel; 20 vs 39 ms at 518x392), so they cross at about 17-25 triangles per pixel; on
-# procedural scenes (<= 12 k triangles) the rasteriser is 2.4-2.8x the faster.
+# 1 M-triangle dense mesh the packets take ~0.19-0.23 us per pixel, the rasteriser ~6.7 ms (6.7 ns
+# per triangle of the mesh) + 0.056 us per pixel (9.5 vs 11.7 ms at 224x224, i.e. 20 triangles
+# per pixel; 18.1 vs 37.9 ms at 518x392), so they cross at about 20-26 triangles per pixel; on
+# procedural scenes (<= 12 k triangles) the rasteriser is 2.6-3.1x the faster.
 RASTER_MAX_FACES = 100_000  # rasterise meshes up to this many triangles at any resolution (larger
 # ones are shaded from per-pixel barycentrics: datagen.sim.raster.render's per_pixel)
 RASTER_FACES_PER_PIXEL = 22  # and larger ones up to this many triangles per pixel of the frame
