@@ -11,10 +11,10 @@ Scenes: procedural scenes (datagen.scenes.procedural: small, textured) and two k
 >= 1 M triangles built here: dense textured meshes (tessellated rooms in many textured parts, like
 HM3D's glb release: habitat culls whole parts outside the view) and the procedural house
 subdivided into one untextured mesh (the scene of issue 12's table; one part, as a scan's single
-PLY mesh, so habitat draws every triangle). Resolutions 224x224 and 518x392; a centred square-pixel K (habitat renders no other
-without a crop), ~70 degree horizontal field of view. A few frames of both backends are also
-compared (median z-depth difference where both hit) so the ratio is known to compare the same
-work.
+PLY mesh, so habitat draws every triangle). Resolutions 224x224 and 518x392; a centred
+square-pixel K (habitat renders no other without a crop), ~70 degree horizontal field of view.
+A few frames of both backends are also compared (median z-depth difference where both hit) so
+the ratio is known to compare the same work.
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/render.py [--frames 30] [--trials 3] [--sizes 1000000]
         [--subdivided 1300000]
@@ -283,6 +283,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     add_logging_args(parser)
     args = parser.parse_args(argv)
+    if args.subdivided < 0:
+        parser.error(f"--subdivided {args.subdivided}: a triangle count must be >= 0 (0 leaves the scene out)")
     setup_logging(args.quiet, args.verbose)
 
     from datagen.scenes.procedural import generate
