@@ -139,13 +139,54 @@ class ResMlpBlock(nn.Module):
         return x + F.relu(self.res_conv3(y))
 
 
+class SpecialProcrustes(torch.autograd.Function):
+    """R = U diag(1, 1, det(U Vh)) Vh for M = U S Vh (3x3, batched): the rotation nearest to M.
+
+    The forward is the published one. The backward is written for R itself instead of going
+    through `linalg.svd`'s backward, which differentiates U and Vh separately and carries
+    1 / (s_i^2 - s_j^2) terms: they blow up as M approaches a rotation (all s_i -> 1), which
+    is where a camera head converges, and gave gradient spikes of 1e4-1e5 in training from
+    random weights. With P = U^T dM V, dR = U X V^T where, for i != j,
+        X_ij = (P_ij - P_ji) / (s_i + s_j)              if d_i = d_j  (the usual case)
+        X_ij = (P_ij + P_ji) / (s_i - s_j) * d_i        if d_i != d_j (a reflection was fixed)
+    and X_ii = 0 (Levinson et al. 2020, "An analysis of SVD for deep rotation estimation").
+    The usual case stays finite at repeated singular values."""
+
+    @staticmethod
+    def forward(ctx, m: torch.Tensor) -> torch.Tensor:
+        u, s, vh = torch.linalg.svd(m)
+        det = torch.linalg.det(u @ vh)
+        u = torch.cat([u[..., :2], u[..., 2:] * det[..., None, None]], dim=-1)
+        ctx.save_for_backward(u, s, vh, torch.sign(det))
+        return u @ vh
+
+    @staticmethod
+    def backward(ctx, grad_r: torch.Tensor) -> torch.Tensor:
+        u_fixed, s, vh, det_sign = ctx.saved_tensors
+        d = torch.ones_like(s)
+        d[..., 2] = det_sign
+        u = u_fixed * d[..., None, :]                      # the SVD's own U again
+        a = u.transpose(-1, -2) @ grad_r @ vh.transpose(-1, -2)   # dL/dR in the singular bases
+        si, sj = s[..., :, None], s[..., None, :]
+        di, dj = d[..., :, None], d[..., None, :]
+        tiny = torch.finfo(s.dtype).tiny
+        plus = (si + sj).clamp_min(tiny)
+        minus = si - sj
+        minus = torch.where(minus.abs() < tiny, torch.full_like(minus, tiny), minus)
+        same = di == dj
+        # X_ij = alpha_ij P_ij + beta_ij P_ji; then dL/dP_kl = A_kl alpha_kl + A_lk beta_lk
+        alpha = torch.where(same, dj / plus, di / minus)
+        beta = torch.where(same, -dj / plus, di / minus)
+        off = ~torch.eye(3, dtype=torch.bool, device=s.device)
+        grad_p = (a * alpha + (a * beta).transpose(-1, -2)) * off
+        return u @ grad_p @ vh
+
+
 def svd_orthogonalize(m: torch.Tensor) -> torch.Tensor:
-    """(..., 9) -> (..., 3, 3) rotation: rows L2-normalised, nearest SO(3) by SVD, det fix."""
+    """(..., 9) -> (..., 3, 3) rotation: rows L2-normalised, nearest SO(3) by SVD, det fix
+    (the published forward; a backward that is stable near rotations: `SpecialProcrustes`)."""
     m = F.normalize(m.reshape(*m.shape[:-1], 3, 3), dim=-1)
-    u, _, vh = torch.linalg.svd(m)
-    det = torch.linalg.det(u @ vh)
-    u = torch.cat([u[..., :2], u[..., 2:] * det[..., None, None]], dim=-1)
-    return u @ vh
+    return SpecialProcrustes.apply(m)
 
 
 class CameraHead(nn.Module):

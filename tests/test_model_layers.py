@@ -84,6 +84,48 @@ def test_svd_orthogonalize_is_nearest_rotation_of_row_normalised_matrix():
             np.testing.assert_allclose(R[i].numpy(), u @ np.diag([1, 1, -1]) @ vt, atol=1e-10)
 
 
+def _procrustes_by_autograd(m):
+    """The published special orthogonalisation, differentiated by torch through the SVD."""
+    u, _, vh = torch.linalg.svd(m)
+    det = torch.linalg.det(u @ vh)
+    return torch.cat([u[..., :2], u[..., 2:] * det[..., None, None]], dim=-1) @ vh
+
+
+def test_special_procrustes_gradient_equals_finite_differences_and_svd_autograd():
+    """The hand-written backward (both the usual case and a fixed reflection) against central
+    finite differences, and against torch's SVD backward where that one is well-conditioned."""
+    from slamformer.heads import SpecialProcrustes
+
+    torch.manual_seed(0)
+    m = torch.randn(40, 3, 3, dtype=torch.float64, requires_grad=True)
+    assert 5 < int((torch.linalg.det(m) < 0).sum()) < 35      # both branches exercised
+    assert torch.autograd.gradcheck(SpecialProcrustes.apply, (m[:12].detach().clone().requires_grad_(),))
+    g = torch.randn(40, 3, 3, dtype=torch.float64)
+    ours, = torch.autograd.grad((SpecialProcrustes.apply(m) * g).sum(), m)
+    ref, = torch.autograd.grad((_procrustes_by_autograd(m) * g).sum(), m)
+    torch.testing.assert_close(ours, ref, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(SpecialProcrustes.apply(m), _procrustes_by_autograd(m), rtol=0, atol=0)
+
+
+def test_special_procrustes_gradient_is_finite_at_a_rotation():
+    """At an exact rotation (repeated singular values, where a trained camera head ends up)
+    torch's SVD backward is NaN in float32; ours equals the analytic value there: for
+    M = R, dR = R skew(R^T dM) / 1 (s_i + s_j = 2), so the gradient is R skew(R^T G) where
+    skew(A) = (A - A^T) / 2."""
+    from slamformer.heads import SpecialProcrustes
+
+    torch.manual_seed(1)
+    R = _procrustes_by_autograd(torch.randn(6, 3, 3, dtype=torch.float64)).float()
+    G = torch.randn(6, 3, 3)
+    m = R.clone().requires_grad_()
+    ours, = torch.autograd.grad((SpecialProcrustes.apply(m) * G).sum(), m)
+    A = R.transpose(-1, -2) @ G
+    torch.testing.assert_close(ours, R @ (A - A.transpose(-1, -2)) / 2, rtol=1e-4, atol=1e-5)
+    m2 = R.clone().requires_grad_()
+    theirs, = torch.autograd.grad((_procrustes_by_autograd(m2) * G).sum(), m2)
+    assert not torch.isfinite(theirs).all()   # what the published head's backward gave
+
+
 def test_linear_head_pixel_shuffle_layout():
     """Token (i, j)'s output value c*p*p + a*p + b lands at pixel (i*p + a, j*p + b), channel c."""
     p, C, gh, gw = 3, 2, 2, 4
