@@ -69,6 +69,17 @@ def ate(gt_cam2world: np.ndarray, est_cam2world: np.ndarray, with_scale: bool = 
     return out
 
 
+def static_camera_ate(gt_cam2world: np.ndarray) -> dict:
+    """ATE of a camera that never moves (every estimated pose the same), under the Sim(3)
+    alignment `ate` uses: the best similarity maps the one estimated position to any point,
+    so the optimum is the GT positions' centroid and the error is each GT position's distance
+    from it. The floor an estimate must beat (`ate` itself cannot align a single point)."""
+    p = np.asarray(gt_cam2world, np.float64)[:, :3, 3]
+    if len(p) < 1:
+        raise ValueError("static-camera ATE needs >= 1 pose")
+    return _stats(np.linalg.norm(p - p.mean(0), axis=1))
+
+
 def rpe(gt_cam2world: np.ndarray, est_cam2world: np.ndarray, delta: int = 1, with_scale: bool = True) -> dict:
     """RPE over pairs (i, i + delta): E = inv(inv(G_i) G_j) inv(P_i) P_j with P the aligned
     estimate; `trans` stats of |t(E)|, `rot_deg` stats of angle(E)."""

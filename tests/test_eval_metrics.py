@@ -13,7 +13,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from slamformer.core.geometry import sim3_matrix
-from slamformer.metrics import accuracy_completion, apply_sim3_to_poses, ate, reconstruction, rpe, transform
+from slamformer.metrics import (accuracy_completion, apply_sim3_to_poses, ate, reconstruction, rpe,
+                                static_camera_ate, transform)
 from slamformer.slam.outputs import write_tum
 
 
@@ -38,6 +39,23 @@ def test_ate_zero_under_similarity(seed):
     # without scale a scaled copy is not aligned
     if abs(np.cbrt(np.linalg.det(S[:3, :3])) - 1) > 0.05:
         assert ate(gt, est, with_scale=False)["rmse"] > 1e-3
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_static_camera_ate_is_the_best_aligned_single_point(seed):
+    """A camera that never moves has one position; any similarity maps it to one point c, whose
+    error is the RMS distance of the GT positions from c. Brute force over candidate points
+    (around the centroid, and the GT positions themselves) finds no c better than ours, and a
+    noisy but moving estimate, aligned by `ate`, beats it."""
+    rng = np.random.default_rng(seed)
+    gt = random_trajectory(25, rng)
+    static = static_camera_ate(gt)["rmse"]
+    p = gt[:, :3, 3]
+    cands = np.vstack([p.mean(0) + rng.normal(scale=0.05, size=(2000, 3)), p, p.mean(0)])
+    errors = np.sqrt(np.mean(np.sum((p[None] - cands[:, None]) ** 2, axis=2), axis=1))
+    assert static == pytest.approx(errors.min(), rel=1e-12) and (errors >= static - 1e-12).all()
+    noisy = gt @ random_trajectory(25, rng, step=0.01)
+    assert ate(gt, noisy)["rmse"] < static
 
 
 def evo_number(tool, gt, est, *args):

@@ -39,7 +39,7 @@ log = logging.getLogger(__name__)
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "slam" / "evaluate.yaml"
 KEYFRAME_SOURCES = ("detect", "dataset", "all")
 EXIT_NO_RESULT, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 1, 2, 130
-MEAN_KEYS = ("ate_rmse_m", "frontend_ate_rmse_m", "rpe_trans_rmse_m", "rpe_rot_rmse_deg", "accuracy_m",
+MEAN_KEYS = ("ate_rmse_m", "static_ate_rmse_m", "ate_ratio", "frontend_ate_rmse_m", "rpe_trans_rmse_m", "rpe_rot_rmse_deg", "accuracy_m",
              "completion_m", "chamfer_m", "completion_ratio", "fps", "frontend_fps", "keyframes", "frames")
 
 
@@ -163,7 +163,9 @@ def evaluate_sequence(model, dataset_dir: Path, entry: dict, cfg: EvalConfig, ou
             a = metrics.ate(ref, est)
             sim3 = a["sim3"]
             r = metrics.rpe(ref, est)
+            static = metrics.static_camera_ate(ref)["rmse"]
             row.update(ate_rmse_m=a["rmse"], ate_mean_m=a["mean"], ate_max_m=a["max"], ate_scale=a["scale"],
+                       static_ate_rmse_m=static, ate_ratio=a["rmse"] / static if static > 0 else None,
                        rpe_trans_rmse_m=r["trans"]["rmse"], rpe_rot_rmse_deg=r["rot_deg"]["rmse"])
         except (ValueError, np.linalg.LinAlgError) as e:
             row["notes"].append(f"trajectory metrics undefined: {e}")
@@ -254,13 +256,16 @@ def evaluate_sequences(model, dataset_dir, sequence_ids=None, cfg: EvalConfig | 
 
 
 def results_markdown(results: dict, dataset_dir) -> str:
-    cols = [("keyframes", "kf", "{:.0f}"), ("ate_rmse_m", "ATE (m)", "{:.4f}"), ("frontend_ate_rmse_m", "frontend ATE (m)", "{:.4f}"),
+    cols = [("keyframes", "kf", "{:.0f}"), ("ate_rmse_m", "ATE (m)", "{:.4f}"),
+            ("static_ate_rmse_m", "static camera ATE (m)", "{:.4f}"), ("ate_ratio", "ATE / static", "{:.3f}"),
+            ("frontend_ate_rmse_m", "frontend ATE (m)", "{:.4f}"),
             ("rpe_trans_rmse_m", "RPE t (m)", "{:.4f}"), ("rpe_rot_rmse_deg", "RPE r (deg)", "{:.3f}"),
             ("accuracy_m", "Acc (m)", "{:.4f}"), ("completion_m", "Comp (m)", "{:.4f}"), ("chamfer_m", "Chamfer (m)", "{:.4f}"),
             ("fps", "FPS", "{:.2f}")]
     fmt = lambda r, k, f: f.format(r[k]) if r.get(k) is not None else "-"  # noqa: E731
     lines = [f"# SLAM evaluation on `{dataset_dir}`", "",
-             "ATE: Sim(3) Umeyama with scale on keyframes (as `evo_ape tum GT EST -as`); RPE: consecutive keyframes; "
+             "ATE: Sim(3) Umeyama with scale on keyframes (as `evo_ape tum GT EST -as`); static camera: the ATE of a "
+             "camera that never moves under the same alignment (the floor; ATE / static < 1 beats it); RPE: consecutive keyframes; "
              "Acc/Comp/Chamfer: NICER-SLAM recipe (trajectory Sim(3), point-to-point ICP, sampled points, NN distances).", "",
              "| sequence | " + " | ".join(c[1] for c in cols) + " |", "|---|" + "---|" * len(cols)]
     for sid, r in results["sequences"].items():
@@ -301,8 +306,10 @@ def main(argv: list[str] | None = None) -> int:
     if not mean["sequences_scored"]:
         log.error("no sequence could be scored (see %s/results.md)", args.out)
         return EXIT_NO_RESULT
-    log.info("%d/%d sequences scored: ATE %.4f m, chamfer %s -> %s", mean["sequences_scored"], mean["sequences"],
-             mean["ate_rmse_m"], f"{mean['chamfer_m']:.4f} m" if mean["chamfer_m"] is not None else "-", args.out)
+    ratio = f"{mean['ate_ratio']:.3f}" if mean["ate_ratio"] is not None else "-"
+    log.info("%d/%d sequences scored: ATE %.4f m (a camera that never moves: %.4f m, ratio %s), chamfer %s -> %s",
+             mean["sequences_scored"], mean["sequences"], mean["ate_rmse_m"], mean["static_ate_rmse_m"],
+             ratio, f"{mean['chamfer_m']:.4f} m" if mean["chamfer_m"] is not None else "-", args.out)
     return 0
 
 
