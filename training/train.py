@@ -345,10 +345,13 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
         metrics.write(record)
         if cfg.logging.tensorboard:
             accelerator.log({k: v for k, v in result.items() if isinstance(v, (int, float))}, step=state.step)
-        log.info("validation at step %d: total %.4g, full-mode AbsRel %.3f, delta1 %.3f, rot %.2f deg, trans dir %.2f deg%s",
-                 state.step, result["val/total"], result["val/full/abs_rel"], result["val/full/delta1"],
-                 result["val/full/rot_err_deg"], result["val/full/trans_dir_err_deg"],
-                 f"; SLAM ATE {result['val/slam/ate_rmse_m']:.4f}" if "val/slam/ate_rmse_m" in result else "")
+        log.info("validation at step %d: total %.4g, full-mode AbsRel %.3f (constant depth %.3f), delta1 %.3f (%.3f), "
+                 "rot %.2f deg (identity %.2f), trans dir %.2f deg (random 90)%s",
+                 state.step, result["val/total"], result["val/full/abs_rel"], result["val/baseline/abs_rel"],
+                 result["val/full/delta1"], result["val/baseline/delta1"], result["val/full/rot_err_deg"],
+                 result["val/baseline/rot_err_deg"], result["val/full/trans_dir_err_deg"],
+                 f"; SLAM ATE {result['val/slam/ate_rmse_m']:.4f} (static camera {result['val/slam/static_ate_rmse_m']:.4f})"
+                 if "val/slam/ate_rmse_m" in result else "")
         return result
 
     if val_loader is not None and cfg.val.at_start and state.step == 0:

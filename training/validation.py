@@ -3,6 +3,10 @@
 Per mode: the losses (as in training), depth AbsRel and delta < 1.25 after a per-view median
 scale fit, and the relative-pose errors over all ordered view pairs (rotation angle, and the
 angle between translation directions, both in degrees; scale-free, as the model's frame is).
+Beside them, `val/baseline/*`: the same metrics of the trivial predictors on the same views (a
+constant depth map, identity poses: a camera that never moves), the floor a trained model must
+beat. Identity poses have no translation direction: their `trans_dir_err_deg` is 90, the
+expected angle of a random direction.
 The loader is built from `val.sources` with one fixed resolution, no zoom, no colour jitter and
 its own seed, so it reads the same views every time and never touches the training order.
 """
@@ -90,6 +94,16 @@ def validate(step_module, loader, cfg, accelerator) -> dict[str, float]:
                     finite = torch.isfinite(per_seq)
                     sums[f"{mode}/{k}"] += float(per_seq[finite].sum())
                     counts[f"{mode}/{k}"] += float(finite.sum())
+            # The floors of the same views: a constant depth map (after the same per-view scale
+            # fit) and a camera that never moves (identity poses: zero rotation, no translation).
+            const = depth_metrics(torch.ones_like(batch["depth"]), batch["depth"], batch["valid"])
+            ident = pose_metrics(torch.eye(4, dtype=torch.float64, device=device).expand(batch["cam2world"].shape),
+                                 batch["cam2world"])
+            for k, v in {**const, **ident}.items():
+                per_seq = torch.nanmean(v.flatten(1), dim=1) if v.dim() > 1 else v
+                finite = torch.isfinite(per_seq)
+                sums[f"baseline/{k}"] += float(per_seq[finite].sum())
+                counts[f"baseline/{k}"] += float(finite.sum())
         sequences += batch["images"].shape[0]
     step_module.train(was_training)
     keys = sorted(sums)
