@@ -45,6 +45,12 @@ class SLAMFormerConfig:
     heads: int = 16
     mlp_ratio: float = 4.0
     layerscale_init: float = 0.01
+    # std of the truncated-normal init of every Linear outside the encoder; 0 = 0.02 * sqrt(1024 /
+    # dim): the published 0.02 at the published width, and the same per-layer gain at smaller
+    # widths (0.02 at width 64 shrinks a signal 6x per layer: a random tiny model's three
+    # stacked head projections gave a depth map flat to 0.5 %, and it took 150 steps of growing
+    # weights before depth learned at all)
+    init_std: float = 0.0
     num_register_tokens: int = 5
     rope_base: float = 100.0
     # head decoders and heads
@@ -118,11 +124,12 @@ class SLAMFormer(nn.Module):
 
     # ------------------------------------------------------------------ init / sizes
     def reset_parameters(self) -> None:
+        std = self.config.init_std or 0.02 * (1024 / self.config.dim) ** 0.5
         for name, m in self.named_modules():
             if name.startswith("encoder"):
                 continue
             if isinstance(m, nn.Linear):
-                nn.init.trunc_normal_(m.weight, std=0.02)
+                nn.init.trunc_normal_(m.weight, std=std)
                 if m.bias is not None:
                     nn.init.zeros_(m.bias)
         nn.init.normal_(self.register_token, std=1e-6)

@@ -106,12 +106,14 @@ def ref_normals(P):
     return out
 
 
-def ref_mode_loss(pred, batch, b):
-    """The published loss of one sequence, written out pixel by pixel."""
+def ref_mode_loss(pred, batch, b, conf_activation="clamp", normal_weight=1.0):
+    """The published loss of one sequence, written out pixel by pixel (with the from-scratch
+    options: sigma = exp(raw conf), the normal term scaled)."""
     E_gt, local_gt, depth_gt, valid, _ = ref_normalise(batch, b)
     N, H, W, _ = local_gt.shape
     lp = pred["local_points"][b].numpy()
-    conf = np.maximum(pred["conf"][b].numpy(), 1e-6)
+    raw = pred["conf"][b].numpy()
+    conf = np.exp(np.minimum(raw, 20.0)) if conf_activation == "exp" else np.maximum(raw, 1e-6)
     s, _ = ref_scale(np.where(lp < 0, -lp, lp), np.where(lp < 0, -local_gt, local_gt),
                      np.repeat(valid[..., None], 3, -1).astype(float))
     # camera
@@ -148,7 +150,7 @@ def ref_mode_loss(pred, batch, b):
         main = np.sum(conf[j] * np.abs(P - G).mean(-1) * m) / m.sum()
         normal = np.mean([1 - np.mean(np.sum(ref_normals(P[::st, ::st]) * ref_normals(G[::st, ::st]), -1))
                           for st in (1, 2, 4)])
-        pmap_terms.append(main + normal + reg)
+        pmap_terms.append(main + normal_weight * normal + reg)
     depth, pmap = np.mean(depth_terms), np.mean(pmap_terms)
     return {"camera": camera, "depth": depth, "pointmap": pmap, "scale": s,
             "loss": 2000 * camera + 20 * depth + 10 * pmap}
@@ -164,6 +166,42 @@ def test_mode_loss_equals_the_loop_reference_term_by_term():
         assert got[key].dtype == torch.float64
         np.testing.assert_allclose(got[key].item(), np.mean([r[key] for r in refs]), rtol=1e-10, err_msg=key)
     np.testing.assert_allclose(got["scale"].numpy(), [r["scale"] for r in refs], rtol=1e-12)
+
+
+def test_exp_confidence_and_normal_weight_equal_the_loop_reference():
+    """The from-scratch options (conf_activation exp: sigma = exp(c), regulariser -alpha c;
+    normal_weight) against the same pixel loops; raw confidences straddle 0, where the published
+    clamp and exp differ most."""
+    batch = make_batch(B=2, N=3, H=5, W=6, seed=4)
+    pred = make_pred(batch, seed=5)
+    pred["conf"] = pred["conf"] - 1.8           # about a third of the raw values below 0
+    cfg = LossConfig(conf_activation="exp", normal_weight=0.25)
+    got = mode_loss(pred, batch, cfg)
+    refs = [ref_mode_loss(pred, batch, b, conf_activation="exp", normal_weight=0.25) for b in range(2)]
+    for key in ("camera", "depth", "pointmap", "loss"):
+        np.testing.assert_allclose(got[key].item(), np.mean([r[key] for r in refs]), rtol=1e-10, err_msg=key)
+    published = mode_loss(pred, batch, CFG)
+    assert abs(published["depth"].item() - got["depth"].item()) > 1e-3  # the option changes the value
+
+
+def test_exp_confidence_has_a_gradient_where_the_published_clamp_has_none():
+    """The cause of issue 21: a raw confidence below the clamp gets no gradient from the
+    published loss, and one just above it a huge one (alpha / sigma); under exp every pixel
+    gets a bounded one."""
+    batch = make_batch(B=1, N=2, H=4, W=5, seed=6)
+    pred = make_pred(batch, seed=7)
+    raw = torch.full_like(pred["conf"], -1e-4)
+    raw[..., 0, 0] = 2e-4
+    grads = {}
+    for act in ("clamp", "exp"):
+        c = raw.clone().requires_grad_()
+        mode_loss({**pred, "conf": c}, batch, LossConfig(conf_activation=act))["loss"].backward()
+        grads[act] = c.grad
+    g = grads["clamp"]
+    assert (g[..., 1:, :] == 0).all()                 # below the clamp: nothing
+    assert g[..., 0, 0].abs().min() > 100             # just above it: -alpha/sigma dominates
+    e = grads["exp"][batch["valid"]]                  # invalid pixels are out of every term
+    assert (e != 0).all() and e.abs().max() < 50
 
 
 def test_an_all_invalid_view_uses_every_pixel():

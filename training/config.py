@@ -114,6 +114,8 @@ def check_train_config(cfg: TrainConfig) -> None:
         bad("model.size", f"{cfg.model.size!r} is not one of {list(SIZES) + ['auto']}")
     if cfg.model.size == "auto" and not cfg.init:
         bad("model.size", "'auto' takes the size from `init`, which is not set")
+    if cfg.mixed_precision in ("False", "false"):  # YAML reads a bare `no` (mixed_precision=no) as false
+        cfg.mixed_precision = "no"
     if cfg.mixed_precision not in MIXED_PRECISION:
         bad("mixed_precision", f"{cfg.mixed_precision!r} is not one of {list(MIXED_PRECISION)}")
     if cfg.max_steps < 0 or cfg.epochs < 1 and cfg.max_steps == 0:
@@ -139,6 +141,12 @@ def check_train_config(cfg: TrainConfig) -> None:
         bad("val.batch_size", "must be >= 1")
     if cfg.logging.log_every < 1 or cfg.checkpoint.keep_last < 1:
         bad("logging.log_every / checkpoint.keep_last", "must be >= 1")
+    from training.losses import CONF_ACTIVATIONS
+
+    if cfg.loss.conf_activation not in CONF_ACTIVATIONS:
+        bad("loss.conf_activation", f"{cfg.loss.conf_activation!r} is not one of {list(CONF_ACTIVATIONS)}")
+    if cfg.loss.normal_weight < 0:
+        bad("loss.normal_weight", f"must be >= 0, got {cfg.loss.normal_weight}")
     patch = 14
     for W, H in cfg.data.buckets.resolutions:
         if W % patch or H % patch:

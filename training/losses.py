@@ -1,4 +1,4 @@
-"""The published SLAM-Former training losses, term for term, with two deliberate departures.
+"""The published SLAM-Former training losses, term for term, with three deliberate departures.
 
 Source: the official `training` branch, `losses.py` (`DistillLoss.compute_loss`, lines
 1343-1541), `normalization.py`, `alignment.py`; every fact is in
@@ -27,7 +27,7 @@ beta = 10 (paper: L_all = L1 + L2 + beta L3).
   the prediction, scaled by s*; GT poses for the target), confidence-weighted L1 plus a
   multi-scale normal term (strides 1, 2, 4; no mask, no confidence) minus alpha mean log conf.
 
-Departures, both deliberate:
+Departures, all deliberate:
 1. The published code writes normalised GT back into the view dicts shared by the three mode
    calls, so mode 2 sees local GT / s_gt^2 and mode 3 / s_gt^3 (OFFICIAL_TRAINING.md 2.1,
    "Known bug"). Here the GT is normalised once, on copies (`normalize_targets`), and every
@@ -36,6 +36,20 @@ Departures, both deliberate:
    all (B, H, W) pixels of a view. Here s* and every mean are per sequence and the batch loss
    is the mean of the B per-sequence losses, so 2 GPUs x 1 sequence gives the same gradient as
    1 GPU x 2 sequences. (With the published batch of 1 per GPU both readings coincide.)
+
+3. Training from random weights (`conf_activation: exp`, `normal_weight`; the configs that
+   train from scratch set them, the fine-tuning configs keep the published values). The
+   published loss takes the raw confidence output as sigma, clamped at `conf_min` = 1e-6. A
+   fine-tuned Pi3 head starts with sensible values; a random head outputs ~1e-4 around 0, so
+   about half the pixels sit at the clamp (no gradient, weight 1e-6 on their depth error) and
+   the rest have sigma ~1e-4, where -alpha log sigma has slope alpha / sigma ~ 1e3: the
+   confidence took the gradient of every shared layer and the depth did not learn (single-batch
+   overfit, depth-only loss, 40 steps: AbsRel 0.311 -> 0.302 published, -> 0.138 with sigma = 1).
+   `conf_activation: exp` reads the output as log sigma: sigma = exp(c), regulariser -alpha c,
+   the same objective in sigma with a gradient everywhere and none of the 1/sigma blow-up.
+   `normal_weight` scales the pointmap's normal term: a random point head predicts nearly
+   collinear points (x, y ~ 0), whose normals are noise, and the term's gradient into the point
+   head was 30x the depth term's (measured at initialisation).
 
 The loss computes in the dtype of its inputs (float64 in, float64 maths: tests check it
 tightly); the trainer casts model outputs to float32 and runs it with autocast off, as
@@ -68,7 +82,11 @@ class LossConfig:
     translation_weight: float = 1.0
     rotation_weight: float = 1.0
     conf_alpha: float = 0.1         # weight of -mean(log conf)
-    conf_min: float = 1e-6          # confidence clamp before weighting and log
+    conf_min: float = 1e-6          # confidence clamp before weighting and log (conf_activation: clamp)
+    # How the raw confidence output becomes sigma: "clamp" (published: sigma = max(c, conf_min),
+    # for fine-tuning published weights) or "exp" (sigma = exp(c): training from random weights).
+    conf_activation: str = "clamp"
+    normal_weight: float = 1.0      # multiplies the pointmap's normal term (published: 1)
     normal_strides: List[int] = field(default_factory=lambda: [1, 2, 4])
     normal_eps: float = 1e-6
     scale_clamp: float = 1e-7       # |x| floor in the weighted median for s*
@@ -184,10 +202,28 @@ def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (values * m).flatten(2).sum(-1) / m.flatten(2).sum(-1)
 
 
-def _conf_terms(abs_err: torch.Tensor, conf: torch.Tensor, mask: torch.Tensor, cfg: LossConfig):
-    """(main, reg), each (B,N): mean over valid pixels of conf * err, and -alpha mean log conf."""
+CONF_ACTIVATIONS = ("clamp", "exp", "1+exp")
+EXP_CONF_MAX = 20.0  # log sigma cap for conf_activation "exp" (sigma <= 4.9e8: no overflow)
+
+
+def conf_sigma(conf: torch.Tensor, cfg: LossConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """(sigma, log sigma) of the raw confidence output under `cfg.conf_activation`."""
+    if cfg.conf_activation == "exp":
+        log_sigma = conf.clamp(max=EXP_CONF_MAX)
+        return torch.exp(log_sigma), log_sigma
+    if cfg.conf_activation == "1+exp":   # DUSt3R's: sigma >= 1, every error keeps at least weight 1
+        c = conf.clamp(max=EXP_CONF_MAX)
+        return 1.0 + torch.exp(c), F.softplus(c)
+    if cfg.conf_activation != "clamp":
+        raise ValueError(f"loss.conf_activation: {cfg.conf_activation!r} is not one of {CONF_ACTIVATIONS}")
     sigma = conf.clamp_min(cfg.conf_min)
-    return _masked_mean(sigma * abs_err, mask), -cfg.conf_alpha * _masked_mean(torch.log(sigma), mask)
+    return sigma, torch.log(sigma)
+
+
+def _conf_terms(abs_err: torch.Tensor, conf: torch.Tensor, mask: torch.Tensor, cfg: LossConfig):
+    """(main, reg), each (B,N): mean over valid pixels of sigma * err, and -alpha mean log sigma."""
+    sigma, log_sigma = conf_sigma(conf, cfg)
+    return _masked_mean(sigma * abs_err, mask), -cfg.conf_alpha * _masked_mean(log_sigma, mask)
 
 
 def gradient_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -298,8 +334,8 @@ def pointmap_loss(pred: dict, target: dict, scale: torch.Tensor, cfg: LossConfig
         gt = pointmap_target(target)
     mask = _view_mask(target["valid"])
     main, reg = _conf_terms((pts - gt).abs().mean(-1), pred["conf"], mask, cfg)
-    normal = normal_loss(pts, gt, cfg, target.get("normal_planes"))
-    return (main + normal + reg).mean(1)
+    normal = normal_loss(pts, gt, cfg, target.get("normal_planes")) if cfg.normal_weight else 0.0
+    return (main + cfg.normal_weight * normal + reg).mean(1)
 
 
 # ---------------------------------------------------------------- assembly

@@ -4,6 +4,9 @@
 # forget; from a published or own checkpoint (`init`, required), at a lower LR for fewer steps.
 # Validation runs on the initial weights too (val.at_start), so metrics.jsonl holds before/after.
 #   python -m training.train --config configs/train/finetune.yaml data_root=/data init=/runs/paper/model.safetensors out=/runs/ft
+# Loss: the published one (LossConfig defaults), checkpoint-compatible fine-tuning of trained heads.
+# A checkpoint pretrained here with tiny.yaml's from-scratch loss settings keeps them: add
+# loss.conf_activation=exp (its confidence head outputs log sigma), as benchmarks/learning.py does.
 out: outputs/train/finetune
 data_root: /data
 init: ""                     # required: set init=PATH

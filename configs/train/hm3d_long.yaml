@@ -5,6 +5,7 @@
 #   python -m datagen generate --config configs/datagen/hm3d_224.yaml out=/data/hm3d_224 scenes.root=/datasets/hm3d
 #   accelerate launch --multi_gpu --num_processes 8 -m training.train --config configs/train/hm3d_long.yaml \
 #       data_root=/data init=/weights/slamformer/V1.1.pth out=/runs/hm3d_long
+# Loss: the published one (fine-tuning trained heads); see tiny.yaml for training from random weights.
 out: outputs/train/hm3d_long
 data_root: /data
 init: ""                     # required: set init=PATH

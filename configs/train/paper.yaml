@@ -8,6 +8,8 @@
 #       data_root=/data init=/weights/pi3/model.safetensors out=/runs/paper
 # Datasets are converted with `python -m training.data.convert` / generated with `python -m datagen`
 # into ${data_root}/<name>.
+# Loss: the published one (LossConfig defaults: confidence clamp, full normal term, camera 2000):
+# it fine-tunes Pi3's trained heads. Training from random weights needs tiny.yaml's loss settings.
 out: outputs/train/paper
 data_root: /data
 init: ""                     # required: set init=PATH

@@ -13,6 +13,8 @@ save_every: 50
 eval_every: 75
 model:
   size: tiny
+  conv_point_head: true        # the V1.1 head: a random tiny model's linear patch head (64 -> 14x14 px per token) could not
+                               # fit depth inside a patch (one-batch overfit stalled at 0.56 x constant depth; this head: 0.26 x)
   freeze_encoder: false        # a random encoder has nothing worth freezing
   freeze_register_token: false
 optim:
@@ -20,6 +22,15 @@ optim:
   min_lr: 1.0e-5
   warmup_epochs: 0.25
   clip_grad: 1.0
+# From random weights, not fine-tuning: the three from-scratch departures of training/losses.py
+# (the published values are for fine-tuning Pi3's trained heads; with them a random tiny model's
+# depth stays at the constant-depth floor, issue 21). finetune.yaml keeps the published loss.
+loss:
+  conf_activation: 1+exp       # sigma = 1 + exp(raw confidence) (DUSt3R's): a gradient everywhere and every error
+                               # weighted >= 1 (published: the raw value clamped at 1e-6)
+  normal_weight: 0.1           # a random point head's normals are noise; the full term drowned the depth
+  rotation_weight: 10.0        # 1-3 deg relative rotations sit deep in the smooth-L1's quadratic part
+  camera_weight: 200.0         # published 2000: the camera term took the shared layers from the depth
 data:
   sources:
     - name: procedural

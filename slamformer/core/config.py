@@ -15,6 +15,7 @@ import json
 from pathlib import Path
 from typing import Any, Sequence, TypeVar
 
+import yaml
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -94,6 +95,9 @@ def load_config(schema: type[T], path: str | Path | None = None, overrides: Sequ
             OmegaConf.update(cfg, key, value, merge=True)
         except OmegaConfBaseException as exc:
             raise ConfigError(f"command line: '{item}': {_describe(exc)}") from exc
+        except yaml.YAMLError as exc:  # a value that is not YAML, e.g. an unbalanced "[a"
+            raise ConfigError(f"command line: '{item}': the value does not parse as YAML "
+                              f"({str(exc).splitlines()[0]})") from exc
     missing = sorted(OmegaConf.missing_keys(cfg))
     if missing:
         where = f"{path} and command line" if path else "command line"
