@@ -203,11 +203,20 @@ def main(argv: list[str] | None = None) -> None:
     print(f"  training  {train_summary['steps']} steps of the tiny model: loss {train_summary['first_loss']:.4g} -> "
           f"{train_summary['last_loss']:.4g}; weights {run_dir / 'model.safetensors'}, curve {curve}")
     fmt = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
+    val = train_summary.get("validation") or {}
+    if val:
+        ratio = val["val/full/abs_rel"] / val["val/baseline/abs_rel"]
+        print(f"  held-out  depth AbsRel {val['val/full/abs_rel']:.3f} vs {val['val/baseline/abs_rel']:.3f} for a constant "
+              f"depth map ({ratio:.2f} x; {'beats' if ratio < 1 else 'does not beat'} it), delta1 "
+              f"{val['val/full/delta1']:.3f} vs {val['val/baseline/delta1']:.3f}; rotation {val['val/full/rot_err_deg']:.2f} "
+              f"vs {val['val/baseline/rot_err_deg']:.2f} deg for identity poses, translation direction "
+              f"{val['val/full/trans_dir_err_deg']:.1f} vs 90 deg (random) [{', '.join(held_out[:1])} and the other *_001 views]")
     print(f"  SLAM      held-out {', '.join(held_out)}: ATE {fmt(evals['before']['ate_rmse_m'])} -> "
-          f"{fmt(evals['after']['ate_rmse_m'])} m, Chamfer {fmt(evals['before']['chamfer_m'])} -> "
-          f"{fmt(evals['after']['chamfer_m'])} m (random weights -> trained; {out / 'eval_after' / 'results.md'})")
-    print("            (a tiny model after a CPU minute of training does not track yet: these numbers show that the "
-          "trainer's weights go through SLAM and its scoring; train longer or larger for accuracy)")
+          f"{fmt(evals['after']['ate_rmse_m'])} m (a camera that never moves: {fmt(evals['after']['static_ate_rmse_m'])} m), "
+          f"Chamfer {fmt(evals['before']['chamfer_m'])} -> {fmt(evals['after']['chamfer_m'])} m "
+          f"(random weights -> trained; {out / 'eval_after' / 'results.md'})")
+    print("            (a few CPU minutes of a tiny model: depth and relative poses beat their floors; a trajectory "
+          "that beats the static camera needs the longer run of benchmarks/learning.py)")
     print(f"  config    {out / 'demo_config.yaml'}")
 
 
