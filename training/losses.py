@@ -37,19 +37,22 @@ Departures, all deliberate:
    is the mean of the B per-sequence losses, so 2 GPUs x 1 sequence gives the same gradient as
    1 GPU x 2 sequences. (With the published batch of 1 per GPU both readings coincide.)
 
-3. Training from random weights (`conf_activation: exp`, `normal_weight`; the configs that
-   train from scratch set them, the fine-tuning configs keep the published values). The
-   published loss takes the raw confidence output as sigma, clamped at `conf_min` = 1e-6. A
-   fine-tuned Pi3 head starts with sensible values; a random head outputs ~1e-4 around 0, so
-   about half the pixels sit at the clamp (no gradient, weight 1e-6 on their depth error) and
-   the rest have sigma ~1e-4, where -alpha log sigma has slope alpha / sigma ~ 1e3: the
-   confidence took the gradient of every shared layer and the depth did not learn (single-batch
-   overfit, depth-only loss, 40 steps: AbsRel 0.311 -> 0.302 published, -> 0.138 with sigma = 1).
-   `conf_activation: exp` reads the output as log sigma: sigma = exp(c), regulariser -alpha c,
-   the same objective in sigma with a gradient everywhere and none of the 1/sigma blow-up.
-   `normal_weight` scales the pointmap's normal term: a random point head predicts nearly
-   collinear points (x, y ~ 0), whose normals are noise, and the term's gradient into the point
-   head was 30x the depth term's (measured at initialisation).
+3. Training from random weights (`conf_activation`, `normal_weight`; `configs/train/tiny.yaml`
+   sets them, with `rotation_weight` 10 and `camera_weight` 200; the fine-tuning configs keep
+   the published values). The published loss takes the raw confidence output as sigma,
+   clamped at `conf_min` = 1e-6. A fine-tuned Pi3 head starts with sensible values; a random
+   head outputs ~1e-4 around 0, so about half the pixels sit at the clamp (no gradient, weight
+   1e-6 on their depth error) and the rest have sigma ~1e-4, where -alpha log sigma has slope
+   alpha / sigma ~ 1e3: the confidence took the gradient of every shared layer and the depth
+   did not learn (single-batch overfit, depth-only loss, 40 steps: AbsRel 0.311 -> 0.302
+   published, -> 0.138 with sigma = 1). `exp` reads the output as log sigma (sigma = exp(c),
+   regulariser -alpha c); `1+exp` is DUSt3R's sigma = 1 + exp(c) (regulariser -alpha
+   softplus(c)), which keeps every error weighted >= 1 and fit depth better in the same budget
+   (depth-only overfit, 200 steps: 0.094 vs 0.128 for `exp`, const 0.164). `normal_weight`
+   scales the pointmap's normal term: a random point head predicts nearly collinear points
+   (x, y ~ 0), whose normals are noise, and the term's gradient into the point head was 30x
+   the depth term's at initialisation (with it at 1, depth stayed at the floor for 300 steps;
+   at 0.1 it learned from step ~150).
 
 The loss computes in the dtype of its inputs (float64 in, float64 maths: tests check it
 tightly); the trainer casts model outputs to float32 and runs it with autocast off, as
