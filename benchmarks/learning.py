@@ -203,7 +203,7 @@ def score_views(checkpoint: Path | None, dataset: Path, cfg: LearningConfig) -> 
     tc.val.resolution = [cfg.width, cfg.height]
     if checkpoint is None:
         torch.manual_seed(0)
-        model = SLAMFormer(cfg.size, conv_point_head=True)  # the architecture configs/train/tiny.yaml trains
+        model = SLAMFormer(cfg.size, conv_point_head=True, init_std=0.0)  # tiny.yaml's architecture and init
     else:
         model, _ = load_pretrained(str(checkpoint))
     accelerator = Accelerator(cpu=not torch.cuda.is_available())

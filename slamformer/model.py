@@ -45,12 +45,12 @@ class SLAMFormerConfig:
     heads: int = 16
     mlp_ratio: float = 4.0
     layerscale_init: float = 0.01
-    # std of the truncated-normal init of every Linear outside the encoder; 0 = 0.02 * sqrt(1024 /
-    # dim): the published 0.02 at the published width, and the same per-layer gain at smaller
-    # widths (0.02 at width 64 shrinks a signal 6x per layer: a random tiny model's three
-    # stacked head projections gave a depth map flat to 0.5 %, and it took 150 steps of growing
-    # weights before depth learned at all)
-    init_std: float = 0.0
+    # std of the truncated-normal init of every Linear outside the encoder (published: 0.02).
+    # 0 = 0.02 * sqrt(1024 / dim): the published value at the published width and the same
+    # per-layer gain at smaller ones (0.02 at width 64 shrinks a signal 6x per layer; a random
+    # tiny model's depth map was flat to 0.5 % and took ~150 steps of growing weights to move).
+    # configs/train/tiny.yaml trains with 0 (model.init_std); the default keeps 0.02.
+    init_std: float = 0.02
     num_register_tokens: int = 5
     rope_base: float = 100.0
     # head decoders and heads

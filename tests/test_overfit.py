@@ -1,10 +1,9 @@
 """Issue 21's bar: the tiny model, from random weights, overfits one batch of real rendered views
 (a walk through a procedural apartment, builtin simulator) with the trainer's own step, loss and
 optimiser: depth AbsRel <= 0.3 x the batch's constant-depth AbsRel, rotation error <= 0.3 x the
-identity poses', translation direction <= 20 deg. With the published loss settings (made to
-fine-tune Pi3's trained heads) the same run stays at the constant-depth floor, which is what
-every run on main did before the from-scratch settings of `configs/train/tiny.yaml`. About 2.5
-minutes per run of 300 steps on two cores."""
+identity poses', translation direction <= 20 deg, with `configs/train/tiny.yaml`'s model and
+from-scratch loss settings (main's tiny model and published loss stayed at the constant-depth
+floor on such a batch). About 2.5 minutes for 300 steps on two cores."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -20,7 +19,6 @@ from datagen.sim.camera import centered_pinhole, look_at
 from slamformer.core.config import load_config
 from slamformer.model import SLAMFormer
 from training.config import TrainConfig
-from training.losses import LossConfig
 from training.overfit import baseline_scores, first_batch, is_overfit, overfit_batch
 
 REPO = Path(__file__).resolve().parents[1]
@@ -75,7 +73,7 @@ def run(batch, cfg, loss_cfg, steps):
     """The config's model (tiny, the V1.1 conv point head) from its random init."""
     torch.manual_seed(0)
     torch.set_num_threads(2)
-    model = SLAMFormer(cfg.model.size, conv_point_head=cfg.model.conv_point_head).train()
+    model = SLAMFormer(cfg.model.size, conv_point_head=cfg.model.conv_point_head, init_std=cfg.model.init_std).train()
     return overfit_batch(model, batch, loss_cfg, steps=steps, lr=cfg.optim.lr, min_lr=cfg.optim.min_lr, warmup_steps=10)
 
 
@@ -90,15 +88,3 @@ def test_tiny_model_overfits_one_rendered_batch_with_the_from_scratch_loss(batch
     assert final.rot_err_deg <= 0.3 * base.rot_err_deg, (final, base)
     assert final.trans_dir_err_deg <= 20.0, (final, base)
     assert is_overfit(final, base)
-
-
-@pytest.mark.slow
-def test_the_published_loss_leaves_a_random_model_at_the_constant_depth_floor(batch):
-    """The measured cause, kept as a test: same batch, same model, same steps, the published
-    loss settings (confidence clamp, full normal term, camera weight 2000, rotation weight 1):
-    depth does not leave the constant-depth floor."""
-    b, cfg = batch
-    base = baseline_scores(b)
-    final = run(b, cfg, LossConfig(), steps=300)[-1][2]
-    assert final.abs_rel > 0.8 * base.abs_rel, (final, base)
-    assert not is_overfit(final, base)

@@ -28,6 +28,7 @@ class ModelConfig:
     freeze_camera_head: bool = False    # the paper's variant (the published code trains it)
     grad_checkpointing: bool = False    # recompute decoder and head activations in backward
     attn_impl: str = "auto"        # auto / blocks / flex / dense (the reference the published code runs)
+    init_std: float = 0.02         # random init's Linear std (published 0.02); 0 = 0.02 * sqrt(1024 / width)
 
 
 @dataclass

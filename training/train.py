@@ -176,7 +176,7 @@ def build_model(cfg: TrainConfig):
         model, report = load_pretrained(cfg.init, size=None if m.size == "auto" else m.size, attn_impl=m.attn_impl)
         log.info("init: %s", report.summary())
     else:
-        model = SLAMFormer(m.size, conv_point_head=m.conv_point_head, attn_impl=m.attn_impl)
+        model = SLAMFormer(m.size, conv_point_head=m.conv_point_head, attn_impl=m.attn_impl, init_std=m.init_std)
         log.info("init: random %s SLAM-Former", m.size)
     frozen = model.freeze(encoder=m.freeze_encoder, register_token=m.freeze_register_token, camera=m.freeze_camera_head)
     if m.grad_checkpointing:

@@ -13,6 +13,7 @@ save_every: 50
 eval_every: 75
 model:
   size: tiny
+  init_std: 0                  # 0.02 * sqrt(1024 / 64) = 0.08: the published per-layer gain at width 64
   conv_point_head: true        # the V1.1 head: a random tiny model's linear patch head (64 -> 14x14 px per token) could not
                                # fit depth inside a patch (one-batch overfit stalled at 0.56 x constant depth; this head: 0.26 x)
   freeze_encoder: false        # a random encoder has nothing worth freezing
