@@ -38,25 +38,23 @@ class BatchScore:
     trans_dir_err_deg: float
 
 
-def batch_scores(outputs: dict, batch: dict) -> BatchScore:
-    """The full mode's validation metrics (`training.validation`) on one batch."""
-    from training.validation import depth_metrics, pose_metrics
+def _mean_score(metrics: dict) -> BatchScore:
+    return BatchScore(float(metrics["abs_rel"].nanmean()), float(metrics["rot_err_deg"].mean()),
+                      float(metrics["trans_dir_err_deg"].mean()))
 
-    o = outputs["full"]
-    dm = depth_metrics(o["local_points"][..., 2].detach(), batch["depth"], batch["valid"])
-    pm = pose_metrics(o["camera_poses"].detach(), batch["cam2world"])
-    return BatchScore(float(dm["abs_rel"].nanmean()), float(pm["rot_err_deg"].mean()),
-                      float(pm["trans_dir_err_deg"].mean()))
+
+def batch_scores(outputs: dict, batch: dict) -> BatchScore:
+    """The full mode's validation metrics (`training.validation.view_metrics`) on one batch."""
+    from training.validation import view_metrics
+
+    return _mean_score(view_metrics({k: outputs["full"][k].detach() for k in ("local_points", "camera_poses")}, batch))
 
 
 def baseline_scores(batch: dict) -> BatchScore:
     """The same metrics for a constant depth map and identity poses (a camera that never moves)."""
-    from training.validation import depth_metrics, pose_metrics
+    from training.validation import baseline_metrics
 
-    dm = depth_metrics(torch.ones_like(batch["depth"]), batch["depth"], batch["valid"])
-    pm = pose_metrics(torch.eye(4, dtype=torch.float64).expand(batch["cam2world"].shape), batch["cam2world"])
-    return BatchScore(float(dm["abs_rel"].nanmean()), float(pm["rot_err_deg"].mean()),
-                      float(pm["trans_dir_err_deg"].mean()))
+    return _mean_score(baseline_metrics(batch))
 
 
 def is_overfit(score: BatchScore, baseline: BatchScore) -> bool:
@@ -126,21 +124,20 @@ def main(argv: list[str] | None = None) -> None:
             raise ConfigError("--steps must be >= 1")
         batch = first_batch(cfg)
         model = build_model(cfg)
+        base = baseline_scores(batch)
+        W, H = batch["images"].shape[-1], batch["images"].shape[-2]
+        log.info("batch: %s, %d views at %dx%d", batch["sequence_id"], batch["images"].shape[1], W, H)
+        t0 = time.perf_counter()
+        history = overfit_batch(model, batch, cfg.loss, args.steps, cfg.optim.lr, cfg.optim.min_lr,
+                                warmup_steps=max(1, args.steps // 20), clip_grad=cfg.optim.clip_grad,
+                                weight_decay=cfg.optim.weight_decay, betas=cfg.optim.betas,
+                                log_every=max(1, args.steps // 10), show_progress=not args.quiet)
     except (ConfigError, CheckpointError) as exc:
         print(f"overfit: {exc}", file=sys.stderr)
         sys.exit(2)
     except (ValueError, OSError) as exc:
         print(f"overfit: {type(exc).__name__}: {exc}", file=sys.stderr)
         sys.exit(1)
-    base = baseline_scores(batch)
-    W, H = batch["images"].shape[-1], batch["images"].shape[-2]
-    log.info("batch: %s, %d views at %dx%d", batch["sequence_id"], batch["images"].shape[1], W, H)
-    t0 = time.perf_counter()
-    try:
-        history = overfit_batch(model, batch, cfg.loss, args.steps, cfg.optim.lr, cfg.optim.min_lr,
-                                warmup_steps=max(1, args.steps // 20), clip_grad=cfg.optim.clip_grad,
-                                weight_decay=cfg.optim.weight_decay, betas=cfg.optim.betas,
-                                log_every=max(1, args.steps // 10), show_progress=not args.quiet)
     except KeyboardInterrupt:
         print("overfit: interrupted", file=sys.stderr)
         sys.exit(130)

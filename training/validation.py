@@ -63,6 +63,20 @@ def pose_metrics(pred_cam2world: torch.Tensor, gt_cam2world: torch.Tensor) -> di
     return {"rot_err_deg": rot.mean(-1), "trans_dir_err_deg": trans.mean(-1)}
 
 
+def view_metrics(output: dict, batch: dict) -> dict[str, torch.Tensor]:
+    """Depth (per view) and pose (per sequence) metrics of one mode's output on a batch."""
+    return {**depth_metrics(output["local_points"][..., 2], batch["depth"], batch["valid"]),
+            **pose_metrics(output["camera_poses"], batch["cam2world"])}
+
+
+def baseline_metrics(batch: dict) -> dict[str, torch.Tensor]:
+    """The same metrics for the floors of the same views: a constant depth map (after the same
+    per-view scale fit) and a camera that never moves (identity poses)."""
+    identity = torch.eye(4, dtype=torch.float64, device=batch["cam2world"].device).expand(batch["cam2world"].shape)
+    return view_metrics({"local_points": torch.ones_like(batch["depth"])[..., None].expand(*batch["depth"].shape, 3),
+                         "camera_poses": identity}, batch)
+
+
 @torch.no_grad()
 def validate(step_module, loader, cfg, accelerator) -> dict[str, float]:
     """Mean metrics over the validation loader, reduced over all processes. `step_module` is
@@ -85,25 +99,14 @@ def validate(step_module, loader, cfg, accelerator) -> dict[str, float]:
             for k, v in logs.items():
                 sums[k] += float(v) * B
                 counts[k] += B
-            for mode in MODE_NAMES:
-                o = outputs[mode]
-                dm = depth_metrics(o["local_points"][..., 2], batch["depth"], batch["valid"])
-                pm = pose_metrics(o["camera_poses"], batch["cam2world"])
-                for k, v in {**dm, **pm}.items():
+            metrics = {mode: view_metrics(outputs[mode], batch) for mode in MODE_NAMES}
+            metrics["baseline"] = baseline_metrics(batch)
+            for name, values in metrics.items():
+                for k, v in values.items():
                     per_seq = torch.nanmean(v.flatten(1), dim=1) if v.dim() > 1 else v
                     finite = torch.isfinite(per_seq)
-                    sums[f"{mode}/{k}"] += float(per_seq[finite].sum())
-                    counts[f"{mode}/{k}"] += float(finite.sum())
-            # The floors of the same views: a constant depth map (after the same per-view scale
-            # fit) and a camera that never moves (identity poses: zero rotation, no translation).
-            const = depth_metrics(torch.ones_like(batch["depth"]), batch["depth"], batch["valid"])
-            ident = pose_metrics(torch.eye(4, dtype=torch.float64, device=device).expand(batch["cam2world"].shape),
-                                 batch["cam2world"])
-            for k, v in {**const, **ident}.items():
-                per_seq = torch.nanmean(v.flatten(1), dim=1) if v.dim() > 1 else v
-                finite = torch.isfinite(per_seq)
-                sums[f"baseline/{k}"] += float(per_seq[finite].sum())
-                counts[f"baseline/{k}"] += float(finite.sum())
+                    sums[f"{name}/{k}"] += float(per_seq[finite].sum())
+                    counts[f"{name}/{k}"] += float(finite.sum())
         sequences += batch["images"].shape[0]
     step_module.train(was_training)
     keys = sorted(sums)
