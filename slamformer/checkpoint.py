@@ -236,18 +236,40 @@ def config_from_metadata(meta: dict[str, str], path) -> "SLAMFormerConfig | None
         raise CheckpointError(f"{path}: unreadable model config in the file's metadata ({e})") from e
 
 
-def save_model(model: nn.Module, path: str | Path) -> Path:
-    """Write a model's weights as safetensors (atomically) with its config in the metadata, so
-    `load_pretrained(path)` rebuilds it with no other argument, whatever its size."""
+def write_safetensors(path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> Path:
+    """`safetensors.torch.save_file`, atomically and byte-for-byte reproducible: the library
+    writes its metadata in hash-map order, different on every call, so two identical runs gave
+    files that differ; here the metadata keys are sorted (tensor entries already are) and the
+    data copied after the rewritten header in chunks (a large model is not held twice)."""
     from safetensors.torch import save_file
 
     from slamformer.core.io import atomic_path
 
     path = Path(path)
-    state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
     with atomic_path(path) as tmp:
-        save_file(state, str(tmp), metadata=config_metadata(model.config))
+        raw = tmp.with_name(tmp.name + ".raw")
+        try:
+            save_file(tensors, str(raw), metadata=metadata)
+            with open(raw, "rb") as src, open(tmp, "wb") as dst:
+                n = int.from_bytes(src.read(8), "little")
+                header = json.loads(src.read(n))
+                if "__metadata__" in header:
+                    header["__metadata__"] = dict(sorted(header["__metadata__"].items()))
+                text = json.dumps(header, separators=(",", ":")).encode()
+                text += b" " * (-len(text) % 8)  # the format's 8-byte alignment of the data
+                dst.write(len(text).to_bytes(8, "little") + text)
+                while block := src.read(1 << 24):
+                    dst.write(block)
+        finally:
+            raw.unlink(missing_ok=True)
     return path
+
+
+def save_model(model: nn.Module, path: str | Path) -> Path:
+    """Write a model's weights as safetensors (atomically, reproducibly) with its config in the
+    metadata, so `load_pretrained(path)` rebuilds it with no other argument, whatever its size."""
+    return write_safetensors(path, model.state_dict(), metadata=config_metadata(model.config))
 
 
 def load_pretrained(path: str | Path, model: nn.Module | None = None, size: str | None = None,
@@ -265,6 +287,11 @@ def load_pretrained(path: str | Path, model: nn.Module | None = None, size: str 
     report = LoadReport(path=str(path))
     raw, report.container = read_state_dict(path)
     state_dict = checkpoint_filter_fn(raw, model, report)
+    non_finite = [k for k, v in state_dict.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if non_finite:
+        raise CheckpointError(f"{path}: NaN or inf in {len(non_finite)} tensor(s) ({', '.join(non_finite[:4])}"
+                              f"{', ...' if len(non_finite) > 4 else ''}): the file is damaged or its run diverged; "
+                              "nothing loaded")
     try:
         report.head_variant = detect_head_variant(state_dict)
     except CheckpointError as e:

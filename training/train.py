@@ -9,11 +9,12 @@ plan of `training.data`, sharded by rank; never passed through `accelerator.prep
 checkpointing), optimiser (AdamW, the published decay groups, LR set every step from the
 fractional epoch), the step (`ThreeModeStep` + `three_mode_loss` under
 `accelerator.accumulate`; a non-finite loss or gradient skips the update on every rank), eval
-(`training.validation`), checkpoint (`accelerator.save_state` into a temporary folder renamed
-when complete; the final weights as `out/model.safetensors`).
+(`training.validation`), checkpoint (`training.checkpointing`: safetensors + JSON, no pickle,
+every file hashed, into a temporary folder renamed when complete; resume takes the newest one
+that verifies; the final weights as `out/model.safetensors`).
 
 Run folder `out/`: `config.yaml`, `metrics.jsonl` (one JSON line per logged step, `kind`
-train or val), `tensorboard/`, `checkpoints/step-NNNNNNNN/` (accelerate state + `trainer_state`),
+train or val), `tensorboard/`, `checkpoints/step-NNNNNNNN/` (`training.checkpointing`'s files),
 `model.safetensors`, `loss_curve.png`, `summary.json`.
 """
 from __future__ import annotations
@@ -21,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import resource
 import shutil
@@ -41,6 +43,7 @@ CHECKPOINT_DIR = "checkpoints"
 COMPLETE_MARKER = "COMPLETE"
 # Keys that may differ on resume without changing what the run computes.
 RESUME_FREE_KEYS = ("num_workers", "logging.", "data.pin_memory", "data.prefetch_factor")
+RESUME_FREE_EXACT = ("out",)  # a run folder moved or copied elsewhere resumes there
 
 
 class TrainingError(RuntimeError):
@@ -50,8 +53,8 @@ class TrainingError(RuntimeError):
 @dataclass
 class TrainState:
     """Everything of the loop's position that a resume needs besides model/optimizer/RNG
-    (saved by `accelerator.save_state` as a registered object). The LR schedule is a function
-    of `step`, so this is also the scheduler's state."""
+    (`trainer_state.json` of a checkpoint). The LR schedule is a function of `step`, so this is
+    also the scheduler's state."""
 
     step: int = 0                   # optimizer steps done (updates and skipped ones)
     epoch: int = 0
@@ -101,7 +104,7 @@ def config_differences(saved: dict, current: dict) -> list[str]:
     a, b = flat_items(saved), flat_items(current)
     diffs = []
     for key in sorted(set(a) | set(b)):
-        if key.startswith(RESUME_FREE_KEYS) or a.get(key) == b.get(key):
+        if key.startswith(RESUME_FREE_KEYS) or key in RESUME_FREE_EXACT or a.get(key) == b.get(key):
             continue
         diffs.append(f"{key}: {a.get(key, '<absent>')!r} -> {b.get(key, '<absent>')!r}")
     return diffs
@@ -115,9 +118,12 @@ def check_run_folder(out: Path) -> None:
         raise ConfigError(f"key 'out': {out} is not writable")
 
 
-def save_checkpoint(accelerator, out: Path, state: TrainState, keep_last: int) -> Path:
-    """`accelerator.save_state` into `checkpoints/.tmp-step-N`, marker, rename to `step-N`
-    (a rename is atomic: a folder under the final name is always whole); prune old ones."""
+def save_checkpoint(accelerator, out: Path, state: TrainState, keep_last: int, module, optimizer) -> Path:
+    """Every process's files (`training.checkpointing`) into `checkpoints/.tmp-step-N`, the
+    hashes in the marker, rename to `step-N` (a rename is atomic: a folder under the final name
+    is always whole); prune old ones."""
+    from training import checkpointing
+
     root = out / CHECKPOINT_DIR
     final = root / f"step-{state.step:08d}"
     tmp = root / f".tmp-step-{state.step:08d}"
@@ -125,10 +131,12 @@ def save_checkpoint(accelerator, out: Path, state: TrainState, keep_last: int) -
         root.mkdir(parents=True, exist_ok=True)
         shutil.rmtree(tmp, ignore_errors=True)
     accelerator.wait_for_everyone()
-    accelerator.save_state(str(tmp))
+    checkpointing.write_files(tmp, rank=accelerator.process_index, main_process=accelerator.is_main_process,
+                              module=module, optimizer=optimizer, trainer_state=state.state_dict(),
+                              scaler=accelerator.scaler)
     accelerator.wait_for_everyone()
     if accelerator.is_main_process:
-        atomic_write_json(tmp / COMPLETE_MARKER, {"step": state.step, "epoch": state.epoch})
+        checkpointing.write_marker(tmp, state.step, state.epoch)
         if final.exists():  # a complete one of the same step (a rerun after a crash past it)
             shutil.rmtree(final)
         os.replace(tmp, final)
@@ -138,6 +146,38 @@ def save_checkpoint(accelerator, out: Path, state: TrainState, keep_last: int) -
             shutil.rmtree(stale, ignore_errors=True)
     accelerator.wait_for_everyone()
     return final
+
+
+def resume(out: Path, checkpoints: list[tuple[int, Path]], accelerator, module, optimizer, state: TrainState):
+    """Load the newest complete checkpoint whose files verify (`training.checkpointing`) into
+    `module`, `optimizer`, the RNGs and `state`; a damaged one is skipped with a warning naming
+    its file. The decision is collective: a folder that fails on any process is skipped on all.
+    Returns the folder, None when there is no checkpoint; `TrainingError` when none verifies."""
+    import torch
+
+    from training import checkpointing
+
+    problems = []
+    for _, folder in reversed(checkpoints):
+        problem = None
+        try:
+            checkpointing.verify(folder, accelerator.process_index)
+            loaded = checkpointing.read_files(folder, rank=accelerator.process_index, module=module,
+                                              optimizer=optimizer, scaler=accelerator.scaler)
+        except checkpointing.CheckpointUnusable as exc:
+            problem = str(exc)
+        ok = accelerator.reduce(torch.tensor([0.0 if problem else 1.0], device=accelerator.device), reduction="sum")
+        if problem is None and int(ok.item()) == accelerator.num_processes:
+            state.load_state_dict(loaded)
+            return folder
+        problem = problem or "unusable on another process"
+        problems.append(problem)
+        if accelerator.is_main_process:
+            log.warning("not resuming from %s: %s; trying the previous checkpoint", folder.name, problem)
+    if problems:
+        raise TrainingError(f"none of the {len(problems)} checkpoint(s) in {out / CHECKPOINT_DIR} can be resumed from "
+                            f"(newest: {problems[0]}); move that folder away to start the run over")
+    return None
 
 
 class MetricsLog:
@@ -309,14 +349,12 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     step_module, optimizer = accelerator.prepare(step_module, optimizer)
     trainable = [p for p in model.parameters() if p.requires_grad]
     state = TrainState()
-    accelerator.register_for_checkpointing(state)
     set_seed(cfg.seed, device_specific=True)  # seed + process index, as published
 
     metrics = MetricsLog(out / "metrics.jsonl", main_process)
-    if checkpoints:
-        step, folder = checkpoints[-1]
-        accelerator.load_state(str(folder))
-        log.info("resuming from %s (step %d, epoch %d, batch %d of the epoch)", folder, state.step, state.epoch,
+    resumed = resume(out, checkpoints, accelerator, accelerator.unwrap_model(step_module), optimizer, state)
+    if resumed is not None:
+        log.info("resuming from %s (step %d, epoch %d, batch %d of the epoch)", resumed, state.step, state.epoch,
                  state.micro_batches_in_epoch)
         metrics.truncate_after(state.step)
     elif main_process:
@@ -361,7 +399,7 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     bar = progress(total=total_steps, initial=state.step, desc="train", disable=not main_process, leave=True)
     window = new_log_window()
     last_val = None
-    last_saved = checkpoints[-1][0] if checkpoints else -1
+    last_saved = state.step if resumed is not None else -1
     while state.step < total_steps:
         loader = epoch_loader(state.epoch)
         loader.load_state_dict({**loader.state_dict(), "batches_consumed": state.micro_batches_in_epoch})
@@ -450,7 +488,8 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
                 last_val = run_validation()
             if state.step % cfg.save_every == 0 or state.step == total_steps:
                 state.loader = loader.state_dict()
-                save_checkpoint(accelerator, out, state, cfg.checkpoint.keep_last)
+                save_checkpoint(accelerator, out, state, cfg.checkpoint.keep_last, accelerator.unwrap_model(step_module),
+                                optimizer)
                 last_saved = state.step
                 if main_process:
                     write_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
@@ -462,6 +501,16 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     # ------------------------------------------------------------ the end
     if val_loader is not None:
         last_val = run_validation()
+    # Never "done" with weights that are not numbers: nothing is written as the run's result.
+    non_finite = [n for n, p in model.named_parameters() if not torch.isfinite(p).all()]
+    if non_finite:
+        raise TrainingError(f"the weights after step {state.step} hold NaN or inf ({', '.join(non_finite[:3])}); "
+                            f"out/model.safetensors not written. The last checkpoint is step {last_saved}")
+    checked = ("val/total", "val/full/loss", "val/full/abs_rel")  # the others may be undefined (no translation)
+    bad = [k for k in checked if last_val is not None and not math.isfinite(float(last_val.get(k, 0.0)))]
+    if bad:
+        raise TrainingError(f"the final validation is not finite ({', '.join(bad)}): the weights do not give "
+                            f"numbers on held-out data; out/model.safetensors not written")
     if main_process:
         save_model(accelerator.unwrap_model(step_module).model, out / "model.safetensors")
         write_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")

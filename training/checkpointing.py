@@ -1,0 +1,200 @@
+"""The trainer's resumable checkpoints: safe formats only, every file hashed, verified on resume.
+
+A checkpoint folder `checkpoints/step-NNNNNNNN/` holds
+
+    model.safetensors        the trained module's weights (the `ThreeModeStep`: keys `model.*`)
+    optimizer.safetensors    every tensor of the optimizer's state (`state.<param>.<name>`)
+    optimizer.json           the rest of it: param groups (hyper-parameters, param ids), non-tensor state
+    rng-<rank>.safetensors   per process: torch CPU (and CUDA) generator states, numpy's MT19937 keys
+    rng-<rank>.json          per process: numpy's position / gaussian cache, Python's `random` state
+    trainer_state.json       the loop's position (`train.TrainState`: step, epoch, loader position, ...)
+    scaler.json              the fp16 grad scaler's state (only under fp16 mixed precision)
+    COMPLETE                 written last: format, step, epoch and the sha256 of every file above
+
+Nothing is read with pickle (a run folder someone sent you cannot run code on resume), and a
+folder is read only when every file it lists matches its hash: a damaged newest checkpoint is
+skipped (the caller logs the file and takes the previous one). This replaces
+`accelerator.save_state`, whose optimizer, RNG and custom-object files are pickles and whose
+custom objects are read back with `weights_only=False`.
+
+Under DDP every process holds the same model and optimizer: process 0 writes them, every
+process writes its own RNG files, process 0 hashes the folder. (A sharded strategy needs each
+process to write its own part; `training.train` refuses one until that is written.)
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import random
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from slamformer.core.io import atomic_write_json
+
+FORMAT = "slamformer-train-checkpoint/1"
+MARKER = "COMPLETE"
+MODEL_FILE = "model.safetensors"
+OPTIMIZER_TENSORS = "optimizer.safetensors"
+OPTIMIZER_JSON = "optimizer.json"
+TRAINER_STATE = "trainer_state.json"
+SCALER_JSON = "scaler.json"
+
+
+class CheckpointUnusable(RuntimeError):
+    """A checkpoint folder that must not be resumed from (the message names the file and why)."""
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _tensors(d: dict) -> dict[str, torch.Tensor]:
+    # safetensors wants contiguous CPU tensors; a clone keeps views of one storage apart.
+    return {k: v.detach().to("cpu").contiguous().clone() for k, v in d.items()}
+
+
+# ---------------------------------------------------------------- optimizer
+def split_optimizer_state(state_dict: dict) -> tuple[dict[str, torch.Tensor], dict]:
+    """torch `Optimizer.state_dict()` -> (tensors, JSON-able rest). Inverse: `join_optimizer_state`."""
+    tensors: dict[str, torch.Tensor] = {}
+    plain_state: dict[str, dict] = {}
+    for pid, entry in state_dict["state"].items():
+        plain = {}
+        for name, value in entry.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"state.{pid}.{name}"] = value
+            else:
+                plain[name] = value
+        plain_state[str(pid)] = plain
+    groups = [{k: (list(v) if isinstance(v, tuple) else v) for k, v in g.items()} for g in state_dict["param_groups"]]
+    return _tensors(tensors), {"state": plain_state, "param_groups": groups}
+
+
+def join_optimizer_state(tensors: dict[str, torch.Tensor], rest: dict) -> dict:
+    state: dict[int, dict] = {int(pid): dict(plain) for pid, plain in rest["state"].items()}
+    for key, value in tensors.items():
+        _, pid, name = key.split(".", 2)
+        state.setdefault(int(pid), {})[name] = value
+    groups = []
+    for g in rest["param_groups"]:
+        g = dict(g)
+        if isinstance(g.get("betas"), list):
+            g["betas"] = tuple(g["betas"])
+        groups.append(g)
+    return {"state": state, "param_groups": groups}
+
+
+# ---------------------------------------------------------------- RNG
+def rng_state() -> tuple[dict[str, torch.Tensor], dict]:
+    """Every generator a training step draws from: torch CPU / CUDA, numpy's global, Python's."""
+    tensors = {"torch_cpu": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        for i, s in enumerate(torch.cuda.get_rng_state_all()):
+            tensors[f"torch_cuda.{i}"] = s
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    tensors["numpy_keys"] = torch.from_numpy(np.asarray(keys, dtype=np.int64))
+    version, internal, gauss_next = random.getstate()
+    plain = {"numpy": {"kind": kind, "pos": int(pos), "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+             "python": {"version": version, "state": list(internal), "gauss_next": gauss_next}}
+    return _tensors(tensors), plain
+
+
+def set_rng_state(tensors: dict[str, torch.Tensor], plain: dict) -> None:
+    torch.set_rng_state(tensors["torch_cpu"])
+    cuda = [tensors[k] for k in sorted((k for k in tensors if k.startswith("torch_cuda.")), key=lambda k: int(k[11:]))]
+    if cuda and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(cuda)
+    n = plain["numpy"]
+    np.random.set_state((n["kind"], tensors["numpy_keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
+    p = plain["python"]
+    random.setstate((p["version"], tuple(p["state"]), p["gauss_next"]))
+
+
+def rng_files(rank: int) -> tuple[str, str]:
+    return f"rng-{rank}.safetensors", f"rng-{rank}.json"
+
+
+# ---------------------------------------------------------------- write
+def write_files(folder: Path, *, rank: int, main_process: bool, module: torch.nn.Module, optimizer,
+                trainer_state: dict, scaler=None) -> None:
+    """This process's files of a checkpoint into `folder` (the caller renames the folder when
+    every process is done and `write_marker` has run)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    rng_tensors, rng_plain = rng_state()
+    rng_st, rng_js = rng_files(rank)
+    save_file(rng_tensors, str(folder / rng_st))
+    atomic_write_json(folder / rng_js, rng_plain)
+    if not main_process:
+        return
+    save_file(_tensors(module.state_dict()), str(folder / MODEL_FILE))
+    opt_tensors, opt_rest = split_optimizer_state(optimizer.state_dict())
+    save_file(opt_tensors, str(folder / OPTIMIZER_TENSORS))
+    atomic_write_json(folder / OPTIMIZER_JSON, opt_rest)
+    atomic_write_json(folder / TRAINER_STATE, trainer_state)
+    if scaler is not None:
+        atomic_write_json(folder / SCALER_JSON, scaler.state_dict())
+
+
+def write_marker(folder: Path, step: int, epoch: int) -> None:
+    """The marker, last: the hash of every file in the folder (all processes' files written)."""
+    files = {p.name: sha256_file(p) for p in sorted(folder.iterdir()) if p.is_file() and p.name != MARKER}
+    atomic_write_json(folder / MARKER, {"format": FORMAT, "step": step, "epoch": epoch, "files": files})
+
+
+# ---------------------------------------------------------------- verify, read
+def verify(folder: Path, rank: int) -> dict:
+    """The folder's marker when every file it lists matches its hash and the files this process
+    needs are listed; else `CheckpointUnusable` naming the file and the problem."""
+    try:
+        marker = json.loads((folder / MARKER).read_text())
+    except (OSError, ValueError) as exc:
+        raise CheckpointUnusable(f"{folder / MARKER}: unreadable ({exc})") from None
+    if not isinstance(marker, dict) or marker.get("format") != FORMAT or not isinstance(marker.get("files"), dict):
+        legacy = [p.name for p in folder.glob("*.pkl")] + [p.name for p in folder.glob("*.bin")]
+        what = (f"an older accelerate save_state checkpoint ({', '.join(sorted(legacy))}: pickle, not read)"
+                if legacy else f"not a {FORMAT} marker")
+        raise CheckpointUnusable(f"{folder}: {what}")
+    needed = [MODEL_FILE, OPTIMIZER_TENSORS, OPTIMIZER_JSON, TRAINER_STATE, *rng_files(rank)]
+    for name in needed:
+        if name not in marker["files"]:
+            raise CheckpointUnusable(f"{folder / name}: not recorded in its {MARKER} (missing from the checkpoint)")
+    for name, digest in marker["files"].items():
+        path = folder / name
+        if not path.is_file():
+            raise CheckpointUnusable(f"{path}: missing")
+        if sha256_file(path) != digest:
+            raise CheckpointUnusable(f"{path}: its sha256 differs from the one recorded when it was written (damaged)")
+    return marker
+
+
+def read_files(folder: Path, *, rank: int, module: torch.nn.Module, optimizer, scaler=None) -> dict:
+    """Load a verified checkpoint into `module`, `optimizer`, the RNGs (and `scaler`); returns the
+    trainer state. Raises `CheckpointUnusable` when something in it does not fit the run."""
+    try:
+        weights = load_file(str(folder / MODEL_FILE))
+        bad = [k for k, v in weights.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+        if bad:
+            raise CheckpointUnusable(f"{folder / MODEL_FILE}: non-finite values in {', '.join(bad[:3])}")
+        missing, unexpected = module.load_state_dict(weights, strict=False)
+        if missing or unexpected:
+            raise CheckpointUnusable(f"{folder / MODEL_FILE}: does not match the model (missing {list(missing)[:3]}, "
+                                     f"unexpected {list(unexpected)[:3]})")
+        opt_rest = json.loads((folder / OPTIMIZER_JSON).read_text())
+        optimizer.load_state_dict(join_optimizer_state(load_file(str(folder / OPTIMIZER_TENSORS)), opt_rest))
+        rng_st, rng_js = rng_files(rank)
+        set_rng_state(load_file(str(folder / rng_st)), json.loads((folder / rng_js).read_text()))
+        if scaler is not None and (folder / SCALER_JSON).is_file():
+            scaler.load_state_dict(json.loads((folder / SCALER_JSON).read_text()))
+        return json.loads((folder / TRAINER_STATE).read_text())
+    except CheckpointUnusable:
+        raise
+    except (OSError, ValueError, KeyError, RuntimeError) as exc:  # a hash-valid file that does not fit this run
+        raise CheckpointUnusable(f"{folder}: cannot be loaded into this run ({type(exc).__name__}: {exc})") from None
