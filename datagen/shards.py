@@ -199,6 +199,13 @@ def decode_sample(sample: dict[str, Any]) -> DecodedFrame:
         raise ShardFormatError(f"{where}: malformed: {exc}") from None
     if depth.shape != rgb.shape[:2] or K.shape != (3, 3) or T.shape != (4, 4):
         raise ShardFormatError(f"{where}: inconsistent shapes rgb {rgb.shape} depth {depth.shape} K {K.shape} cam2world {T.shape}")
+    # A NaN in a pose or intrinsics made the whole batch's scale NaN and its targets zero, trained
+    # on silently: such a frame does not decode (a bad frame, skipped and counted, or an error).
+    if not (np.isfinite(K).all() and np.isfinite(T).all()):
+        raise ShardFormatError(f"{where}: non-finite {'K' if not np.isfinite(K).all() else 'cam2world'}")
+    if not (K[0, 0] > 0 and K[1, 1] > 0) or np.abs(T[3] - (0, 0, 0, 1)).max() > 1e-6:
+        raise ShardFormatError(f"{where}: not a pinhole K with positive focal lengths and a rigid cam2world "
+                               f"(K {K.tolist()}, last row of cam2world {T[3].tolist()})")
     depth[~(np.isfinite(depth) & (depth >= 0))] = 0.0  # what the writer stores as invalid, from any writer
     return DecodedFrame(seq, idx, rgb, depth, K, T, info)
 
