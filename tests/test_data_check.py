@@ -7,6 +7,7 @@ import shutil
 import tarfile
 
 import pytest
+import torch
 
 from data_fixtures import make_dataset
 from datagen.shards import ShardFormatError, iter_shard
@@ -143,3 +144,39 @@ def test_budget_judges_the_share_over_enough_frames():
         budget.count_bad("k", ValueError("x"))
     with pytest.raises(BadFrameLimit, match="31 of 3031"):
         budget.count_bad("k", ValueError("x"))
+
+
+def _nan_camera(key, name):
+    def edit(k, e, b):
+        if (k, e) != (key, "json"):
+            return b
+        info = json.loads(b)
+        info[name] = [[float("nan") if (r, c) == (0, 2) else v for c, v in enumerate(row)]
+                      for r, row in enumerate(info[name])]
+        return json.dumps(info).encode()
+    return edit
+
+
+def test_a_non_finite_camera_is_refused_up_front_or_skipped_as_a_bad_frame(good, tmp_path, caplog):
+    """One NaN in a frame's cam2world (or K) used to make its sample's scale NaN and zero every
+    target of the batch, trained on with no word: the check names the frame; with
+    skip_bad_frames the reader replaces it like a frame that does not decode."""
+    for name in ("cam2world", "K"):
+        bad_key = "s-3/000004"
+        d = _copy(good, tmp_path / f"nan_{name}", shard="train-000001.tar", edit=_nan_camera(bad_key, name))
+        with pytest.raises(DataSourceError, match=rf"sample '{bad_key}': non-finite {name}.*skip_bad_frames"):
+            check_sources(_cfg(d))
+        cfg = DataConfig(sources=[SourceConfig(name="src", paths=[str(d)], samples_per_epoch=12, num_views=6,
+                                               max_interval=1)],
+                         buckets=BucketConfig(resolutions=[[16, 12]], weights=[1.0], zoom_px=0),
+                         skip_bad_frames=True, max_bad_frame_fraction=0.2)
+        check_sources(cfg)  # counted and left to the reader
+        assert f"have a bad camera (first: frame 4, non-finite {name}" in caplog.text
+        batches = list(build_train_loader(cfg, batch_size=2))
+        seen = 0
+        for b in batches:
+            assert torch.isfinite(b["cam2world"]).all() and torch.isfinite(b["K"]).all()
+            for sid, fi, n in zip(b["sequence_id"], b["frame_indices"].tolist(), b["bad_frames"].tolist()):
+                assert n == (1 if sid == "s-3" else 0) and (sid != "s-3" or 4 not in fi)
+                seen += sid == "s-3"
+        assert seen > 0

@@ -8,8 +8,10 @@ the index the random-access loader builds anyway and then reuses), and decodes o
 dataset folder (a codec the machine lacks, e.g. EXR, fails there rather than at step 10 000).
 It checks: the manifest reads and its version is known; every listed shard exists and is a
 readable tar; every selected sequence is in its shard with frames 0..num_frames-1, each with
-an rgb, a depth and a json member of non-zero size; each source keeps at least one sequence of
-`num_views` frames. Streamed sources (`urls`): local files are indexed the same way; remote URLs
+an rgb, a depth and a json member of non-zero size; every frame's `K` and `cam2world` (its json
+member, read without the images) are finite (with `skip_bad_frames` such frames are counted and
+left to the reader, which skips them); each source keeps at least one sequence of `num_views`
+frames. Streamed sources (`urls`): local files are indexed the same way; remote URLs
 (`pipe:`, `http://`, ...) cannot be checked without reading them and are reported as such.
 It does not decode every image: a corrupt frame inside a readable member is found when it is
 sampled (see `DataConfig.skip_bad_frames`). Imports no model code.
@@ -75,7 +77,30 @@ def _frame_problem(members, frame: int) -> str | None:
     return None
 
 
-def _check_folders(src, check: SourceCheck) -> None:
+def _camera_problems(shard: str, sequence_id: str, members) -> list[tuple[int, str]]:
+    """(frame, problem) for every frame whose json `K` / `cam2world` is missing or not finite:
+    such a frame's NaN would make its sample's scale NaN and zero every target of the batch."""
+    import json
+
+    import numpy as np
+
+    j = members.exts.index("json")
+    found = []
+    with open(shard, "rb") as fh:
+        for i, (offset, size) in enumerate(members.offsets[:, j].tolist()):
+            fh.seek(offset)
+            try:
+                info = json.loads(fh.read(size))
+                for name in ("K", "cam2world"):
+                    if not np.isfinite(np.asarray(info[name], dtype=np.float64)).all():
+                        found.append((i, f"non-finite {name} in its json member"))
+                        break
+            except (ValueError, KeyError, TypeError) as exc:
+                found.append((i, f"json member without a numeric K and cam2world ({exc})"))
+    return found
+
+
+def _check_folders(src, check: SourceCheck, skip_bad_frames: bool = False) -> None:
     try:
         records = index_source(src)
     except (ShardFormatError, ValueError, OSError) as exc:
@@ -105,6 +130,16 @@ def _check_folders(src, check: SourceCheck) -> None:
             i, p = bad[0]
             more = f" (and {len(bad) - 1} more frames)" if len(bad) > 1 else ""
             check.problems.append(f"{rec.shard}: sample '{sample_key(rec.sequence_id, i)}': {p}{more}")
+            continue
+        cams = _camera_problems(rec.shard, rec.sequence_id, members)
+        if cams and skip_bad_frames:
+            log.warning("source '%s': %s: %d frame(s) of '%s' have a bad camera (first: frame %d, %s); they will "
+                        "be skipped as bad frames", src.name, rec.shard, len(cams), rec.sequence_id, *cams[0])
+        elif cams:
+            i, p = cams[0]
+            more = f" (and {len(cams) - 1} more frames)" if len(cams) > 1 else ""
+            check.problems.append(f"{rec.shard}: sample '{sample_key(rec.sequence_id, i)}': {p}{more}; exclude the "
+                                  "sequence (exclude_sequences) or set data.skip_bad_frames=true")
             continue
         folder = str(Path(rec.shard).parent.parent)
         if folder not in decoded_in:  # one real decode per dataset folder: the codecs work here
@@ -154,7 +189,7 @@ def check_sources(cfg: DataConfig) -> SourcesReport:
     for src in cfg.sources:
         check = SourceCheck(src.name)
         if src.paths:
-            _check_folders(src, check)
+            _check_folders(src, check, cfg.skip_bad_frames)
         if src.urls:
             _check_urls(src, check)
             if not check.problems and check.sequences == 0 and not check.unchecked_urls:
