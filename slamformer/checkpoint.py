@@ -236,6 +236,22 @@ def config_from_metadata(meta: dict[str, str], path) -> "SLAMFormerConfig | None
         raise CheckpointError(f"{path}: unreadable model config in the file's metadata ({e})") from e
 
 
+def check_written_safetensors(path: str | Path) -> None:
+    """OSError unless `path` is as long as its header says: a last check that what was written
+    (by `safetensors.save_file`, or copied) is whole before it is hashed or renamed into place."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        head = f.read(8)
+        n = int.from_bytes(head, "little") if len(head) == 8 else -1
+        header = json.loads(f.read(n)) if 0 < n < 1 << 30 else None
+    if not isinstance(header, dict):
+        raise OSError(f"{path}: written short (no complete safetensors header); is the disk full?")
+    end = max((v["data_offsets"][1] for k, v in header.items() if k != "__metadata__"), default=0)
+    size = path.stat().st_size
+    if size != 8 + n + end:
+        raise OSError(f"{path}: written short ({size} of {8 + n + end} bytes); is the disk full?")
+
+
 def write_safetensors(path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> Path:
     """`safetensors.torch.save_file`, atomically and byte-for-byte reproducible: the library
     writes its metadata in hash-map order, different on every call, so two identical runs gave
@@ -251,6 +267,7 @@ def write_safetensors(path: str | Path, tensors: dict[str, torch.Tensor], metada
         raw = tmp.with_name(tmp.name + ".raw")
         try:
             save_file(tensors, str(raw), metadata=metadata)
+            check_written_safetensors(raw)
             with open(raw, "rb") as src, open(tmp, "wb") as dst:
                 n = int.from_bytes(src.read(8), "little")
                 header = json.loads(src.read(n))
@@ -261,6 +278,7 @@ def write_safetensors(path: str | Path, tensors: dict[str, torch.Tensor], metada
                 dst.write(len(text).to_bytes(8, "little") + text)
                 while block := src.read(1 << 24):
                     dst.write(block)
+            check_written_safetensors(tmp)
         finally:
             raw.unlink(missing_ok=True)
     return path

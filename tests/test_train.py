@@ -225,6 +225,16 @@ def test_cli_errors_are_one_line_with_exit_2(tmp_path, dataset):
     assert r.returncode == 2 and "not a folder" in r.stderr
     r = run(train_cmd(cfg, "model.size=huge"))
     assert r.returncode == 2 and "model.size" in r.stderr
+    # data-config mistakes are config errors too (they exited 1)
+    r = run(train_cmd(cfg, "data.buckets.weights=[1.0,2.0]"))
+    assert r.returncode == 2 and "1 resolutions but 2 weights" in r.stderr and "Traceback" not in r.stderr
+    r = run(train_cmd(cfg, "data.sources.0.paths=[]"))
+    assert r.returncode == 2 and "set paths" in r.stderr, r.stderr[-2000:]
+    # under accelerate launch the config error is said once, by process 0 (the launcher adds its
+    # own ChildFailedError report and exits 1: it does not pass the child's code on)
+    r = run(train_cmd(cfg, "data.buckets.weights=[1.0,2.0]", processes=2))
+    assert r.returncode != 0
+    assert r.stderr.count("1 resolutions but 2 weights") == 1 and "train (process 0):" in r.stderr, r.stderr[-3000:]
 
 
 def test_accumulation_bf16_and_checkpointing(tmp_path, overfit_dataset):

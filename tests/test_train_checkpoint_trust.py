@@ -183,3 +183,37 @@ def test_a_non_finite_camera_input_gives_nan_poses_not_an_svd_error():
     out = svd_orthogonalize(m_bad)
     assert torch.isnan(out[1]).all()
     assert torch.equal(out[[0, 2]], ref[[0, 2]])
+
+
+def test_a_full_disk_while_saving_is_an_os_error_naming_the_folder(tmp_path):
+    """A real full file system: a 64 KiB tmpfs (mounting needs root; skipped elsewhere)."""
+    import subprocess
+
+    small = tmp_path / "small"
+    small.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(small)], capture_output=True).returncode:
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    try:
+        net = torch.nn.Linear(200, 200)  # 160 KB of weights
+        opt = torch.optim.AdamW(net.parameters())
+        with pytest.raises(OSError, match=rf"{small / 'ckpt'}: the checkpoint could not be written.*No space left"):
+            checkpointing.write_files(small / "ckpt", rank=0, main_process=True, module=net, optimizer=opt,
+                                      trainer_state={})
+    finally:
+        subprocess.run(["umount", str(small)], check=True)
+
+
+def test_a_bad_frame_in_a_loader_worker_is_one_line(tmp_path, dataset):  # noqa: F811
+    """The DataLoader re-raises a worker's error with the worker's whole traceback in its
+    message: the trainer prints the error's own line."""
+    from test_data_check import _copy
+
+    bad = _copy(dataset, tmp_path / "ds", shard="train-000000.tar",
+                edit=lambda k, e, b: b"\xff\xd8garbage" if e == "rgb.jpg" and not k.endswith("/000000") else b)
+    # (frame 0 stays good: the up-front check decodes it; the others are found by the workers)
+    cfg = write_config(tmp_path / "cfg.yaml", bad, validation=False, num_workers=1)
+    r = run(train_cmd(cfg))
+    assert r.returncode == 1, r.stderr[-3000:]
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr[-3000:]
+    assert lines[0].startswith("train: ") and "rgb does not decode" in lines[0] and "train-000000.tar" in lines[0]

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
+from slamformer.checkpoint import check_written_safetensors
 from slamformer.core.io import atomic_write_json
 
 FORMAT = "slamformer-train-checkpoint/1"
@@ -53,6 +54,11 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+def _save(tensors: dict[str, torch.Tensor], path: Path) -> None:
+    save_file(tensors, str(path))
+    check_written_safetensors(path)  # whole before it is hashed
 
 
 def _tensors(d: dict) -> dict[str, torch.Tensor]:
@@ -126,17 +132,33 @@ def rng_files(rank: int) -> tuple[str, str]:
 def write_files(folder: Path, *, rank: int, main_process: bool, module: torch.nn.Module, optimizer,
                 trainer_state: dict, scaler=None) -> None:
     """This process's files of a checkpoint into `folder` (the caller renames the folder when
-    every process is done and `write_marker` has run)."""
+    every process is done and `write_marker` has run). A failed write (a full disk) is an
+    OSError naming the folder; the previous checkpoints are untouched."""
+    from safetensors import SafetensorError
+
+    try:
+        _write_files(folder, rank=rank, main_process=main_process, module=module, optimizer=optimizer,
+                     trainer_state=trainer_state, scaler=scaler)
+    except SafetensorError as exc:  # the library's own type for an IO error underneath
+        raise OSError(f"{folder}: the checkpoint could not be written ({exc}); the previous complete "
+                      "checkpoints are untouched") from None
+    except OSError as exc:
+        raise OSError(f"{folder}: the checkpoint could not be written ({exc.strerror or exc}); the previous "
+                      "complete checkpoints are untouched") from None
+
+
+def _write_files(folder: Path, *, rank: int, main_process: bool, module: torch.nn.Module, optimizer,
+                 trainer_state: dict, scaler=None) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     rng_tensors, rng_plain = rng_state()
     rng_st, rng_js = rng_files(rank)
-    save_file(rng_tensors, str(folder / rng_st))
+    _save(rng_tensors, folder / rng_st)
     atomic_write_json(folder / rng_js, rng_plain)
     if not main_process:
         return
-    save_file(_tensors(module.state_dict()), str(folder / MODEL_FILE))
+    _save(_tensors(module.state_dict()), folder / MODEL_FILE)
     opt_tensors, opt_rest = split_optimizer_state(optimizer.state_dict())
-    save_file(opt_tensors, str(folder / OPTIMIZER_TENSORS))
+    _save(opt_tensors, folder / OPTIMIZER_TENSORS)
     atomic_write_json(folder / OPTIMIZER_JSON, opt_rest)
     atomic_write_json(folder / TRAINER_STATE, trainer_state)
     if scaler is not None:

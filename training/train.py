@@ -547,22 +547,37 @@ def main(argv: list[str] | None = None) -> None:
     from slamformer.checkpoint import CheckpointError
     from training.data.reader import BadFrameLimit
 
+    # Under `accelerate launch` every process fails the same way on a config error: only process 0
+    # says so (the launcher then adds its own ChildFailedError report and exits 1 whatever the
+    # code: torch's elastic agent does not pass a child's exit code on). Other errors may be one
+    # process's own (its shard of the data), so every process reports those, naming itself.
+    prefix = f"train (process {rank})" if int(os.environ.get("WORLD_SIZE", "1")) > 1 else "train"
+
+    def fail(code: int, message: str, every_process: bool = True) -> None:
+        if rank == 0 or every_process:
+            print(f"{prefix}: {message}", file=sys.stderr)
+        sys.exit(code)
+
     try:
         cfg = load_config(TrainConfig, args.config, args.overrides)
         train(cfg, allow_config_change=args.allow_config_change)
     except (ConfigError, CheckpointError) as exc:
-        print(f"train: {exc}", file=sys.stderr)
-        sys.exit(2)
+        fail(2, str(exc), every_process=False)
     except (TrainingError, BadFrameLimit) as exc:
-        print(f"train: {exc}", file=sys.stderr)
-        sys.exit(1)
+        fail(1, str(exc), every_process=False)
     except KeyboardInterrupt:
-        print("train: interrupted; rerun the same command to resume from the last complete checkpoint",
-              file=sys.stderr)
-        sys.exit(130)
+        fail(130, "interrupted; rerun the same command to resume from the last complete checkpoint", every_process=False)
     except (ValueError, OSError) as exc:  # bad data (missing shard, bad manifest), full disk, ...
-        print(f"train: {type(exc).__name__}: {exc}", file=sys.stderr)
-        sys.exit(1)
+        fail(1, error_line(exc))
+
+
+def error_line(exc: BaseException) -> str:
+    """One line for an error, also one re-raised from a DataLoader worker (whose message carries
+    the worker's whole traceback: its last line is the error itself)."""
+    text = str(exc).strip()
+    if "Original Traceback" in text:
+        return text.splitlines()[-1]
+    return f"{type(exc).__name__}: {text}"
 
 
 if __name__ == "__main__":

@@ -12,6 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import List, Optional
 
+from slamformer.core.config import ConfigError
+
 # The paper's buckets (width x height); heights are multiples of the 14 px patch.
 RESOLUTIONS_518: List[List[int]] = [[518, 392], [518, 336], [518, 294], [518, 266], [518, 210], [518, 154]]
 WEIGHTS_518: List[float] = [2.0, 2.0, 2.0, 1.0, 1.0, 1.0]
@@ -94,36 +96,37 @@ class DataConfig:
 
 
 def check_data_config(cfg: DataConfig) -> None:
-    """Reject values the loaders cannot honour, naming the source and key (called by the builders)."""
+    """Reject values the loaders cannot honour, naming the source and key (called by the builders).
+    `ConfigError` (a ValueError): a user's config mistake, exit 2 in the CLIs."""
     if not cfg.sources:
-        raise ValueError("data.sources is empty")
+        raise ConfigError("data.sources is empty")
     names = [s.name for s in cfg.sources]
     if len(set(names)) != len(names):
-        raise ValueError(f"data.sources: names must be unique, got {names}")
+        raise ConfigError(f"data.sources: names must be unique, got {names}")
     for s in cfg.sources:
         where = f"data.sources '{s.name}'"
         if not s.paths and not s.urls:
-            raise ValueError(f"{where}: set paths (dataset folders) or urls (shard URLs)")
+            raise ConfigError(f"{where}: set paths (dataset folders) or urls (shard URLs)")
         if s.num_views < 1 or s.max_interval < 1:
-            raise ValueError(f"{where}: num_views ({s.num_views}) and max_interval ({s.max_interval}) must be >= 1")
+            raise ConfigError(f"{where}: num_views ({s.num_views}) and max_interval ({s.max_interval}) must be >= 1")
         if not 0.0 <= s.unordered_prob <= 1.0:
-            raise ValueError(f"{where}: unordered_prob {s.unordered_prob} is not in [0, 1]")
+            raise ConfigError(f"{where}: unordered_prob {s.unordered_prob} is not in [0, 1]")
         if s.samples_per_epoch < 0 or s.weight < 0:
-            raise ValueError(f"{where}: samples_per_epoch and weight must be >= 0")
+            raise ConfigError(f"{where}: samples_per_epoch and weight must be >= 0")
         if s.samples_per_epoch == 0 and s.weight == 0:
-            raise ValueError(f"{where}: give samples_per_epoch (a count) or weight (a share of data.samples_per_epoch)")
+            raise ConfigError(f"{where}: give samples_per_epoch (a count) or weight (a share of data.samples_per_epoch)")
         if s.stream_buffer_sequences < 1 or s.stream_draws_per_sequence < 1:
-            raise ValueError(f"{where}: stream_buffer_sequences and stream_draws_per_sequence must be >= 1")
+            raise ConfigError(f"{where}: stream_buffer_sequences and stream_draws_per_sequence must be >= 1")
     b = cfg.buckets
     if not b.resolutions or len(b.resolutions) != len(b.weights):
-        raise ValueError(f"data.buckets: {len(b.resolutions)} resolutions but {len(b.weights)} weights")
+        raise ConfigError(f"data.buckets: {len(b.resolutions)} resolutions but {len(b.weights)} weights")
     for r in b.resolutions:
         if len(r) != 2 or min(r) < 1:
-            raise ValueError(f"data.buckets.resolutions: {list(r)} is not [W, H] with positive sizes")
+            raise ConfigError(f"data.buckets.resolutions: {list(r)} is not [W, H] with positive sizes")
     if b.zoom_px < 0:
-        raise ValueError(f"data.buckets.zoom_px {b.zoom_px} must be >= 0")
+        raise ConfigError(f"data.buckets.zoom_px {b.zoom_px} must be >= 0")
     if not 0.0 <= cfg.max_bad_frame_fraction < 1.0:
-        raise ValueError(f"data.max_bad_frame_fraction {cfg.max_bad_frame_fraction} is not in [0, 1)")
+        raise ConfigError(f"data.max_bad_frame_fraction {cfg.max_bad_frame_fraction} is not in [0, 1)")
     j = cfg.jitter
     if not 0.0 <= j.prob <= 1.0 or min(j.brightness, j.contrast, j.saturation, j.hue) < 0 or j.hue > 0.5:
-        raise ValueError(f"data.jitter: prob in [0, 1], factors >= 0 and hue in [0, 0.5], got {j}")
+        raise ConfigError(f"data.jitter: prob in [0, 1], factors >= 0 and hue in [0, 0.5], got {j}")
