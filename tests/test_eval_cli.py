@@ -67,7 +67,7 @@ def test_evaluate_writes_matching_files(dataset, tmp_path):
 def test_unscorable_sequence_is_reported_not_averaged(dataset, tmp_path):
     res = evaluate_sequences(active_tiny(seed=4), dataset, ["seqB"], small_cfg(), tmp_path)
     row = res["sequences"]["seqB"]
-    assert row["keyframes"] == 2 and row.get("ate_rmse_m") is None and "ATE needs >= 3" in row["notes"][0]
+    assert row["keyframes"] == 2 and row.get("ate_rmse_m") is None and row["notes"][0].startswith("failed: only 2 keyframe(s) of 2 frames, ATE needs >= 3")
     assert res["mean"]["sequences_scored"] == 0 and res["mean"]["ate_rmse_m"] is None
 
 
@@ -86,6 +86,9 @@ def test_cli_exit_codes(dataset, tmp_path, capsys):
     assert main(["--checkpoint", str(ckpt), "--dataset", str(dataset), "--out", str(tmp_path / "o"), *common,
                  "keyframes=sometimes"]) == 2
     assert "Traceback" not in capsys.readouterr().err
+    (tmp_path / "afile").write_text("x")  # refused before any sequence runs
+    assert main(["--checkpoint", str(ckpt), "--dataset", str(dataset), "--out", str(tmp_path / "afile"), *common]) == 2
+    assert "afile: exists and is not a folder" in capsys.readouterr().err
 
 
 def test_dataset_keyframes_take_the_marked_frames(tmp_path):

@@ -161,6 +161,25 @@ def test_cli_bad_inputs(tmp_path, checkpoint, capsys):
     assert rc == 2 and "pruning.schedule" in err
     rc, err = bad_run(capsys, checkpoint, tmp_path / "sizes", out, "nonsense.key=1")
     assert rc == 2 and "nonsense" in err
+    (tmp_path / "afile").write_text("x")
+    write_frames(tmp_path / "good", ["f1.png", "f2.png"])
+    rc = main(["--checkpoint", str(checkpoint), "--input", str(tmp_path / "good"), "--out", str(tmp_path / "afile"),
+               "--quiet", "image_width=42"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "afile: exists and is not a folder" in err and "Traceback" not in err
+    assert (tmp_path / "afile").read_text() == "x"
+
+
+def test_no_motion_is_a_warning_naming_the_remedy(tmp_path, checkpoint, capsys):
+    """A threshold above any motion: the keyframe test takes none after the first frame."""
+    write_frames(tmp_path / "still", [f"f{i}.png" for i in range(4)])
+    rc = main(["--checkpoint", str(checkpoint), "--input", str(tmp_path / "still"), "--out", str(tmp_path / "out"),
+               "image_width=42", "keyframe.tau=1000"])
+    assert rc == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["keyframes"] == 1
+    warned = [ln for ln in capsys.readouterr().err.splitlines() if " W " in ln or "WARNING" in ln]
+    assert any("gave 1 keyframe" in m and "keyframe.tau" in m and "keyframe.mode=all" in m for m in warned), warned
 
 
 def test_cli_not_a_slamformer_checkpoint(tmp_path, capsys):

@@ -170,7 +170,8 @@ def evaluate_sequence(model, dataset_dir: Path, entry: dict, cfg: EvalConfig, ou
         except (ValueError, np.linalg.LinAlgError) as e:
             row["notes"].append(f"trajectory metrics undefined: {e}")
     else:
-        row["notes"].append(f"only {len(kf)} keyframe(s): ATE needs >= 3")
+        row["notes"].append(f"failed: only {len(kf)} keyframe(s) of {row['frames']} frames, ATE needs >= 3 (the model "
+                            "saw no motion above slam.keyframe.tau: lower it, or keyframes=dataset / all)")
     if cfg.reconstruction:
         if sim3 is None:
             row["notes"].append("reconstruction not scored: no trajectory alignment")
@@ -292,8 +293,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = validate(load_config(EvalConfig, args.config, args.overrides))
         read_manifest(args.dataset)  # fail on a bad dataset before loading a large model
-        model = load_model(args.checkpoint, cfg.slam.model_size, cfg.slam.device)
         out = Path(args.out)
+        if out.exists() and not out.is_dir():  # before the runs, not after them
+            raise InputError(f"--out {out}: exists and is not a folder")
+        model = load_model(args.checkpoint, cfg.slam.model_size, cfg.slam.device)
         results = evaluate_sequences(model, args.dataset, None, cfg, out)
         save_config(cfg, out / "config.yaml")
     except (ConfigError, CheckpointError, InputError, ShardFormatError) as e:

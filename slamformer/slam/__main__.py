@@ -40,6 +40,8 @@ def run(model, frames, cfg, out_dir: Path, input_name: str = "") -> dict:
     from slamformer.slam import SLAM, InputError
     from slamformer.slam.outputs import write_outputs
 
+    if out_dir.exists() and not out_dir.is_dir():  # before the run, not after it
+        raise InputError(f"--out {out_dir}: exists and is not a folder")
     slam = SLAM(model, cfg)
     t0 = time.perf_counter()
     bar = progress(desc="slam", unit="frame")
@@ -56,6 +58,10 @@ def run(model, frames, cfg, out_dir: Path, input_name: str = "") -> dict:
     if slam.num_frames < 2:
         raise InputError(f"{input_name or 'input'}: {slam.num_frames} frame(s); SLAM needs at least 2")
     result = slam.finish()
+    if slam.num_keyframes < 2:  # nothing above the keyframe test's threshold: no trajectory to speak of
+        log.warning("%s: %d frames gave 1 keyframe: the model saw no motion above keyframe.tau=%g (keyframe.rotation_deg=%g); the "
+                    "trajectory is one pose. Lower keyframe.tau, or take every frame with keyframe.mode=all",
+                    input_name or "input", slam.num_frames, cfg.keyframe.tau, cfg.keyframe.rotation_deg)
     wall = time.perf_counter() - t0
     extra = {"input": input_name, "wall_seconds": wall, "fps_wall": slam.num_frames / wall,
              "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}
