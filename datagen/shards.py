@@ -11,15 +11,21 @@ are stored in order.
 
 Everything that encodes or decodes a member lives here, so the writer and every reader agree.
 Shards are written to a hidden temporary file and renamed when complete: an interrupted writer
-never leaves a visible, truncated shard.
+never leaves a visible, truncated shard. What can happen to a shard afterwards (a partial copy,
+a flipped byte) is found by `shard_damage` (size and sha256 against what its writer recorded)
+and, where nothing was recorded, by `decode_sample(..., strict=True)`.
 """
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
 import re
+import sys
 import tarfile
+import tempfile
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator
@@ -33,6 +39,7 @@ from . import manifest as manifest_mod
 from .manifest import FORMAT_VERSION, MANIFEST, Manifest, ManifestError, to_jsonable
 
 SHARD_DIR = "shards"
+MEMBERS = ("rgb.jpg", "rgb.png", "depth.png", "depth.npy", "depth.exr", "json")  # every member a sample may hold
 _SEQUENCE_ID = re.compile(r"^[A-Za-z0-9_\-]+$")
 DEPTH_PNG_MAX_M = 65.535  # uint16 millimetres
 
@@ -159,30 +166,84 @@ class DecodedFrame:
     info: dict  # the whole per-frame json
 
 
-def decode_sample(sample: dict[str, Any]) -> DecodedFrame:
+# The codec libraries write to the process's file descriptor 2; only one decode may point it
+# elsewhere at a time.
+_STDERR_LOCK = threading.Lock()
+
+
+def _imdecode_with_warnings(data: bytes, flags: int) -> tuple[np.ndarray | None, str]:
+    """cv2.imdecode, and what the codec library printed while decoding.
+
+    Why this way: libjpeg treats damaged entropy-coded data (bytes overwritten inside a JPEG)
+    as a *warning* ("Corrupt JPEG data: 897 extraneous bytes before marker 0xd9", "premature
+    end of data segment", "bad Huffman code"): it prints it to C's stderr and returns an image
+    with garbage blocks, and OpenCV, which keeps libjpeg's default message handler, returns
+    that image as a success. Pillow's handler drops warnings altogether (its `load()` with
+    LOAD_TRUNCATED_IMAGES off catches a truncated file and some broken streams, not bytes
+    overwritten with zeros). No binding exposes libjpeg's warning count, so the warning is read
+    where libjpeg writes it: descriptor 2, pointed at a temporary file for this call. libpng
+    is caught the same way (its CRC and zlib checks are errors already: imdecode gives None).
+    Process-wide, hence the lock; any other writer to descriptor 2 during the call is reported
+    with the image (a false alarm that names itself, never a corrupt image let through)."""
+    with _STDERR_LOCK, tempfile.TemporaryFile() as captured:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(captured.fileno(), 2)
+        try:
+            image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        message = captured.read().decode("utf-8", "replace").strip()
+    return image, message
+
+
+def _imdecode(data: bytes, flags: int, member: str, strict: bool) -> np.ndarray | None:
+    if not strict:
+        return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    image, message = _imdecode_with_warnings(data, flags)
+    if message:
+        raise ShardFormatError(f"member {member}: corrupt or truncated image data (decoder: {message.splitlines()[0]})")
+    return image
+
+
+def decode_sample(sample: dict[str, Any], strict: bool = False) -> DecodedFrame:
     """A raw WebDataset sample ({"__key__": ..., "rgb.jpg": bytes, ...}) -> DecodedFrame.
 
+    strict (validation): every member present must be one of MEMBERS and decode completely,
+    and a decoder warning (a corrupt JPEG that libjpeg still turns into an image) is an error.
     Errors name the sample key and, where webdataset provides it, the shard (`__url__`)."""
     key = sample.get("__key__", "?")
     where = f"{sample.get('__url__', '?')}: sample '{key}'"
     try:
         seq, idx = split_key(key)
-        rgb_bytes = sample.get("rgb.jpg", sample.get("rgb.png"))
+        if strict:
+            members = [k for k in sample if not k.startswith("__")]
+            unknown = [k for k in members if k not in MEMBERS]
+            if unknown:
+                raise ShardFormatError(f"unknown member(s) {unknown} (a sample holds only {list(MEMBERS)})")
+            # a second rgb or depth member would go unread below (and unchecked)
+            doubled = [k for k in members if k.startswith("rgb.")], [k for k in members if k.startswith("depth.")]
+            if any(len(d) > 1 for d in doubled):
+                raise ShardFormatError(f"members {doubled[0] + doubled[1]}: more than one rgb or depth member")
+        rgb_ext = "rgb.jpg" if "rgb.jpg" in sample else "rgb.png"
+        rgb_bytes = sample.get(rgb_ext)
         if rgb_bytes is None:
             raise ShardFormatError("no rgb.jpg or rgb.png member")
-        bgr = cv2.imdecode(np.frombuffer(rgb_bytes, np.uint8), cv2.IMREAD_COLOR)
+        bgr = _imdecode(rgb_bytes, cv2.IMREAD_COLOR, rgb_ext, strict)
         if bgr is None:
-            raise ShardFormatError("rgb does not decode")
+            raise ShardFormatError(f"rgb does not decode{f' (member {rgb_ext})' if strict else ''}")
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         if "depth.png" in sample:
-            mm = cv2.imdecode(np.frombuffer(sample["depth.png"], np.uint8), cv2.IMREAD_UNCHANGED)
+            mm = _imdecode(sample["depth.png"], cv2.IMREAD_UNCHANGED, "depth.png", strict)
             if mm is None or mm.dtype != np.uint16:
                 raise ShardFormatError("depth.png is not a uint16 PNG")
             depth = mm.astype(np.float32) / 1000.0
         elif "depth.npy" in sample:
             depth = np.load(io.BytesIO(sample["depth.npy"]), allow_pickle=False).astype(np.float32)
         elif "depth.exr" in sample:
-            depth = cv2.imdecode(np.frombuffer(sample["depth.exr"], np.uint8), cv2.IMREAD_ANYDEPTH)
+            depth = _imdecode(sample["depth.exr"], cv2.IMREAD_ANYDEPTH, "depth.exr", strict)
             if depth is None:
                 raise ShardFormatError("depth.exr does not decode (opencv needs OPENCV_IO_ENABLE_OPENEXR=1)")
             depth = depth.astype(np.float32)
@@ -195,7 +256,7 @@ def decode_sample(sample: dict[str, Any]) -> DecodedFrame:
         T = np.asarray(info["cam2world"], dtype=np.float64)
     except ShardFormatError as exc:
         raise ShardFormatError(f"{where}: {exc}") from None
-    except (KeyError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError) as exc:  # TypeError: a json that is not an object
         raise ShardFormatError(f"{where}: malformed: {exc}") from None
     if depth.shape != rgb.shape[:2] or K.shape != (3, 3) or T.shape != (4, 4):
         raise ShardFormatError(f"{where}: inconsistent shapes rgb {rgb.shape} depth {depth.shape} K {K.shape} cam2world {T.shape}")
@@ -255,6 +316,34 @@ def iter_shard(path: str | os.PathLike) -> Iterator[dict[str, Any]]:
         raise ShardFormatError(f"{path}: not a readable tar shard: {exc}") from None
     if current is not None:
         yield current
+
+
+# ---------------------------------------------------------------- integrity
+def file_digest(path: str | os.PathLike) -> tuple[int, str]:
+    """(size in bytes, sha256 hex) of a file, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+            size += len(block)
+    return size, h.hexdigest()
+
+
+def shard_damage(path: str | os.PathLike, size: int | None, sha256: str | None) -> str | None:
+    """Why the file at `path` is not the one its writer recorded (`size` bytes, `sha256`), or
+    None when it is. What was not recorded is not compared. The size is compared first, so a
+    truncated copy is named without reading it. Every producer's done-records and the manifest's
+    `shard_digests` hold these two values; generate, convert, merge and validate all ask here."""
+    path = Path(path)
+    if not path.is_file():
+        return "missing"
+    actual = path.stat().st_size
+    if size is not None and actual != size:
+        return f"{actual} bytes, {size} were written (truncated or overwritten)"
+    if sha256 is not None and file_digest(path)[1] != sha256:
+        return "sha256 differs from the one recorded when it was written (corrupt)"
+    return None
 
 
 # ---------------------------------------------------------------- manifest

@@ -1,6 +1,9 @@
 """`python -m datagen validate DATASET`: read every shard and check it against the manifest.
 
-Per frame: the sample decodes (datagen.shards.decode_sample), its key belongs to the sequence
+Per shard: its size and sha256 match the manifest's `shard_digests` where it records them (any
+byte changed since it was written). Per frame: every member decodes completely and without a
+decoder warning (datagen.shards.decode_sample(strict=True): libjpeg only warns about a JPEG
+with overwritten bytes and returns an image anyway), its key belongs to the sequence
 the manifest puts in that shard and frames come in order; width, height and K match the
 manifest; cam2world (and the stored planned pose) is rigid with an orthonormal rotation; depth
 is finite and its valid values lie in the configured range. Between consecutive keyframes the
@@ -23,7 +26,8 @@ import numpy as np
 from slamformer.core.geometry import depth_to_world_points, project_points
 from slamformer.core.logs import progress
 
-from .shards import SHARD_DIR, ShardFormatError, decode_sample, iter_shard, read_manifest, sample_key
+from .shards import (SHARD_DIR, ShardFormatError, decode_sample, iter_shard, read_manifest, sample_key, shard_damage,
+                     split_key)
 
 log = logging.getLogger(__name__)
 
@@ -104,22 +108,31 @@ def validate_sequence(dataset_dir: Path, seq: dict, limits: dict) -> list[str]:
     agreements: list[float] = []
     try:
         for raw in iter_shard(shard):
+            if len(problems) >= MAX_PROBLEMS_PER_SEQUENCE:
+                problems.append(f"{shard.name}: sequence '{seq['id']}': further checks stopped")
+                return problems
             where = f"{shard.name}: sample '{raw['__key__']}'"
             try:
-                fr = decode_sample(raw)
+                sequence_id, frame_index = split_key(raw["__key__"])
             except ShardFormatError as exc:
-                problems.append(str(exc))
+                problems.append(f"{shard.name}: {exc}")
                 continue
-            if fr.sequence_id != seq["id"]:
+            if sequence_id != seq["id"]:  # another sequence's frame: checked (once) with that sequence
                 if expected:
                     seen_other_after = True
                 continue
             if seen_other_after:
                 problems.append(f"{where}: sequence '{seq['id']}' is interrupted by another sequence in its shard")
-            if fr.frame_index != expected:
-                problems.append(f"{where}: frame {fr.frame_index} out of order (expected {expected})")
-            expected = fr.frame_index + 1
+            if frame_index != expected:
+                problems.append(f"{where}: frame {frame_index} out of order (expected {expected})")
+            expected = frame_index + 1
             count += 1
+            try:
+                fr = decode_sample(raw, strict=True)
+            except ShardFormatError as exc:  # counted above: the frame is there, but unusable
+                problems.append(str(exc))
+                prev = None
+                continue
             frame_problems = [f"{where}: {p}" for p in _frame_problems(fr, seq, K_manifest, limits)]
             problems += frame_problems
             if prev is not None and not frame_problems and limits["reprojection"]:
@@ -132,9 +145,6 @@ def validate_sequence(dataset_dir: Path, seq: dict, limits: dict) -> list[str]:
                                         f"'{sample_key(prev.sequence_id, prev.frame_index)}' by reprojection "
                                         f"({agree:.1%} of co-visible pixels agree, need {REPROJ_MIN_AGREE:.0%})")
             prev = None if frame_problems else fr
-            if len(problems) >= MAX_PROBLEMS_PER_SEQUENCE:
-                problems.append(f"{shard.name}: sequence '{seq['id']}': further checks stopped")
-                return problems
     except ShardFormatError as exc:
         problems.append(str(exc))
     if agreements and np.median(agreements) < REPROJ_MIN_MEDIAN_AGREE:
@@ -206,6 +216,15 @@ def validate_dataset(dataset_dir, max_sequences: int = 0) -> list[str]:
     sequences = manifest["sequences"][:max_sequences] if max_sequences > 0 else manifest["sequences"]
     ids = Counter(s["id"] for s in manifest["sequences"])
     problems = [f"manifest: sequence id '{i}' listed more than once" for i in sorted(i for i, n in ids.items() if n > 1)]
+    digests = manifest.get("shard_digests") or {}
+    compared = set()
     for seq in progress(sequences, desc="validate"):
+        shard, recorded = seq["shard"], digests.get(seq["shard"])
+        if recorded and shard not in compared:
+            compared.add(shard)
+            path = dataset_dir / SHARD_DIR / shard
+            problem = shard_damage(path, recorded.get("bytes"), recorded.get("sha256"))
+            if problem and problem != "missing":  # a missing shard is named per sequence below
+                problems.append(f"{path}: {problem} (the manifest's shard_digests)")
         problems += validate_sequence(dataset_dir, seq, limits)
     return problems
