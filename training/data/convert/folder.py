@@ -17,7 +17,9 @@ One sequence is a folder::
                                          one line per frame "<stem> fx fy cx cy"; pixels,
                                          pixel centres at integer coordinates
 
-Blank lines and lines starting with '#' are ignored in both text files. `--root` is either
+Blank lines and lines starting with '#' are ignored in both text files. A single K line
+holds for one image size: a sequence whose rgb images differ in size needs per-frame lines and
+is skipped (with that reason) otherwise. `--root` is either
 one such folder (one sequence named after the folder) or a folder whose sub-folders each are
 one (one sequence each, sorted by name). A frame without a pose line, intrinsics, or depth
 file is skipped and counted. Depth is metric by default; `--non-metric` marks a source whose
@@ -84,6 +86,30 @@ def read_intrinsics(path: Path) -> tuple[np.ndarray | None, dict[str, np.ndarray
     return None, per
 
 
+def _check_one_size(rgbs: list[Path], intrinsics: Path) -> None:
+    """BadScene when the images that share intrinsics.txt's single K differ in size.
+
+    K is in pixels of one image size, and the file does not say which: rescaling it to each
+    image would guess (right only if the first image is the calibrated size and the others were
+    scaled, not cropped), and a wrong K bends every pointmap and pose trained on without a
+    sign. So the sequence is refused, with the sizes and the fix (per-frame K lines), rather
+    than converted with K wrong for some of its frames. Sizes come from the image headers only
+    (Pillow reads no pixels); an unreadable image is left to the frame loader to count."""
+    from PIL import Image
+
+    first_of: dict[tuple[int, int], str] = {}
+    for rgb in rgbs:
+        try:
+            with Image.open(rgb) as im:
+                first_of.setdefault(im.size, rgb.name)
+        except Exception:  # unreadable: skipped and counted when the frame is loaded
+            continue
+    if len(first_of) > 1:
+        sizes = ", ".join(f"{name} is {w}x{h}" for (w, h), name in list(first_of.items())[:3])
+        raise BadScene(f"{intrinsics}: one K line for all frames, but the rgb images differ in size ({sizes}); "
+                       "K holds for one size: give one line per frame '<stem> fx fy cx cy'")
+
+
 def _is_sequence(d: Path) -> bool:
     return (d / "rgb").is_dir()
 
@@ -121,6 +147,8 @@ class FolderConverter(Converter):
         rgbs = sorted((p for p in (d / "rgb").iterdir() if p.suffix.lower() in RGB_EXTS), key=lambda p: natural_key(p.stem))
         if not rgbs:
             raise BadScene(f"{d / 'rgb'}: no .jpg/.png images")
+        if K_all is not None:
+            _check_one_size(rgbs, d / "intrinsics.txt")
         scale = float(self.options.get("depth_png_scale", 1000.0))
         frames = []
         for rgb in rgbs:
