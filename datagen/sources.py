@@ -2,7 +2,8 @@
 
 procedural: entry i is preset presets[i % len(presets)] with generator seed scenes.seed + i,
 generated on first use into `<cache_dir>/<key>/` (default cache_dir: `<out>/scenes`). A
-`description.json` written last marks a complete scene folder; reruns reuse it and a folder
+`description.json` written last marks a complete scene folder (its paths relative to the
+folder, so a moved or copied dataset keeps its cache); reruns reuse it and a folder
 without it (an interrupted generation) is regenerated. A cached scene made by another generator
 version or with other `scenes.params` is refused with an error naming its folder (it is not
 regenerated silently: sequences already written from it would no longer match their scene).
@@ -35,6 +36,7 @@ log = logging.getLogger(__name__)
 
 DESCRIPTION = "description.json"
 _PATH_FIELDS = ("mesh_path", "semantic_txt_path", "semantic_mesh_path", "navmesh_path", "scene_dataset_config")
+_METADATA_PATHS = ("rooms_json", "preview", "glb_path", "basis_glb_path")  # files named in `metadata`
 
 
 @dataclass(frozen=True)
@@ -99,21 +101,38 @@ def cache_dir(cfg: DatagenConfig) -> Path:
     return Path(cfg.scenes.cache_dir) if cfg.scenes.cache_dir else Path(cfg.out) / "scenes"
 
 
+def _relative(value, folder: Path) -> str:
+    """A path as stored in description.json: relative to the scene folder when inside it, so
+    the cache (inside a dataset by default) still works after the dataset is moved or copied."""
+    p = Path(value).resolve()
+    try:
+        return str(p.relative_to(folder.resolve()))
+    except ValueError:
+        return str(p)  # outside the folder (a scene read in place): where it is
+
+
+def _resolved(value, folder: Path) -> Path:
+    """A stored path, read back. Relative: inside `folder`. Absolute (written before paths were
+    stored relative): the folder's own file of that name where it has one (the scene was moved
+    or copied with its dataset, and the old place may be gone or hold another copy), else as it is."""
+    p = Path(value)
+    if not p.is_absolute():
+        return folder / p
+    return folder / p.name if (folder / p.name).is_file() else p
+
+
 def _save_description(desc: SceneDescription, folder: Path) -> None:
     d = {}
     for f in fields(SceneDescription):
         v = getattr(desc, f.name)
         if f.name in _PATH_FIELDS and v is not None:
-            p = Path(v).resolve()
-            try:
-                v = str(p.relative_to(folder.resolve()))
-            except ValueError:
-                v = str(p)
+            v = _relative(v, folder)
         d[f.name] = v
     try:
         json.dumps(d["metadata"])
     except TypeError:
         d["metadata"] = {}
+    d["metadata"] = {k: (_relative(v, folder) if k in _METADATA_PATHS and v else v) for k, v in d["metadata"].items()}
     atomic_write_json(folder / DESCRIPTION, d)
 
 
@@ -125,7 +144,10 @@ def load_description(folder: Path) -> SceneDescription:
         raise ValueError(f"{path}: unreadable scene description: {exc}") from None
     for k in _PATH_FIELDS:
         if d.get(k) is not None:
-            d[k] = folder / d[k]
+            d[k] = _resolved(d[k], folder)
+    meta = d.get("metadata")
+    if isinstance(meta, dict):  # the readers expect strings here, as the generator returns them
+        d["metadata"] = {k: (str(_resolved(v, folder)) if k in _METADATA_PATHS and v else v) for k, v in meta.items()}
     known = {f.name for f in fields(SceneDescription)}
     return SceneDescription(**{k: v for k, v in d.items() if k in known})
 
@@ -153,9 +175,14 @@ def materialize(entry: SceneEntry, cfg: DatagenConfig) -> SceneDescription:
 
 def _check_cached(desc: SceneDescription, folder: Path, params: dict) -> None:
     """ValueError when the cached scene is not what this code and config would generate."""
-    from .scenes.procedural import GENERATOR_VERSION, load_rooms
+    from .scenes.procedural import GENERATOR_VERSION, SceneGenerationError, load_rooms
 
-    rooms = load_rooms(desc) or {}
+    try:
+        rooms = load_rooms(desc) or {}
+    except SceneGenerationError as exc:
+        # a cached file that cannot be read is damage to the cache, not a property of the scene:
+        # ValueError makes it "unavailable" (retried, exit 1), never a final skip
+        raise ValueError(f"{folder}: cached scene unreadable ({exc}); remove the folder to generate it again") from None
     version = str(rooms.get("generator_version", "unknown"))
     remedy = ("remove the folder (sequences generated from it will no longer match their scene) or set "
               "scenes.cache_dir to a new folder")

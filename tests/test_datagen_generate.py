@@ -553,6 +553,34 @@ def test_rerun_regenerates_a_truncated_or_corrupt_shard(dataset, tmp_path):
     assert state() == before
 
 
+def test_a_moved_dataset_reruns_where_it_lies(dataset, tmp_path):
+    """The scene cache inside the dataset stores paths relative to itself; one written with
+    absolute paths (older code) whose old place is gone is read from where it lies now. A
+    copy with a damaged shard then regenerates it, instead of taking the scene for unusable."""
+    for desc in (dataset / "scenes").glob("*/description.json"):
+        d = json.loads(desc.read_text())
+        stored = [d[k] for k in ("mesh_path", "semantic_txt_path", "semantic_mesh_path")] + \
+            [d["metadata"][k] for k in ("rooms_json", "preview")]
+        assert stored and not any(Path(v).is_absolute() for v in stored), stored
+    out = tmp_path / "copied"
+    shutil.copytree(dataset, out, ignore=shutil.ignore_patterns("inspect"))
+    for desc in (out / "scenes").glob("*/description.json"):  # as an older copy would hold them
+        d = json.loads(desc.read_text())
+        gone = Path("/nonexistent/old_place/scenes") / desc.parent.name
+        for k in ("mesh_path", "semantic_txt_path", "semantic_mesh_path"):
+            d[k] = str(gone / d[k])
+        for k in ("rooms_json", "preview"):
+            d["metadata"][k] = str(gone / d["metadata"][k])
+        desc.write_text(json.dumps(d))
+    shard = out / SHARD_DIR / "train-000000.tar"
+    shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
+    r = _run(_cli(out))
+    assert r.returncode == 0, r.stderr
+    assert _dataset_bytes(out) == _dataset_bytes(dataset)
+    m = read_manifest(out)
+    assert m["complete"] and m["skipped"] == [] and m["sequences"] == _sequences(dataset)
+
+
 def test_user_mistakes_end_without_a_traceback(dataset, tmp_path):
     afile = tmp_path / "a_file"
     afile.write_text("x")
