@@ -7,8 +7,10 @@
     python -m datagen merge DATASET      # rebuild manifest.json from the records (generated or converted)
 
 Exit codes: 0 done; 1 an incomplete or empty result (the log says what and why; a rerun
-retries what can be retried); 2 a config, environment or usage problem (one line, nothing
-written); 130 interrupted (generate: a rerun resumes).
+retries what can be retried), a dataset that fails validation, or a merge over a finished
+shard that is missing or damaged (one line naming it; the manifest is left as it was); 2 a
+config, environment or usage problem, e.g. an output folder holding another dataset (one
+line, nothing written); 130 interrupted (generate: a rerun resumes).
 """
 from __future__ import annotations
 
@@ -20,6 +22,8 @@ from pathlib import Path
 
 from slamformer.core.config import ConfigError, load_config
 from slamformer.core.logs import add_logging_args, setup_logging
+
+from .manifest import DatasetDamaged
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +101,8 @@ def _dataset_command(name, argv) -> int:
 
     folder = Path(args.dataset)
     if manifest_mod.is_converted(folder):  # made by training.data.convert
-        manifest = manifest_mod.merge_converted(folder)
+        manifest = manifest_mod.merge_converted(folder, verify=True)
+        manifest_mod.check_nothing_lost(folder, manifest)
         manifest_mod.write(folder, manifest)
         manifest = manifest.to_dict()
     elif (folder / "config.yaml").is_file():  # made by datagen generate
@@ -126,6 +131,9 @@ def main(argv=None) -> int:
         resume = ": finished sequences are kept, rerun the same command to resume" if argv[0] == "generate" else ""
         print(f"\ninterrupted{resume}", file=sys.stderr)
         return 130
+    except DatasetDamaged as exc:  # merge: a finished shard missing or damaged, nothing written
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -26,7 +26,6 @@ opening its own simulator per scene, and die with their parent.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import importlib.util
 import json
 import logging
@@ -55,7 +54,7 @@ from .route import extend_route
 from .perturb import perturb_and_render, smooth_perturbation
 from . import manifest as manifest_mod
 from .manifest import ErrorEntry, Manifest, SequenceEntry, SkippedEntry
-from .shards import SHARD_DIR, Frame, read_manifest, shard_name, write_shard
+from .shards import SHARD_DIR, Frame, file_digest, read_manifest, shard_damage, shard_name, write_shard
 from .sim.camera import centered_pinhole
 from .sources import SceneEntry, list_scenes, materialize
 from .startgoal import NoValidPair, floor_index, region_candidates, sample_start_goal, scene_floor_levels
@@ -144,26 +143,9 @@ def record_matches(rec: dict, job: SequenceJob) -> bool:
     return rec.get("index") == job.index and (rec.get("sequence") or {}).get("id") == job.sequence_id
 
 
-def file_digest(path: Path) -> tuple[int, str]:
-    """(size in bytes, sha256 hex) of a file, read in 1 MiB blocks."""
-    h = hashlib.sha256()
-    size = 0
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-            size += len(block)
-    return size, h.hexdigest()
-
-
 def shard_intact(out: Path, rec: dict) -> bool:
     """Whether the shard a done-record names exists with the size and sha256 the record holds."""
-    path = out / SHARD_DIR / rec["sequence"]["shard"]
-    if not path.is_file():
-        return False
-    want = rec.get("shard_bytes"), rec.get("shard_sha256")
-    if want[0] is not None and path.stat().st_size != want[0]:
-        return False
-    return want[1] is None or file_digest(path)[1] == want[1]
+    return shard_damage(out / SHARD_DIR / rec["sequence"]["shard"], rec.get("shard_bytes"), rec.get("shard_sha256")) is None
 
 
 # Record statuses: "done" and "skipped" (a property of the scene: no long-enough path, no usable
@@ -530,6 +512,9 @@ def prepare_output(cfg: DatagenConfig) -> str:
     out = Path(cfg.out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"out={out}: is a file, not a folder")
+    refusal = manifest_mod.other_dataset(out, manifest_mod.GENERATED)  # a converted or foreign dataset
+    if refusal:
+        raise ConfigError(f"out={refusal}")
     out.mkdir(parents=True, exist_ok=True)
     chash = config_hash(hashed_config(cfg))
     run_json = out / "run.json"
@@ -643,11 +628,25 @@ def _drain(q, bars) -> None:
 
 # ---------------------------------------------------------------- manifest
 def build_manifest(out: Path, cfg: DatagenConfig, chash: str, jobs: list[SequenceJob] | None = None) -> dict:
-    """Rebuild `manifest.json` from the records in `out/shards` that match this config (and,
-    when the plan is known, are the records of its jobs)."""
+    """Rebuild and write `manifest.json` from the records in `out/shards` that match this
+    config (and, when the plan is known, are the records of its jobs). A done-record whose shard
+    is missing or has another size (another array job's, damaged since) is left out and logged:
+    the manifest is then not complete, and a rerun of that job regenerates it."""
+    manifest, damaged = manifest_from_records(out, cfg, chash, jobs, verify_sha256=False)
+    for shard, ids, problem in damaged:
+        log.warning("%s: %s; sequence %s left out of the manifest (rerun to regenerate it)",
+                    Path(out) / SHARD_DIR / shard, problem, ids)
+    manifest_mod.write(out, manifest)
+    return read_manifest(out)
+
+
+def manifest_from_records(out: Path, cfg: DatagenConfig, chash: str, jobs: list[SequenceJob] | None,
+                          verify_sha256: bool) -> tuple[Manifest, list[tuple[str, str, str]]]:
+    """(the manifest the records describe, [(shard, sequence id, problem)] of the done-records
+    whose shard is missing or damaged: by size, and by sha256 when verify_sha256)."""
     out = Path(out)
     by_name = {j.record_name: j for j in jobs} if jobs is not None else None
-    sequences, skipped, errors = [], [], []
+    sequences, skipped, errors, digests, damaged = [], [], [], {}, []
     for path in sorted((out / SHARD_DIR).glob("*.json")):
         try:
             rec = json.loads(path.read_text())
@@ -660,8 +659,14 @@ def build_manifest(out: Path, cfg: DatagenConfig, chash: str, jobs: list[Sequenc
             continue
         status, seq = rec.get("status"), rec.get("sequence") or {}
         if status == "done":
-            if (out / SHARD_DIR / seq["shard"]).is_file():
-                sequences.append(seq)
+            problem = shard_damage(out / SHARD_DIR / seq["shard"], rec.get("shard_bytes"),
+                                   rec.get("shard_sha256") if verify_sha256 else None)
+            if problem:
+                damaged.append((seq["shard"], seq.get("id", path.stem), problem))
+                continue
+            sequences.append(seq)
+            if rec.get("shard_sha256") is not None:
+                digests[seq["shard"]] = {"bytes": rec.get("shard_bytes"), "sha256": rec["shard_sha256"]}
         elif status in ("skipped", "unavailable"):
             skipped.append(SkippedEntry(seq.get("scene_id"), seq.get("id"), rec.get("reason", ""),
                                         retried=status == "unavailable"))
@@ -671,7 +676,7 @@ def build_manifest(out: Path, cfg: DatagenConfig, chash: str, jobs: list[Sequenc
     planned = len(jobs) if jobs is not None else None
     final = len(sequences) + sum(not s.retried for s in skipped)
     manifest = Manifest(
-        generator={"name": "datagen", "version": __version__},
+        generator={"name": manifest_mod.GENERATED, "version": __version__},
         config=config_to_dict(cfg),
         config_hash=chash,
         seed=cfg.seed,
@@ -687,13 +692,18 @@ def build_manifest(out: Path, cfg: DatagenConfig, chash: str, jobs: list[Sequenc
         errors=errors,
         planned_sequences=planned,
         complete=planned is not None and final == planned,
+        extra={"shard_digests": {k: digests[k] for k in sorted(digests)}} if digests else {},
     )
-    manifest_mod.write(out, manifest)
-    return read_manifest(out)
+    return manifest, damaged
 
 
 def merge_records(dataset_dir) -> dict:
-    """Rebuild the manifest of a folder from its records (after array jobs wrote into it)."""
+    """Rebuild the manifest of a folder from its records (after array jobs wrote into it).
+
+    Every finished shard is checked by size and sha256 first, and the manifest on disk must
+    keep every sequence it lists: a missing or damaged shard, or a listed sequence whose record
+    is gone, raises DatasetDamaged (one line naming it) and the manifest is left as it was, so
+    a finished dataset is never rewritten with a sequence missing."""
     from slamformer.core.config import load_config
 
     from .config import DatagenConfig
@@ -706,4 +716,9 @@ def merge_records(dataset_dir) -> dict:
     except Exception as exc:  # e.g. the HM3D root is not mounted here: totals only
         log.warning("cannot list the scenes (%s); the manifest will not say whether the run is complete", exc)
         jobs = None
-    return build_manifest(out, cfg, chash, jobs)
+    manifest, damaged = manifest_from_records(out, cfg, chash, jobs, verify_sha256=True)
+    if damaged:
+        raise manifest_mod.DatasetDamaged(manifest_mod.damaged_line(out, damaged, manifest))
+    manifest_mod.check_nothing_lost(out, manifest)
+    manifest_mod.write(out, manifest)
+    return read_manifest(out)

@@ -27,7 +27,13 @@ Format version 2 (written now):
   planned_sequences, complete   int | None, bool | None
   totals          {"sequences", "frames", "shards"} (computed by the writer)
   written_at      UTC time of writing
+  shard_digests   {shard: {"bytes": int, "sha256": str}}: each shard as its writer left it, from
+                  the done-records (absent in manifests written before it was recorded);
+                  `datagen validate` and `merge` compare the files with it
 and any further top-level fields (e.g. the converter's `bad_frame_counts`), kept as they are.
+
+Paths inside a dataset folder (shards, trajectories, cached scenes) are stored relative to it,
+so a moved or copied dataset reads, validates and resumes where it lies.
 
 Format version 1 (read, upgraded): the generator wrote `skipped` as {scene_id, sequences: [ids],
 reason} and `errors` as {sequence, reason}; the converter wrote `generator` as a string
@@ -54,6 +60,12 @@ MANIFEST = "manifest.json"
 
 class ManifestError(ValueError):
     """A manifest that does not follow the schema; the message names the file."""
+
+
+class DatasetDamaged(RuntimeError):
+    """A dataset whose files no longer hold what its records or manifest say was written (a
+    finished shard missing, truncated or corrupt, a listed sequence without a record): `merge`
+    refuses to write a manifest without it. One line naming what is missing; exit 1."""
 
 
 def to_jsonable(value: Any) -> Any:
@@ -287,6 +299,7 @@ def read(dataset_dir: str | os.PathLike) -> Manifest:
 # manifest without importing the converters (datagen never imports training).
 CONVERT_DIR = "convert"
 CONVERT_HEADER = "header.json"
+SHARD_DIR_NAME = "shards"  # datagen.shards.SHARD_DIR (not imported: datagen.shards imports this module)
 
 
 def write_if_changed(path: Path, obj: Any) -> None:
@@ -304,9 +317,78 @@ def is_converted(dataset_dir: str | os.PathLike) -> bool:
     return (Path(dataset_dir) / CONVERT_DIR / CONVERT_HEADER).is_file()
 
 
-def merge_converted(dataset_dir: str | os.PathLike) -> Manifest:
+# ---------------------------------------------------------------- whose folder is this
+GENERATED = "datagen"  # the `generator.name` each producer writes
+CONVERTED = "training.data.convert"
+RUN_FILE = "run.json"  # written first by `datagen generate`
+
+
+def other_dataset(dataset_dir: str | os.PathLike, producer: str) -> str | None:
+    """Why `producer` (GENERATED or CONVERTED) must not write into `dataset_dir`, None when it may
+    (no dataset there yet, or one it made itself: a resume). Generate and convert both write
+    `manifest.json` and `shards/<split>-NNNNNN.tar`, so writing into another's folder overwrites
+    that dataset; so would writing over a manifest.json of unknown origin. The line names the
+    folder and what it holds; the callers refuse with it (exit 2) before writing anything."""
+    folder = Path(dataset_dir)
+    if (folder / CONVERT_DIR / CONVERT_HEADER).is_file():
+        found, evidence = CONVERTED, f"{CONVERT_DIR}/{CONVERT_HEADER}"
+    elif (folder / RUN_FILE).is_file():
+        found, evidence = GENERATED, RUN_FILE
+    elif (folder / MANIFEST).is_file():
+        try:
+            found, evidence = read(folder).generator.get("name"), MANIFEST
+        except ManifestError as exc:
+            return f"{folder}: holds a {MANIFEST} that is not one this project can read ({exc}); not writing over it"
+    else:
+        return None
+    if found == producer:
+        return None
+    what = {GENERATED: "a dataset made by 'datagen generate'", CONVERTED: "a dataset made by training.data.convert"}.get(
+        found, f"a dataset of another producer (generator {found!r})")
+    return f"{folder}: holds {what} ({evidence}); writing into it would overwrite its shards and manifest: choose a new folder"
+
+
+def _rerun(manifest: Manifest) -> str:
+    return {GENERATED: "rerun 'datagen generate' with its config",
+            CONVERTED: "rerun training.data.convert"}.get(manifest.generator.get("name"), "rerun what made it")
+
+
+def check_nothing_lost(dataset_dir: str | os.PathLike, new: Manifest) -> None:
+    """DatasetDamaged when `new` would drop a sequence the manifest on disk lists (generated,
+    converted or skipped): rebuilt from the same records, a manifest only ever gains, so a
+    sequence that vanishes means its record went missing, and writing `new` would hide that."""
+    folder = Path(dataset_dir)
+    try:
+        old = read(folder)
+    except ManifestError:
+        return  # none yet (or unreadable: nothing it promised can be told)
+    kept = {s.id for s in new.sequences} | {s.sequence_id for s in new.skipped}
+    lost = [s.id for s in old.sequences if s.id not in kept] + \
+           [s.sequence_id for s in old.skipped if s.sequence_id is not None and s.sequence_id not in kept]
+    if lost:
+        raise DatasetDamaged(f"{folder / MANIFEST} lists {len(lost)} sequence(s) that no finished record supports any "
+                             f"more ({', '.join(lost[:5])}{', ...' if len(lost) > 5 else ''}); the manifest is left "
+                             f"as it was ({_rerun(new)} to redo them)")
+
+
+def damaged_line(folder: Path, damaged: list[tuple[str, str, str]], manifest: Manifest | None = None) -> str:
+    """One line for DatasetDamaged: [(shard, sequence ids, problem)], the first three named."""
+    parts = [f"{SHARD_DIR_NAME}/{shard} ({ids}): {problem}" for shard, ids, problem in damaged[:3]]
+    more = f"; and {len(damaged) - 3} more" if len(damaged) > 3 else ""
+    rerun = _rerun(manifest) if manifest is not None else "rerun what made it"
+    return (f"{folder}: {len(damaged)} finished shard(s) missing or damaged: {'; '.join(parts)}{more}; "
+            f"the manifest is left as it was ({rerun} to redo them)")
+
+
+def merge_converted(dataset_dir: str | os.PathLike, verify: bool = False) -> Manifest:
     """The manifest of a converted dataset from its header and the done-records of its planned
-    shards (in plan order; a shard without a matching record or tar is not finished)."""
+    shards (in plan order; a shard without a matching record is not finished).
+
+    verify (`datagen merge`): every finished shard must have the size and sha256 its record
+    holds, else DatasetDamaged naming it. Without it (the converter's own rebuild, after it
+    checked or wrote every shard) a finished shard whose tar is missing counts as unfinished."""
+    from .shards import shard_damage  # not at import time: datagen.shards imports this module
+
     folder = Path(dataset_dir)
     header_path = folder / CONVERT_DIR / CONVERT_HEADER
     try:
@@ -316,22 +398,37 @@ def merge_converted(dataset_dir: str | os.PathLike) -> Manifest:
     planned_shards = header.pop("planned_shards", [])
     planned_total = header.pop("planned_sequences", None)
     skipped = list(header.pop("skipped", []) or [])
-    sequences, bad_total, finished = [], {}, 0
+    sequences, bad_total, finished, digests, damaged = [], {}, 0, {}, []
     for shard in planned_shards:
         rec_path = folder / CONVERT_DIR / (Path(shard).stem + ".json")
         try:
             rec = json.loads(rec_path.read_text(encoding="utf-8"))
         except (OSError, ValueError):
             continue
-        if rec.get("options_hash") != header.get("config_hash") or not (folder / "shards" / shard).is_file():
+        if not isinstance(rec, dict) or rec.get("options_hash") != header.get("config_hash"):
             continue
+        tar = folder / SHARD_DIR_NAME / shard
+        if verify:
+            problem = shard_damage(tar, rec.get("shard_bytes"), rec.get("shard_sha256"))
+            if problem:
+                damaged.append((shard, ", ".join(s.get("id", "?") for s in rec.get("sequences", [])) or "no sequence",
+                                problem))
+                continue
+        elif not tar.is_file():
+            continue
+        if rec.get("shard_sha256") is not None:
+            digests[shard] = {"bytes": rec.get("shard_bytes"), "sha256": rec["shard_sha256"]}
         finished += 1
         sequences += rec.get("sequences", [])
         skipped += rec.get("skipped", [])
         for reason, n in (rec.get("bad_frame_counts") or {}).items():
             bad_total[reason] = bad_total.get(reason, 0) + int(n)
+    if damaged:
+        raise DatasetDamaged(damaged_line(folder, damaged, Manifest.from_dict(header, str(header_path))))
     header["sequences"], header["skipped"] = sequences, skipped
     header["bad_frame_counts"] = dict(sorted(bad_total.items()))
+    if digests:
+        header["shard_digests"] = digests
     header["planned_sequences"] = planned_total
     header["complete"] = finished == len(planned_shards)
     header.setdefault("format_version", FORMAT_VERSION)

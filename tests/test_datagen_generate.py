@@ -2,9 +2,11 @@
 (tiny resolution), checked against independent computation: geodesics and regions re-queried,
 camera clearance against the mesh by exact closest-point search, perturbations recomputed from
 the stored poses, frames re-rendered and compared with what plain webdataset reads back,
-resume after SIGKILL and worker-count independence compared byte for byte."""
+resume after SIGKILL and worker-count independence compared byte for byte; what a rerun,
+merge or validate does with a damaged, moved or foreign folder."""
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -110,7 +112,9 @@ def test_every_manifest_field_against_recomputation(dataset, sims):
         "source": {"backend": "builtin", "scenes": "procedural", "root": None, "scene_split": None,
                    "presets": ["apartment", "multi-floor"], "metric": True},
         "metric": True, "skipped": [], "errors": [], "planned_sequences": 2, "complete": True,
-        "totals": {"sequences": 2, "frames": sum(s["num_frames"] for s in m["sequences"]), "shards": 2}}
+        "totals": {"sequences": 2, "frames": sum(s["num_frames"] for s in m["sequences"]), "shards": 2},
+        "shard_digests": {name: {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+                          for name, data in _dataset_bytes(dataset).items()}}
     f = 32.0 / np.tan(np.radians(cfg.render.hfov_deg) / 2)  # (W / 2) / tan(hfov / 2)
     K = [[f, 0.0, 31.5], [0.0, f, 23.5], [0.0, 0.0, 1.0]]
     for index, (s, preset) in enumerate(zip(m["sequences"], ["apartment", "multi-floor"])):
@@ -553,6 +557,25 @@ def test_rerun_regenerates_a_truncated_or_corrupt_shard(dataset, tmp_path):
     assert state() == before
 
 
+@pytest.mark.parametrize("damage", ["deleted", "truncated"])
+def test_merge_never_rewrites_a_finished_manifest_with_a_shard_missing(dataset, tmp_path, damage):
+    out = tmp_path / "damaged"
+    shutil.copytree(dataset, out, ignore=shutil.ignore_patterns("scenes", "inspect"))
+    manifest = (out / "manifest.json").read_bytes()
+    shard = out / SHARD_DIR / "train-000001.tar"
+    if damage == "deleted":
+        shard.unlink()
+    else:
+        shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
+    r = _run([sys.executable, "-m", "datagen", "merge", str(out)])
+    assert r.returncode == 1, (r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert f"{SHARD_DIR}/train-000001.tar (proc-multi-floor-1_000)" in lines[0], lines[0]
+    assert ("missing" if damage == "deleted" else "truncated") in lines[0], lines[0]
+    assert (out / "manifest.json").read_bytes() == manifest  # left as it was: complete, both sequences
+
+
 def test_a_moved_dataset_reruns_where_it_lies(dataset, tmp_path):
     """The scene cache inside the dataset stores paths relative to itself; one written with
     absolute paths (older code) whose old place is gone is read from where it lies now. A
@@ -579,6 +602,31 @@ def test_a_moved_dataset_reruns_where_it_lies(dataset, tmp_path):
     assert _dataset_bytes(out) == _dataset_bytes(dataset)
     m = read_manifest(out)
     assert m["complete"] and m["skipped"] == [] and m["sequences"] == _sequences(dataset)
+
+
+def test_generate_and_convert_refuse_each_others_folders(dataset, tmp_path):
+    from data_fixtures import make_dataset
+    from test_convert_generic import build_folder
+
+    build_folder(tmp_path / "src", np.random.default_rng(3))
+    converted = tmp_path / "converted"
+    assert _run([sys.executable, "-m", "training.data.convert", "--dataset", "folder", "--root",
+                 str(tmp_path / "src"), "--out", str(converted), "--quiet"]).returncode == 0
+    generated = tmp_path / "generated"
+    shutil.copytree(dataset, generated, ignore=shutil.ignore_patterns("scenes", "inspect"))
+    foreign = make_dataset(tmp_path / "foreign", {"s-0": 2})
+    files = lambda folder: {p: p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}  # noqa: E731
+    convert = lambda out: [sys.executable, "-m", "training.data.convert", "--dataset", "folder",  # noqa: E731
+                           "--root", str(tmp_path / "src"), "--out", str(out)]
+    for args, folder, holds in ((_cli(converted), converted, "made by training.data.convert (convert/header.json)"),
+                                (_cli(foreign), foreign, "of another producer"),
+                                (convert(generated), generated, "made by 'datagen generate' (run.json)")):
+        before = files(folder)
+        r = _run(args)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), (args, r.stderr)
+        assert str(folder) in lines[0] and holds in lines[0], lines[0]
+        assert files(folder) == before
 
 
 def test_user_mistakes_end_without_a_traceback(dataset, tmp_path):

@@ -16,8 +16,12 @@ module does the rest, identically for every layout:
   metres (exact). Non-finite and negative depth become 0 (invalid);
 - groups whole sequences into shards of at most `shard_size_mb` (estimated from the source
   file sizes, so the plan is deterministic and the same on a rerun), writes each shard
-  atomically followed by a done-record `convert/<shard>.json`; a rerun skips every shard whose
-  tar and matching done-record exist and rebuilds `manifest.json` from the records;
+  atomically followed by a done-record `convert/<shard>.json` holding the tar's size and
+  sha256; a rerun skips every shard whose done-record matches and whose tar still has that
+  size and sha256 (`datagen.shards.shard_damage`, as `datagen generate` checks its own), converts
+  a missing, truncated or corrupt one again, and rebuilds `manifest.json` from the records;
+- refuses (ConvertError, exit 2) to write into a folder holding a generated dataset or a
+  manifest.json of another producer, before writing anything;
 - frames are renumbered 0..n-1 in stored order; each frame's json keeps `source_name` (the
   source file stem) and `source_index` (its position in the source sequence).
 
@@ -66,7 +70,8 @@ import cv2  # noqa: E402
 from datagen import manifest as manifest_mod  # noqa: E402
 from datagen.manifest import CONVERT_DIR, CONVERT_HEADER, FORMAT_VERSION, merge_converted, write_if_changed  # noqa: E402
 from datagen.manifest import MANIFEST as MANIFEST_NAME  # noqa: E402
-from datagen.shards import SHARD_DIR, encode_depth, encode_info, shard_name, write_shard  # noqa: E402
+from datagen.shards import (SHARD_DIR, encode_depth, encode_info, file_digest, shard_damage, shard_name,  # noqa: E402
+                            write_shard)
 from slamformer.core.geometry import make_intrinsics, make_pose, scale_intrinsics  # noqa: E402
 from slamformer.core.io import atomic_write_json  # noqa: E402
 from slamformer.core.logs import progress  # noqa: E402
@@ -640,6 +645,7 @@ def convert_shard(converter: Converter, out: Path, shard: str, specs: list[Seque
             yield spec.sequence_id, run
 
     write_shard(out / SHARD_DIR / shard, sequences())
+    shard_bytes, shard_sha256 = file_digest(out / SHARD_DIR / shard)
     entries, bad_total = [], Counter()
     for run in runs:
         bad_total.update(run.bad)
@@ -651,7 +657,7 @@ def convert_shard(converter: Converter, out: Path, shard: str, specs: list[Seque
         entries.append(run.entry(shard))
     record = {"shard": shard, "dataset": converter.name, "converter_version": CONVERTER_VERSION,
               "options_hash": options_hash, "planned": [s.sequence_id for s in specs], "sequences": entries, "skipped": skipped,
-              "bad_frame_counts": dict(sorted(bad_total.items()))}
+              "bad_frame_counts": dict(sorted(bad_total.items())), "shard_bytes": shard_bytes, "shard_sha256": shard_sha256}
     atomic_write_json(out / STATE_DIR / (Path(shard).stem + ".json"), record)
     return record
 
@@ -668,16 +674,29 @@ def remove_stale_temporaries(out: Path, split: str) -> None:
 
 
 def _record_if_done(out: Path, shard: str, converter: Converter, specs: list[SequenceSpec], options_hash: str) -> dict | None:
+    """The shard's done-record when it is finished for this plan and options and the tar is
+    the one the record describes (size, sha256); None when it must be converted (again)."""
     rec_path = out / STATE_DIR / (Path(shard).stem + ".json")
-    if not (out / SHARD_DIR / shard).is_file() or not rec_path.is_file():
+    if not rec_path.is_file():
         return None
     try:
         record = json.loads(rec_path.read_text())
     except (OSError, json.JSONDecodeError):
         return None
+    if not isinstance(record, dict):
+        return None
     same = (record.get("planned") == [s.sequence_id for s in specs] and record.get("dataset") == converter.name
             and record.get("converter_version") == CONVERTER_VERSION and record.get("options_hash") == options_hash)
-    return record if same else None
+    if not same:
+        return None
+    if record.get("shard_sha256") is None:  # a record from before digests were kept: nothing to check the tar by
+        log.info("%s: done-record without the shard's sha256; converting the shard again", rec_path)
+        return None
+    problem = shard_damage(out / SHARD_DIR / shard, record.get("shard_bytes"), record["shard_sha256"])
+    if problem:
+        log.warning("%s: %s; converting it again", out / SHARD_DIR / shard, problem)
+        return None
+    return record
 
 
 _NOT_CONTENT = {"workers", "out", "limit_scenes", "shard_size_mb", "quiet", "verbose", "root"}
@@ -691,8 +710,11 @@ def convert(converter: Converter, out: str | os.PathLike, workers: int = 1, shar
             limit_scenes: int | None = None, resolved_options: dict | None = None) -> dict:
     """Convert `converter`'s split into the dataset folder `out`; returns the manifest dict.
 
-    Resumable: shards with a tar and a matching done-record are kept as they are."""
+    Resumable: shards with a matching done-record and an intact tar are kept as they are."""
     out = Path(out)
+    refusal = manifest_mod.other_dataset(out, manifest_mod.CONVERTED)  # a generated or foreign dataset
+    if refusal:
+        raise ConvertError(refusal)
     out.mkdir(parents=True, exist_ok=True)
     specs, skipped = converter.list_sequences()
     ids = [s.sequence_id for s in specs]
@@ -716,7 +738,7 @@ def convert(converter: Converter, out: str | os.PathLike, workers: int = 1, shar
     # from it and the done-records (datagen.manifest.merge_converted), as this run does at its end.
     header = {
         "format_version": FORMAT_VERSION,
-        "generator": {"name": "training.data.convert", "dataset": converter.name, "version": CONVERTER_VERSION},
+        "generator": {"name": manifest_mod.CONVERTED, "dataset": converter.name, "version": CONVERTER_VERSION},
         "source": {"dataset": converter.name, "root": str(converter.root.resolve()), "split": split,
                    "converter_version": CONVERTER_VERSION, "metric": converter.is_metric()},
         "metric": converter.is_metric(),
