@@ -333,7 +333,9 @@ def test_config_mismatch_is_refused(tmp_path):
 
 # ---------------------------------------------------------------- validate and inspect
 def _copy_with(dataset: Path, dst: Path, shard: str, edit) -> Path:
-    """Copy the dataset, rewriting one shard's samples through edit(key, members) -> members | None."""
+    """Copy the dataset, rewriting one shard's samples through edit(key, members) -> members | None,
+    as if the generator had written them (the manifest's digest of that shard follows, so only
+    the content checks can tell)."""
     shutil.copytree(dataset, dst, ignore=shutil.ignore_patterns("scenes", "inspect"))
     path = dst / SHARD_DIR / shard
     samples = list(iter_shard(path))
@@ -346,6 +348,10 @@ def _copy_with(dataset: Path, dst: Path, shard: str, edit) -> Path:
                 ti = tarfile.TarInfo(f"{s['__key__']}.{ext}")
                 ti.size = len(data)
                 tar.addfile(ti, io.BytesIO(data))
+    m = json.loads((dst / "manifest.json").read_text())
+    data = path.read_bytes()
+    m["shard_digests"][shard] = {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+    (dst / "manifest.json").write_text(json.dumps(m))
     return dst
 
 
