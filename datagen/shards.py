@@ -171,7 +171,7 @@ class DecodedFrame:
 _STDERR_LOCK = threading.Lock()
 
 
-def _imdecode_with_warnings(data: bytes, flags: int) -> tuple[np.ndarray | None, str]:
+def imdecode_with_warnings(data: bytes, flags: int) -> tuple[np.ndarray | None, str]:
     """cv2.imdecode, and what the codec library printed while decoding.
 
     Why this way: libjpeg treats damaged entropy-coded data (bytes overwritten inside a JPEG)
@@ -202,7 +202,7 @@ def _imdecode_with_warnings(data: bytes, flags: int) -> tuple[np.ndarray | None,
 def _imdecode(data: bytes, flags: int, member: str, strict: bool) -> np.ndarray | None:
     if not strict:
         return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
-    image, message = _imdecode_with_warnings(data, flags)
+    image, message = imdecode_with_warnings(data, flags)
     if message:
         raise ShardFormatError(f"member {member}: corrupt or truncated image data (decoder: {message.splitlines()[0]})")
     return image

@@ -96,3 +96,21 @@ def test_convert_refuses_a_folder_holding_another_dataset(tmp_path):
     # its own folder is a resume, not a refusal
     convert_dataset("folder", tmp_path / "src", tmp_path / "own")
     convert_dataset("folder", tmp_path / "src", tmp_path / "own")
+
+
+def test_a_corrupt_source_jpeg_is_a_bad_frame_not_copied_through(tmp_path):
+    from datagen.validate import validate_dataset
+
+    exp = build_folder(tmp_path / "src", np.random.default_rng(44))
+    jpg = tmp_path / "src" / "a" / "rgb" / "2.jpg"
+    data = bytearray(jpg.read_bytes())
+    data[len(data) // 2: len(data) // 2 + 16] = bytes(16)  # libjpeg decodes it, with a warning
+    jpg.write_bytes(bytes(data))
+    m = convert_dataset("folder", tmp_path / "src", tmp_path / "out")
+    entry = [s for s in m["sequences"] if s["id"] == "folder-a"][0]
+    assert entry["bad_frames"] == {"missing_file": 1, "unreadable_image": 1}
+    assert ["2", "unreadable_image"] in entry["bad_frame_examples"]
+    exp.sequences["folder-a"] = [f for f in exp.sequences["folder-a"] if f["name"] != "2"]
+    exp.bad["folder-a"] = {"missing_file": 1, "unreadable_image": 1}
+    check_round_trip(tmp_path / "out", exp)
+    assert validate_dataset(tmp_path / "out") == []

@@ -5,7 +5,8 @@ sequences of a split with a size estimate, `open_sequence` lists one sequence's 
 `FrameRef`s (rgb file, depth file, camera) plus any covisibility the source publishes. This
 module does the rest, identically for every layout:
 
-- loads and checks each frame; a bad frame (missing file, unreadable image or depth, missing or
+- loads and checks each frame; a bad frame (missing file, unreadable or corrupt image or depth
+  (a decoder warning counts: libjpeg decodes a damaged JPEG with only a warning), missing or
   non-finite or non-rigid pose, bad intrinsics, empty or all-invalid depth, rgb/depth size mismatch) is
   skipped, counted by reason and logged with the file it concerns, never dropped silently;
   a bad sequence (missing or unreadable metadata, no valid frame) is skipped with a reason;
@@ -70,8 +71,8 @@ import cv2  # noqa: E402
 from datagen import manifest as manifest_mod  # noqa: E402
 from datagen.manifest import CONVERT_DIR, CONVERT_HEADER, FORMAT_VERSION, merge_converted, write_if_changed  # noqa: E402
 from datagen.manifest import MANIFEST as MANIFEST_NAME  # noqa: E402
-from datagen.shards import (SHARD_DIR, encode_depth, encode_info, file_digest, shard_damage, shard_name,  # noqa: E402
-                            write_shard)
+from datagen.shards import (SHARD_DIR, encode_depth, encode_info, file_digest, imdecode_with_warnings,  # noqa: E402
+                            shard_damage, shard_name, write_shard)
 from slamformer.core.geometry import make_intrinsics, make_pose, scale_intrinsics  # noqa: E402
 from slamformer.core.io import atomic_write_json  # noqa: E402
 from slamformer.core.logs import progress  # noqa: E402
@@ -338,7 +339,11 @@ def _rgb_member(path: Path) -> tuple[str, bytes, int, int]:
     except OSError as exc:
         raise BadFrame(UNREADABLE_IMAGE, path, str(exc)) from None
     buf = np.frombuffer(data, np.uint8)
-    bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR) if data else None
+    # with the decoder's warnings: a JPEG with damaged data still decodes (libjpeg only warns),
+    # and its bytes would be copied into the shard for `datagen validate` to refuse later
+    bgr, warning = imdecode_with_warnings(data, cv2.IMREAD_COLOR) if data else (None, "")
+    if warning:
+        raise BadFrame(UNREADABLE_IMAGE, path, f"corrupt or truncated image data (decoder: {warning.splitlines()[0]})")
     if bgr is None:
         raise BadFrame(UNREADABLE_IMAGE, path, "does not decode as an image")
     h, w = bgr.shape[:2]
@@ -364,7 +369,9 @@ def _read_depth(ref: FrameRef) -> tuple[np.ndarray, np.ndarray | None, bytes | N
     try:
         if suffix == ".png":
             data = path.read_bytes()
-            raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+            raw, warning = imdecode_with_warnings(data, cv2.IMREAD_UNCHANGED) if data else (None, "")
+            if warning:
+                raise ValueError(f"corrupt or truncated image data (decoder: {warning.splitlines()[0]})")
             if raw is None:
                 raise ValueError("does not decode")
             if raw.dtype == np.uint8:  # 0..255 cannot be millimetres (or any depth unit): a visualisation?
