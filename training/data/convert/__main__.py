@@ -5,8 +5,9 @@ The YAML holds the same settings as the flags, by their long names with '_' for 
 (`dataset`, `root`, `out`, `split`, `workers`, `shard_size_mb`, `limit_scenes` and the
 layout's own, e.g. `max_dt`); trailing `key=value` overrides change them, and flags given on the
 command line win over both. `--help` together with `--dataset NAME` (or a config naming it) also
-lists that layout's own options. Exit codes: 0 done, 1 no sequence converted, 2 bad input, 130
-interrupted (a rerun resumes)."""
+lists that layout's own options. Exit codes: 0 done, 1 no sequence converted, 2 bad input (also
+an --out folder holding a generated dataset or another producer's manifest.json: nothing is
+written), 130 interrupted (a rerun resumes)."""
 from __future__ import annotations
 
 import argparse
