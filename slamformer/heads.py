@@ -156,15 +156,15 @@ class SpecialProcrustes(torch.autograd.Function):
     def forward(ctx, m: torch.Tensor) -> torch.Tensor:
         # A non-finite input (a diverged step) gives a NaN rotation, so the loss is non-finite
         # and the trainer skips the step; `linalg.svd` would raise instead.
+        # Branch-free (no data-dependent `if`): also traceable and runnable on the meta device.
         bad = ~torch.isfinite(m).all(dim=-1).all(dim=-1)
-        if bad.any():
-            m = torch.where(bad[..., None, None], torch.eye(3, dtype=m.dtype, device=m.device), m)
+        m = torch.where(bad[..., None, None], torch.eye(3, dtype=m.dtype, device=m.device), m)
         u, s, vh = torch.linalg.svd(m)
         det = torch.linalg.det(u @ vh)
         u = torch.cat([u[..., :2], u[..., 2:] * det[..., None, None]], dim=-1)
         ctx.save_for_backward(u, s, vh, torch.sign(det))
         r = u @ vh
-        return torch.where(bad[..., None, None], torch.full_like(r, float("nan")), r) if bad.any() else r
+        return torch.where(bad[..., None, None], torch.full_like(r, float("nan")), r)
 
     @staticmethod
     def backward(ctx, grad_r: torch.Tensor) -> torch.Tensor:
