@@ -42,3 +42,17 @@ def test_demo_rejects_unknown_key(tmp_path):
     r = subprocess.run([sys.executable, "-m", "training.demo", f"out={tmp_path}", "modle_size=tiny"], cwd=REPO,
                        capture_output=True, text=True)
     assert r.returncode != 0 and "modle_size" in (r.stderr + r.stdout)
+
+
+def test_the_closing_verdict_follows_the_numbers():
+    """The demo's last line says which scores beat their floors from the values (it once said
+    "depth and relative poses beat their floors" whatever they were)."""
+    from training.demo import floors_verdict
+
+    val = {"val/full/abs_rel": 0.625, "val/baseline/abs_rel": 0.540, "val/full/rot_err_deg": 3.34,
+           "val/baseline/rot_err_deg": 3.49}
+    text = floors_verdict(val, {"ate_ratio": 0.706})
+    assert "beats its floor: rotation, the SLAM trajectory; not yet: depth." in text
+    text = floors_verdict({**val, "val/full/abs_rel": 0.4, "val/full/rot_err_deg": 3.6}, {"ate_ratio": 1.2})
+    assert "beats its floor: depth; not yet: rotation, the SLAM trajectory." in text
+    assert "beats its floor: nothing" in floors_verdict({}, {"ate_ratio": None})

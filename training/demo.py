@@ -142,6 +142,23 @@ def write_initial_weights(train_args: list[str], path: Path) -> Path:
     return path
 
 
+def floors_verdict(val: dict, slam_after: dict) -> str:
+    """Which held-out scores beat their trivial floors, said from the numbers (never assumed)."""
+    checks = []
+    if val:
+        checks.append(("depth", val["val/full/abs_rel"] < val["val/baseline/abs_rel"]))
+        checks.append(("rotation", val["val/full/rot_err_deg"] < val["val/baseline/rot_err_deg"]))
+    if slam_after.get("ate_ratio") is not None:
+        checks.append(("the SLAM trajectory", slam_after["ate_ratio"] < 1.0))
+    beat = [name for name, ok in checks if ok]
+    miss = [name for name, ok in checks if not ok]
+    text = f"beats its floor: {', '.join(beat) or 'nothing'}"
+    if miss:
+        text += f"; not yet: {', '.join(miss)}"
+    return (f"({text}. A few CPU minutes of a tiny model; benchmarks/learning.py is the longer run, "
+            "README 'What a healthy run looks like')")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m training.demo", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -215,8 +232,7 @@ def main(argv: list[str] | None = None) -> None:
           f"{fmt(evals['after']['ate_rmse_m'])} m (a camera that never moves: {fmt(evals['after']['static_ate_rmse_m'])} m), "
           f"Chamfer {fmt(evals['before']['chamfer_m'])} -> {fmt(evals['after']['chamfer_m'])} m "
           f"(random weights -> trained; {out / 'eval_after' / 'results.md'})")
-    print("            (a few CPU minutes of a tiny model: depth and relative poses beat their floors; a trajectory "
-          "that beats the static camera needs the longer run of benchmarks/learning.py)")
+    print("            " + floors_verdict(val, evals["after"]))
     print(f"  config    {out / 'demo_config.yaml'}")
 
 
