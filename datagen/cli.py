@@ -2,15 +2,21 @@
 
     python -m datagen generate --config configs/datagen/procedural.yaml out=DIR [key=value ...]
                                [--workers N] [--shard-index i --num-shards n] [--retry-skipped]
-    python -m datagen inspect DATASET [--max-sequences N]
+    python -m datagen inspect DATASET [--max-sequences N] [--out DIR]
     python -m datagen validate DATASET [--max-sequences N]
     python -m datagen merge DATASET      # rebuild manifest.json from the records (generated or converted)
 
-Exit codes: 0 done; 1 an incomplete or empty result (the log says what and why; a rerun
-retries what can be retried), a dataset that fails validation, or a merge over a finished
-shard that is missing or damaged (one line naming it; the manifest is left as it was); 2 a
-config, environment or usage problem, e.g. an output folder holding another dataset (one
-line, nothing written); 130 interrupted (generate: a rerun resumes).
+A finished dataset is only read by a rerun of generate with its config, by merge (when the
+manifest there is already the one the records give), validate and inspect --out DIR: it may
+lie on read-only storage, also at another path than where it was generated.
+
+Exit codes: 0 done (also when nothing needed doing: then nothing is written); 1 an incomplete
+or empty result (the log says what and why; a rerun retries what can be retried), a dataset
+that fails validation, or a merge over a finished shard that is missing or damaged (one line
+naming it; the manifest is left as it was); 2 a config, environment or usage problem, e.g. an
+output folder holding another dataset, or a dataset folder that has to be written but is on
+read-only storage or not writable (one line naming the folder, nothing written); 130
+interrupted (generate: a rerun resumes).
 """
 from __future__ import annotations
 
@@ -23,7 +29,7 @@ from pathlib import Path
 from slamformer.core.config import ConfigError, load_config
 from slamformer.core.logs import add_logging_args, setup_logging
 
-from .manifest import DatasetDamaged
+from .manifest import DatasetDamaged, DatasetNotWritable
 
 log = logging.getLogger(__name__)
 
@@ -76,11 +82,13 @@ def report_generation(out, manifest: dict) -> int:
 
 def _dataset_command(name, argv) -> int:
     p = argparse.ArgumentParser(prog=f"python -m datagen {name}")
-    p.add_argument("dataset", help="dataset folder (holds manifest.json)")
+    p.add_argument("dataset", help="dataset folder (holds manifest.json; may be read-only, except for inspect "
+                                   "without --out and for a merge that changes the manifest)")
     if name in ("inspect", "validate"):
         p.add_argument("--max-sequences", type=int, default=0, help="only the first N sequences (0 = all)")
     if name == "inspect":
-        p.add_argument("--out", default=None, help="folder for the PNGs (default DATASET/inspect)")
+        p.add_argument("--out", default=None, help="folder for the PNGs and summaries (default DATASET/inspect; "
+                                                  "give one for a dataset on read-only storage)")
     add_logging_args(p)
     args = p.parse_args(argv)
     setup_logging(args.quiet, args.verbose)
@@ -103,18 +111,20 @@ def _dataset_command(name, argv) -> int:
     if manifest_mod.is_converted(folder):  # made by training.data.convert
         manifest = manifest_mod.merge_converted(folder, verify=True)
         manifest_mod.check_nothing_lost(folder, manifest)
-        manifest_mod.write(folder, manifest)
+        written = manifest_mod.write(folder, manifest)
         manifest = manifest.to_dict()
     elif (folder / "config.yaml").is_file():  # made by datagen generate
         from .generate import merge_records
 
-        manifest = merge_records(folder)
+        manifest, written = merge_records(folder)
     else:
         raise ValueError(f"{folder}: not a dataset folder made by 'datagen generate' (config.yaml) or by "
                          "training.data.convert (convert/header.json)")
     t = manifest["totals"]
     print(f"{folder}: {t['sequences']} sequences, {t['frames']} frames in {t['shards']} shards"
-          + ("" if manifest["complete"] else " (incomplete)"))
+          + ("" if manifest["complete"] else " (incomplete)")
+          + ("; manifest.json written" if written else
+             "; nothing needed doing (manifest.json already holds this manifest), nothing written"))
     return 0 if t["sequences"] else 1
 
 
@@ -134,6 +144,9 @@ def main(argv=None) -> int:
     except DatasetDamaged as exc:  # merge: a finished shard missing or damaged, nothing written
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except DatasetNotWritable as exc:  # something has to be written where storage refuses it
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -7,7 +7,8 @@ keyframes (datagen.perturb) -> one shard (datagen.shards.write_shard) -> the pla
 trajectory (`trajectories/<sequence_id>.npz`) -> a done-record (`shards/<shard>.json`).
 
 Output layout of a dataset folder:
-    manifest.json                 rebuilt from the records at the end of every run
+    manifest.json                 rebuilt from the records at the end of every run (written
+                                  only when its content changed)
     config.yaml, run.json         the resolved config and its hash (a rerun must match)
     shards/<split>-NNNNNN.tar     one sequence per shard, NNNNNN = global sequence index
     shards/<split>-NNNNNN.json    its record: written last; a sequence is finished only when
@@ -17,6 +18,12 @@ Output layout of a dataset folder:
                                   "unavailable" (unreadable scene files) and "error" are retried
     trajectories/<id>.npz         dense planned poses, keyframe indices and perturbed poses
     scenes/<key>/                 cached procedural scenes
+
+A rerun of a finished dataset with its config writes nothing, also where the dataset lies at
+another path now (moved, copied, mounted read-only): `out` and `scenes.cache_dir` say where a
+run read and wrote, not what the dataset holds, and are recorded (config.yaml, the manifest's
+`config`) by the runs that write something. Work left to do where the folder cannot be written
+is refused before it starts (DatasetNotWritable: one line naming the folder, exit 2).
 
 Determinism: every random stream comes from numpy SeedSequence([seed, crc32(scene key),
 trajectory index, purpose]), so poses and images do not depend on worker count, order, array
@@ -120,12 +127,20 @@ def intrinsics(cfg: DatagenConfig) -> np.ndarray:
     return centered_pinhole(r.width, r.height, r.hfov_deg)
 
 
+def without_location(config: dict) -> dict:
+    """A config dict without where the run reads and writes (`out`, `scenes.cache_dir`): what
+    the dataset holds does not depend on them, so two folders with the same content agree and
+    a dataset that lies elsewhere now (moved, copied, mounted read-only) is unchanged."""
+    d = json.loads(json.dumps(config))  # a deep copy, tuples as lists (as in a file)
+    d.pop("out", None)
+    if isinstance(d.get("scenes"), dict):
+        d["scenes"].pop("cache_dir", None)
+    return d
+
+
 def hashed_config(cfg: DatagenConfig) -> dict:
     """The config without where it is written (two folders with the same content agree)."""
-    d = config_to_dict(cfg)
-    d.pop("out", None)
-    d["scenes"].pop("cache_dir", None)
-    return d
+    return without_location(config_to_dict(cfg))
 
 
 def read_record(out: Path, job: SequenceJob) -> Optional[dict]:
@@ -507,15 +522,30 @@ def config_text(cfg: DatagenConfig) -> str:
     return OmegaConf.to_yaml(OmegaConf.create(config_to_dict(cfg)))
 
 
+def _saved_config(path: Path) -> dict | None:
+    """config.yaml as a dict, None when absent or unreadable."""
+    from omegaconf import OmegaConf
+
+    try:
+        d = OmegaConf.to_container(OmegaConf.load(path))
+    except Exception:  # absent, unreadable, not YAML: written again
+        return None
+    return d if isinstance(d, dict) else None
+
+
 def prepare_output(cfg: DatagenConfig) -> str:
-    """Create the dataset folder, record the config; refuse a folder made with another one."""
+    """Create the dataset folder, record the config; refuse a folder made with another one.
+
+    Writes only what is not there yet: a rerun of a finished dataset, also where it lies at
+    another path now (its config.yaml names the old `out`), writes nothing here."""
     out = Path(cfg.out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"out={out}: is a file, not a folder")
     refusal = manifest_mod.other_dataset(out, manifest_mod.GENERATED)  # a converted or foreign dataset
     if refusal:
         raise ConfigError(f"out={refusal}")
-    out.mkdir(parents=True, exist_ok=True)
+    with manifest_mod.writing(out, "a new dataset folder has to be made there", "choose a writable out=... folder"):
+        out.mkdir(parents=True, exist_ok=True)  # an existing folder, read-only too: nothing written
     chash = config_hash(hashed_config(cfg))
     run_json = out / "run.json"
     if run_json.is_file():
@@ -527,11 +557,15 @@ def prepare_output(cfg: DatagenConfig) -> str:
             raise ConfigError(f"{out}: holds a dataset generated with another config (hash {prev}, this one {chash}); "
                               "use a new out=... folder or remove the old one")
     else:
-        atomic_write_json(run_json, {"config_hash": chash, "generator_version": __version__})
+        with manifest_mod.writing(out, "run.json has to be written (a new dataset)"):
+            atomic_write_json(run_json, {"config_hash": chash, "generator_version": __version__})
     config_yaml = out / "config.yaml"
-    # a resumed or finished run leaves the file as it is (a finished dataset may be read-only)
-    if not config_yaml.is_file() or config_yaml.read_text() != config_text(cfg):
-        save_config(cfg, config_yaml)
+    # a resumed or finished run leaves the file as it is (a finished dataset may be read-only);
+    # `generate` records this run's out= there once it has sequences to write
+    saved = _saved_config(config_yaml)
+    if saved is None or without_location(saved) != hashed_config(cfg):
+        with manifest_mod.writing(out, "config.yaml has to be written"):
+            save_config(cfg, config_yaml)
     return chash
 
 
@@ -562,6 +596,11 @@ def generate(cfg: DatagenConfig, workers: int = 1, shard_index: int = 0, num_sha
     n_pending = sum(len(v) for v in pending.values())
     log.info("%d scenes, %d sequences planned; %d sequences to generate here (%d workers)",
              len(scenes), len(jobs), n_pending, workers)
+    if n_pending:  # said now, not after the first scene has been built and rendered
+        manifest_mod.check_writable(out, f"{n_pending} sequence(s) have to be generated there")
+        config_yaml = out / "config.yaml"
+        if config_yaml.read_text() != config_text(cfg):  # this run's out= (the dataset was moved)
+            save_config(cfg, config_yaml)
     bars = _Progress(n_pending)
     failures = []
     try:
@@ -573,7 +612,9 @@ def generate(cfg: DatagenConfig, workers: int = 1, shard_index: int = 0, num_sha
             failures = _run_parallel(pending, cfg, chash, workers, bars)
     finally:
         bars.close()
-    manifest = build_manifest(out, cfg, chash, jobs)
+    manifest, written = build_manifest(out, cfg, chash, jobs, keep_location=not n_pending)
+    if not n_pending and not written:
+        log.info("%s: nothing needed doing (every planned sequence is finished and unchanged); nothing written", out)
     if failures:
         raise RuntimeError(f"{len(failures)} scene job(s) crashed ({'; '.join(failures)}); rerun the same command to finish")
     return manifest
@@ -627,17 +668,38 @@ def _drain(q, bars) -> None:
 
 
 # ---------------------------------------------------------------- manifest
-def build_manifest(out: Path, cfg: DatagenConfig, chash: str, jobs: list[SequenceJob] | None = None) -> dict:
+def keep_recorded_location(out: Path, manifest: Manifest) -> None:
+    """Give `manifest` the `out` / `scenes.cache_dir` of the manifest on disk when that one
+    differs from it in nothing else: a dataset that lies at another path now (moved, copied,
+    mounted read-only) is unchanged, and is not rewritten to say where it lies."""
+    try:
+        old = manifest_mod.read(out).config
+    except manifest_mod.ManifestError:
+        return
+    if not isinstance(old, dict) or without_location(old) != without_location(manifest.config):
+        return
+    config = json.loads(json.dumps(manifest.config))
+    config["out"] = old.get("out")
+    config["scenes"]["cache_dir"] = (old.get("scenes") or {}).get("cache_dir")
+    manifest.config = config
+
+
+def build_manifest(out: Path, cfg: DatagenConfig, chash: str, jobs: list[SequenceJob] | None = None,
+                   keep_location: bool = False) -> tuple[dict, bool]:
     """Rebuild and write `manifest.json` from the records in `out/shards` that match this
-    config (and, when the plan is known, are the records of its jobs). A done-record whose shard
+    config (and, when the plan is known, are the records of its jobs); returns (the manifest,
+    whether the file was written: not when it already held it). A done-record whose shard
     is missing or has another size (another array job's, damaged since) is left out and logged:
-    the manifest is then not complete, and a rerun of that job regenerates it."""
+    the manifest is then not complete, and a rerun of that job regenerates it.
+    keep_location: a run that wrote nothing else keeps the recorded out= (keep_recorded_location)."""
     manifest, damaged = manifest_from_records(out, cfg, chash, jobs, verify_sha256=False)
     for shard, ids, problem in damaged:
         log.warning("%s: %s; sequence %s left out of the manifest (rerun to regenerate it)",
                     Path(out) / SHARD_DIR / shard, problem, ids)
-    manifest_mod.write(out, manifest)
-    return read_manifest(out)
+    if keep_location:
+        keep_recorded_location(out, manifest)
+    written = manifest_mod.write(out, manifest)
+    return read_manifest(out), written
 
 
 def manifest_from_records(out: Path, cfg: DatagenConfig, chash: str, jobs: list[SequenceJob] | None,
@@ -697,8 +759,10 @@ def manifest_from_records(out: Path, cfg: DatagenConfig, chash: str, jobs: list[
     return manifest, damaged
 
 
-def merge_records(dataset_dir) -> dict:
-    """Rebuild the manifest of a folder from its records (after array jobs wrote into it).
+def merge_records(dataset_dir) -> tuple[dict, bool]:
+    """Rebuild the manifest of a folder from its records (after array jobs wrote into it);
+    returns (the manifest, whether manifest.json was written: not when it already held it,
+    also where the dataset lies at another path now).
 
     Every finished shard is checked by size and sha256 first, and the manifest on disk must
     keep every sequence it lists: a missing or damaged shard, or a listed sequence whose record
@@ -720,5 +784,6 @@ def merge_records(dataset_dir) -> dict:
     if damaged:
         raise manifest_mod.DatasetDamaged(manifest_mod.damaged_line(out, damaged, manifest))
     manifest_mod.check_nothing_lost(out, manifest)
-    manifest_mod.write(out, manifest)
-    return read_manifest(out)
+    keep_recorded_location(out, manifest)
+    written = manifest_mod.write(out, manifest)
+    return read_manifest(out), written

@@ -1,6 +1,7 @@
 """`python -m datagen inspect DATASET`: a summary of the manifest and pictures to look at.
 
-Writes into DATASET/inspect/ (or --out):
+Writes into DATASET/inspect/ (or --out DIR, for a dataset on read-only storage: the dataset
+itself is only read; a folder that cannot be written is refused up front, in one line):
   summary.txt               sequences, frames, lengths, floors, regions, categories, skips
   map_<scene_id>.png        top-down map per scene (one panel per floor): the scene as seen by
                             the keyframes (their depth unprojected to world points, grey by
@@ -28,6 +29,7 @@ from slamformer.core.geometry import depth_to_world_points
 from slamformer.core.io import atomic_write_text
 from slamformer.core.logs import progress
 
+from . import manifest as manifest_mod
 from .shards import SHARD_DIR, decode_sample, iter_shard, read_manifest, split_key
 
 log = logging.getLogger(__name__)
@@ -230,7 +232,11 @@ def inspect_dataset(dataset_dir, out_dir=None, max_sequences: int = 0) -> Path:
     dataset = Path(dataset_dir)
     manifest = read_manifest(dataset)
     out = Path(out_dir) if out_dir else dataset / "inspect"
-    out.mkdir(parents=True, exist_ok=True)
+    what = "inspect writes its pictures and summaries there"
+    remedy = "pass --out DIR to write them elsewhere" if out_dir is None else "choose another --out DIR"
+    with manifest_mod.writing(out, what, remedy):  # up front, not after reading every shard
+        out.mkdir(parents=True, exist_ok=True)
+    manifest_mod.check_writable(out, what, remedy)
     text = summarize(manifest)
     print(text)
     atomic_write_text(out / "summary.txt", text + "\n")

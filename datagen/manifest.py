@@ -11,7 +11,9 @@ Format version 2 (written now):
   format_version  2
   generator       {"name": "datagen" | "training.data.convert", "version": str, ...}
                   (the converter adds "dataset": the layout name)
-  config          the resolved config / options (a dict)
+  config          the resolved config / options (a dict); the generator's `out` and
+                  `scenes.cache_dir` are where the last run that wrote something had them (a
+                  dataset read, rerun or merged where it lies now is not rewritten to say so)
   config_hash     hash of what determines the content (never the output folder or the number
                   of workers: two folders made with the same settings agree)
   seed, split     int | None, str | None
@@ -35,15 +37,22 @@ and any further top-level fields (e.g. the converter's `bad_frame_counts`), kept
 Paths inside a dataset folder (shards, trajectories, cached scenes) are stored relative to it,
 so a moved or copied dataset reads, validates and resumes where it lies.
 
+`write` leaves a manifest.json that already holds the content as it is, so a finished dataset
+can be merged again on read-only storage; a write that storage or permissions refuse is
+DatasetNotWritable (one line naming the folder and what had to be written).
+
 Format version 1 (read, upgraded): the generator wrote `skipped` as {scene_id, sequences: [ids],
 reason} and `errors` as {sequence, reason}; the converter wrote `generator` as a string
 "training.data.convert (<dataset>) v<version>".
 """
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import os
 import re
+import tempfile
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -66,6 +75,39 @@ class DatasetDamaged(RuntimeError):
     """A dataset whose files no longer hold what its records or manifest say was written (a
     finished shard missing, truncated or corrupt, a listed sequence without a record): `merge`
     refuses to write a manifest without it. One line naming what is missing; exit 1."""
+
+
+class DatasetNotWritable(OSError):
+    """A dataset folder that has to be written (sequences left to generate, a manifest that
+    changed) where writing is refused: read-only storage, no permission. One line naming the
+    folder, the reason and what had to be written; exit 2 (an environment problem). A finished,
+    unchanged dataset is never written, so it never raises this. An OSError made from the line
+    alone (no errno, no filename), so a caller that prints an OSError prints the line."""
+
+
+_REFUSED = (errno.EROFS, errno.EACCES, errno.EPERM)  # read-only storage, no permission
+_RERUN_ELSEWHERE = "run it where the folder can be written (a finished, unchanged dataset needs no writes)"
+
+
+@contextlib.contextmanager
+def writing(folder: str | os.PathLike, what: str, remedy: str = _RERUN_ELSEWHERE):
+    """Turn a write that storage or permissions refuse inside the block into DatasetNotWritable
+    naming `folder`, `what` (what has to be written there, and why) and `remedy`; other
+    OSErrors pass."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno not in _REFUSED:
+            raise
+        reason = "read-only storage" if exc.errno == errno.EROFS else f"not writable ({exc.strerror})"
+        raise DatasetNotWritable(f"{folder}: {reason}, and {what}; {remedy}") from None
+
+
+def check_writable(folder: str | os.PathLike, what: str, remedy: str = _RERUN_ELSEWHERE) -> None:
+    """DatasetNotWritable (see `writing`) unless a file can be created in `folder` (an unnamed
+    temporary one, gone when closed): before work whose first write would come late."""
+    with writing(folder, what, remedy), tempfile.TemporaryFile(dir=folder):
+        pass
 
 
 def to_jsonable(value: Any) -> Any:
@@ -250,27 +292,45 @@ def _upgrade_v1(d: dict) -> dict:
 
 
 # ---------------------------------------------------------------- the writer and the reader
-def write(dataset_dir: str | os.PathLike, manifest: Manifest) -> Path:
-    """Write `<dataset_dir>/manifest.json` atomically (totals and write time filled in).
+def _on_disk(path: Path) -> dict | None:
+    try:
+        old = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return old if isinstance(old, dict) else None
+
+
+def changes(dataset_dir: str | os.PathLike, manifest: Manifest) -> list[str] | None:
+    """The top-level fields in which `manifest` differs from `<dataset_dir>/manifest.json`
+    (`written_at` aside): [] when writing it would change nothing, None when there is no
+    readable manifest there."""
+    old = _on_disk(Path(dataset_dir) / MANIFEST)
+    if old is None:
+        return None
+    manifest.format_version = FORMAT_VERSION
+    new = to_jsonable(manifest.to_dict())
+    return [k for k in dict.fromkeys([*new, *old]) if k != "written_at" and old.get(k) != new.get(k)]
+
+
+def write(dataset_dir: str | os.PathLike, manifest: Manifest) -> bool:
+    """Write `<dataset_dir>/manifest.json` atomically (totals and write time filled in); True
+    when it was written, False when the file there already holds it.
 
     An unchanged manifest is not rewritten (a finished dataset on read-only storage can be
-    merged / validated again), so `written_at` says when the content last changed."""
-    path = Path(dataset_dir) / MANIFEST
-    manifest.format_version = FORMAT_VERSION
-    content = to_jsonable(manifest.to_dict())
-    if path.is_file():
-        try:
-            old = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            old = None
-        if isinstance(old, dict) and {k: v for k, v in old.items() if k != "written_at"} == \
-                {k: v for k, v in content.items() if k != "written_at"}:
-            manifest.written_at = old.get("written_at")
-            return path
+    merged / validated again), so `written_at` says when the content last changed. A changed
+    one where the folder cannot be written: DatasetNotWritable (what changed, in one line)."""
+    folder = Path(dataset_dir)
+    path = folder / MANIFEST
+    changed = changes(folder, manifest)
+    if changed == []:
+        manifest.written_at = _on_disk(path).get("written_at")
+        return False
     manifest.written_at = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    content["written_at"] = manifest.written_at
-    atomic_write_json(path, content)
-    return path
+    content = to_jsonable(manifest.to_dict())
+    what = f"{MANIFEST} has to be written ({'none there' if changed is None else 'changed: ' + ', '.join(changed)})"
+    with writing(folder, what):
+        atomic_write_json(path, content)
+    return True
 
 
 def read(dataset_dir: str | os.PathLike) -> Manifest:

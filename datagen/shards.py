@@ -356,7 +356,8 @@ def write_manifest(dataset_dir: str | os.PathLike, manifest: dict | Manifest) ->
             manifest = Manifest.from_dict(dict(manifest), "manifest to write")
         except ManifestError as exc:
             raise ShardFormatError(str(exc)) from None
-    return manifest_mod.write(dataset_dir, manifest)
+    manifest_mod.write(dataset_dir, manifest)
+    return Path(dataset_dir) / MANIFEST
 
 
 def read_manifest(dataset_dir: str | os.PathLike) -> dict:
