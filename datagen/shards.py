@@ -9,7 +9,10 @@ metres), and `json` (per frame: `K`, `cam2world`, `width`, `height`, `timestamp`
 synthetic keyframes). Depth 0 = invalid. A sequence is never split across shards and its frames
 are stored in order.
 
-Everything that encodes or decodes a member lives here, so the writer and every reader agree.
+Everything that encodes or decodes a member lives here, so the writer and every reader agree;
+`wds_decoders` gives plain webdataset the same decoding (`.decode(*wds_decoders)`: rgb uint8,
+depth float32 metres, K and cam2world arrays), where its own `.decode("rgb8")` would read the
+uint16 depth.png as 8-bit RGB.
 Shards are written to a hidden temporary file and renamed when complete: an interrupted writer
 never leaves a visible, truncated shard. What can happen to a shard afterwards (a partial copy,
 a flipped byte) is found by `shard_damage` (size and sha256 against what its writer recorded)
@@ -208,6 +211,51 @@ def _imdecode(data: bytes, flags: int, member: str, strict: bool) -> np.ndarray 
     return image
 
 
+def _decode_rgb(ext: str, data: bytes, strict: bool) -> np.ndarray:
+    """An rgb.jpg / rgb.png member -> uint8 (H, W, 3) RGB."""
+    bgr = _imdecode(data, cv2.IMREAD_COLOR, ext, strict)
+    if bgr is None:
+        raise ShardFormatError(f"rgb does not decode{f' (member {ext})' if strict else ''}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _decode_depth(ext: str, data: bytes, strict: bool) -> np.ndarray:
+    """A depth.png (uint16 millimetres) / depth.npy / depth.exr (float metres) member -> float32
+    (H, W) metres, 0 = invalid (also for a non-finite or negative value from any writer)."""
+    if ext == "depth.png":
+        mm = _imdecode(data, cv2.IMREAD_UNCHANGED, "depth.png", strict)
+        if mm is None or mm.dtype != np.uint16:
+            raise ShardFormatError("depth.png is not a uint16 PNG")
+        depth = mm.astype(np.float32) / 1000.0
+    elif ext == "depth.npy":
+        depth = np.load(io.BytesIO(data), allow_pickle=False).astype(np.float32)
+    elif ext == "depth.exr":
+        depth = _imdecode(data, cv2.IMREAD_ANYDEPTH, "depth.exr", strict)
+        if depth is None:
+            raise ShardFormatError("depth.exr does not decode (opencv needs OPENCV_IO_ENABLE_OPENEXR=1)")
+        depth = depth.astype(np.float32)
+    else:
+        raise ShardFormatError(f"{ext} is not a depth member (depth.png, depth.npy or depth.exr)")
+    depth[~(np.isfinite(depth) & (depth >= 0))] = 0.0
+    return depth
+
+
+def _camera(info: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(K float64 3x3, cam2world float64 4x4) of a decoded json member, checked: a NaN in a
+    pose or intrinsics made the whole batch's scale NaN and its targets zero, trained on
+    silently, so such a frame does not decode (a bad frame, skipped and counted, or an error)."""
+    K = np.asarray(info["K"], dtype=np.float64)
+    T = np.asarray(info["cam2world"], dtype=np.float64)
+    if K.shape != (3, 3) or T.shape != (4, 4):
+        raise ShardFormatError(f"K must be 3x3 and cam2world 4x4, got K {K.shape} cam2world {T.shape}")
+    if not (np.isfinite(K).all() and np.isfinite(T).all()):
+        raise ShardFormatError(f"non-finite {'K' if not np.isfinite(K).all() else 'cam2world'}")
+    if not (K[0, 0] > 0 and K[1, 1] > 0) or np.abs(T[3] - (0, 0, 0, 1)).max() > 1e-6:
+        raise ShardFormatError(f"not a pinhole K with positive focal lengths and a rigid cam2world "
+                               f"(K {K.tolist()}, last row of cam2world {T[3].tolist()})")
+    return K, T
+
+
 def decode_sample(sample: dict[str, Any], strict: bool = False) -> DecodedFrame:
     """A raw WebDataset sample ({"__key__": ..., "rgb.jpg": bytes, ...}) -> DecodedFrame.
 
@@ -228,47 +276,54 @@ def decode_sample(sample: dict[str, Any], strict: bool = False) -> DecodedFrame:
             if any(len(d) > 1 for d in doubled):
                 raise ShardFormatError(f"members {doubled[0] + doubled[1]}: more than one rgb or depth member")
         rgb_ext = "rgb.jpg" if "rgb.jpg" in sample else "rgb.png"
-        rgb_bytes = sample.get(rgb_ext)
-        if rgb_bytes is None:
+        if rgb_ext not in sample:
             raise ShardFormatError("no rgb.jpg or rgb.png member")
-        bgr = _imdecode(rgb_bytes, cv2.IMREAD_COLOR, rgb_ext, strict)
-        if bgr is None:
-            raise ShardFormatError(f"rgb does not decode{f' (member {rgb_ext})' if strict else ''}")
-        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        if "depth.png" in sample:
-            mm = _imdecode(sample["depth.png"], cv2.IMREAD_UNCHANGED, "depth.png", strict)
-            if mm is None or mm.dtype != np.uint16:
-                raise ShardFormatError("depth.png is not a uint16 PNG")
-            depth = mm.astype(np.float32) / 1000.0
-        elif "depth.npy" in sample:
-            depth = np.load(io.BytesIO(sample["depth.npy"]), allow_pickle=False).astype(np.float32)
-        elif "depth.exr" in sample:
-            depth = _imdecode(sample["depth.exr"], cv2.IMREAD_ANYDEPTH, "depth.exr", strict)
-            if depth is None:
-                raise ShardFormatError("depth.exr does not decode (opencv needs OPENCV_IO_ENABLE_OPENEXR=1)")
-            depth = depth.astype(np.float32)
-        else:
+        rgb = _decode_rgb(rgb_ext, sample[rgb_ext], strict)
+        depth_ext = next((e for e in _DEPTH_MEMBERS if e in sample), None)
+        if depth_ext is None:
             raise ShardFormatError("no depth.png, depth.npy or depth.exr member")
+        depth = _decode_depth(depth_ext, sample[depth_ext], strict)
         if "json" not in sample:
             raise ShardFormatError("no json member")
         info = json.loads(sample["json"])
-        K = np.asarray(info["K"], dtype=np.float64)
-        T = np.asarray(info["cam2world"], dtype=np.float64)
+        K, T = _camera(info)
+        if depth.shape != rgb.shape[:2]:
+            raise ShardFormatError(f"inconsistent shapes rgb {rgb.shape} depth {depth.shape}")
     except ShardFormatError as exc:
         raise ShardFormatError(f"{where}: {exc}") from None
     except (KeyError, TypeError, ValueError) as exc:  # TypeError: a json that is not an object
         raise ShardFormatError(f"{where}: malformed: {exc}") from None
-    if depth.shape != rgb.shape[:2] or K.shape != (3, 3) or T.shape != (4, 4):
-        raise ShardFormatError(f"{where}: inconsistent shapes rgb {rgb.shape} depth {depth.shape} K {K.shape} cam2world {T.shape}")
-    # A NaN in a pose or intrinsics made the whole batch's scale NaN and its targets zero, trained
-    # on silently: such a frame does not decode (a bad frame, skipped and counted, or an error).
-    if not (np.isfinite(K).all() and np.isfinite(T).all()):
-        raise ShardFormatError(f"{where}: non-finite {'K' if not np.isfinite(K).all() else 'cam2world'}")
-    if not (K[0, 0] > 0 and K[1, 1] > 0) or np.abs(T[3] - (0, 0, 0, 1)).max() > 1e-6:
-        raise ShardFormatError(f"{where}: not a pinhole K with positive focal lengths and a rigid cam2world "
-                               f"(K {K.tolist()}, last row of cam2world {T[3].tolist()})")
-    depth[~(np.isfinite(depth) & (depth >= 0))] = 0.0  # what the writer stores as invalid, from any writer
     return DecodedFrame(seq, idx, rgb, depth, K, T, info)
+
+
+_DEPTH_MEMBERS = ("depth.png", "depth.npy", "depth.exr")  # the first one a sample holds is read
+
+
+def decode_wds_member(key: str, data: bytes) -> Any:
+    """A decoder handler for stock webdataset (`wds.WebDataset(url).decode(*wds_decoders)`):
+    webdataset calls it with each member's extension (with a leading dot: ".rgb.jpg") and
+    bytes. rgb.jpg / rgb.png -> uint8 (H, W, 3) RGB; depth.png / depth.npy / depth.exr ->
+    float32 (H, W) metres, 0 = invalid; json -> the per-frame dict with `K` (3, 3) and
+    `cam2world` (4, 4) as float64 arrays (checked as decode_sample checks them). None for any
+    other member (webdataset's own handlers take it). The same code as decode_sample, so both
+    give the same arrays; the one thing left to the caller is that rgb and depth have the same
+    size. Why it exists: webdataset's image handlers (`.decode("rgb8")`) read depth.png as an
+    8-bit image and clip every depth beyond 0.255 m to 255."""
+    name = key.lower().removeprefix(".")
+    if name in ("rgb.jpg", "rgb.png"):
+        return _decode_rgb(name, data, strict=False)
+    if name in _DEPTH_MEMBERS:
+        return _decode_depth(name, data, strict=False)
+    if name == "json":
+        info = json.loads(data)
+        if not isinstance(info, dict):
+            raise ShardFormatError("json member is not an object")
+        info["K"], info["cam2world"] = _camera(info)
+        return info
+    return None
+
+
+wds_decoders = [decode_wds_member]  # `.decode(*wds_decoders)`: see decode_wds_member
 
 
 def write_shard(path: str | os.PathLike, sequences: Iterable[tuple[str, Iterable[Frame | dict[str, bytes]]]],
