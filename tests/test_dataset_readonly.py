@@ -121,7 +121,7 @@ def test_what_has_to_write_on_read_only_storage_says_so_in_one_line(finished, tm
     assert not (no_manifest / "manifest.json").exists() and not (no_manifest / "new").exists()
 
 
-def test_converted_dataset_on_read_only_storage_merges_and_validates(tmp_path):
+def test_converted_dataset_on_read_only_storage_merges_validates_and_reruns(tmp_path):
     from test_convert_generic import build_folder
 
     build_folder(tmp_path / "src", np.random.default_rng(3))
@@ -137,4 +137,8 @@ def test_converted_dataset_on_read_only_storage_merges_and_validates(tmp_path):
         assert (r.returncode, r.stdout.strip()) == (0, f"{ro}: OK"), r.stderr
         line = _one_error_line(_datagen("inspect", ro), 2)
         assert str(ro / "inspect") in line and "--out" in line, line
+        # the converter rerun on its finished dataset, at the other path: nothing to write
+        r = _run([sys.executable, "-m", "training.data.convert", "--dataset", "folder", "--root", str(tmp_path / "src"),
+                  "--out", str(ro), "--quiet"])
+        assert r.returncode == 0, r.stderr
     assert _state(converted) == before

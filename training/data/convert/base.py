@@ -709,6 +709,33 @@ def _record_if_done(out: Path, shard: str, converter: Converter, specs: list[Seq
 _NOT_CONTENT = {"workers", "out", "limit_scenes", "shard_size_mb", "quiet", "verbose", "root"}
 
 
+def _without_location(obj):
+    """A JSON object with the options that are not content (out, workers, ...) left out, at the
+    top level and in its "config"."""
+    obj = manifest_mod.to_jsonable(obj)
+    if not isinstance(obj, dict):
+        return obj
+    obj = {k: v for k, v in obj.items() if k not in _NOT_CONTENT}
+    if isinstance(obj.get("config"), dict):
+        obj["config"] = {k: v for k, v in obj["config"].items() if k not in _NOT_CONTENT}
+    return obj
+
+
+def _record_unless_same_content(out: Path, name: str, obj: dict) -> None:
+    """Write `out/name` unless it already records the same content: where and how fast a run
+    went (out, workers, ...) is not what the dataset holds, so a rerun of a finished dataset
+    mounted read-only at another path writes nothing. Where a write is needed and the folder
+    refuses it: one line (DatasetNotWritable) naming the folder."""
+    try:
+        recorded = json.loads((out / name).read_text())
+    except (OSError, ValueError):
+        recorded = None
+    if recorded is not None and _without_location(recorded) == _without_location(obj):
+        return
+    with manifest_mod.writing(out, f"{name} has to record this run"):
+        write_if_changed(out / name, obj)
+
+
 def _options_hash(options: dict) -> str:
     return hashlib.sha256(json.dumps(options, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -733,7 +760,7 @@ def convert(converter: Converter, out: str | os.PathLike, workers: int = 1, shar
         keep = set(scenes[:limit_scenes])
         specs = [s for s in specs if s.scene_id in keep]
     options = dict(resolved_options or {})
-    write_if_changed(out / OPTIONS_FILE, options)
+    _record_unless_same_content(out, OPTIONS_FILE, options)
     # Options that change what a shard holds; the others (workers, plan size, output) do not.
     content = {k: v for k, v in options.items() if k not in _NOT_CONTENT}
     content["root"] = str(converter.root.resolve())
@@ -758,7 +785,7 @@ def convert(converter: Converter, out: str | os.PathLike, workers: int = 1, shar
         "planned_sequences": len(specs) + len(skipped),
     }
     (out / STATE_DIR).mkdir(parents=True, exist_ok=True)
-    write_if_changed(out / STATE_DIR / CONVERT_HEADER, header)
+    _record_unless_same_content(out, f"{STATE_DIR}/{CONVERT_HEADER}", header)
     records: dict[str, dict] = {}
     todo = []
     for shard, group in plan:
