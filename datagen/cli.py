@@ -73,8 +73,8 @@ def report_generation(out, manifest: dict) -> int:
     for err in manifest["errors"]:
         log.error("sequence %s failed: %s (rerun to retry)", err["sequence_id"], err["reason"])
     if t["sequences"] == 0:
-        why = "; ".join(f"{n} x {r}" for r, n in Counter(s["reason"] for s in skipped).most_common(3)) or \
-            "no scenes or trajectories were planned"
+        reasons = Counter(s["reason"] for s in skipped) + Counter(e["reason"] for e in manifest["errors"])
+        why = "; ".join(f"{n} x {r}" for r, n in reasons.most_common(3)) or "no scenes or trajectories were planned"
         print(f"error: {out}: no sequences were generated ({why})", file=sys.stderr)
         return 1
     return 1 if manifest["errors"] or retried else 0

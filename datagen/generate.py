@@ -447,6 +447,9 @@ def run_scene(entry: SceneEntry, jobs: list[SequenceJob], cfg: DatagenConfig, ch
             except _scene_property_errors() as exc:
                 log.warning("sequence %s skipped: %s", job.sequence_id, exc)
                 rec = _skip_record(out, job, chash, str(exc), "skipped")
+            except OSError as exc:  # the machine's, not the code's (a full disk, a lost mount): one line
+                log.error("sequence %s failed: %s", job.sequence_id, exc)
+                rec = _skip_record(out, job, chash, f"{type(exc).__name__}: {exc}", "error")
             except Exception as exc:  # a bug or a transient failure: retried by the next run
                 log.exception("sequence %s failed", job.sequence_id)
                 rec = _skip_record(out, job, chash, f"{type(exc).__name__}: {exc}", "error")
