@@ -337,3 +337,19 @@ def test_float32_inputs_give_a_float32_finite_loss_with_gradients():
     out["loss"].backward()
     for k in ("local_points", "conf", "camera_poses"):
         assert torch.isfinite(pred[k].grad).all() and pred[k].grad.abs().sum() > 0, k
+
+
+def test_beta_weights_the_full_mode_and_no_other():
+    """Three different predictions: the total is L_causal + L_mixed + 10 L_full, computed here
+    from three separate mode losses, and moving a prediction to another mode changes it (a test
+    feeding one prediction to every mode cannot tell which mode carries beta)."""
+    batch = make_batch(B=1, N=3, H=5, W=6, seed=7)
+    preds = {m: make_pred(batch, seed=s) for m, s in (("causal", 1), ("mixed", 2), ("full", 3))}
+    total, logs = three_mode_loss(preds, batch, CFG)
+    per = {m: mode_loss(p, batch, CFG)["loss"] for m, p in preds.items()}
+    assert len({round(float(v), 6) for v in per.values()}) == 3  # the three losses differ
+    torch.testing.assert_close(total, per["causal"] + per["mixed"] + 10.0 * per["full"])
+    swapped, _ = three_mode_loss({"causal": preds["full"], "mixed": preds["mixed"], "full": preds["causal"]}, batch, CFG)
+    torch.testing.assert_close(swapped, per["full"] + per["mixed"] + 10.0 * per["causal"])
+    for m in preds:
+        torch.testing.assert_close(torch.as_tensor(logs[f"{m}/loss"], dtype=per[m].dtype), per[m].detach())

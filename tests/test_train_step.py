@@ -98,3 +98,14 @@ def test_shipped_train_configs_load_and_check():
     assert long.data.sources[0].num_views == 32 and long.data.buckets.resolutions[0][0] == 224
     with pytest.raises(ConfigError, match="model.size"):
         check_train_config(load_config(TrainConfig, "configs/train/tiny.yaml", ["model.size=auto"]))
+
+
+def test_the_mixed_loss_reaches_the_causal_pass():
+    """Frames [0, N//2) enter the mixed pass only as the causal pass's map tokens: a gradient of
+    the mixed outputs reaching those frames' images shows nothing was detached before the
+    mixed pass (backpropagating the full mode alone cannot see such a detach)."""
+    model = active_tiny().train()
+    x = images(4).requires_grad_(True)
+    out = ThreeModeStep(model)(x)
+    out["mixed"]["local_points"][:, 2:].sum().backward()
+    assert x.grad[:, :2].abs().sum() > 0
