@@ -96,6 +96,11 @@ def test_a_run_writes_its_folder_and_its_weights_load_by_path(tmp_path, dataset)
     assert list((out / "tensorboard").rglob("events.out.tfevents.*")), "no TensorBoard event file"
     train = metrics(out)
     assert [r["step"] for r in train] == [1, 2, 3, 4, 5, 6]
+    # the LR of every step: the published schedule at that step's fractional epoch (4 steps an
+    # epoch of 4 samples, 6 steps = 1.5 epochs, no warmup), computed here, not by the trainer
+    for r in train:
+        progress = ((r["step"] - 1) / 4) / 1.5
+        assert r["lr"] == pytest.approx(1e-5 + (2e-3 - 1e-5) * 0.5 * (1 + math.cos(math.pi * progress)), rel=1e-12)
     need = {"lr", "loss/total", "loss/causal/loss", "loss/mixed/camera", "loss/full/pointmap", "grad_norm",
             "samples_per_s", "frames_per_s", "peak_memory_mb", "data_wait_share", "epoch"}
     assert need <= set(train[0])
