@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import json
 import os
 import re
@@ -447,7 +448,6 @@ def merge_converted(dataset_dir: str | os.PathLike, verify: bool = False) -> Man
     verify (`datagen merge`): every finished shard must have the size and sha256 its record
     holds, else DatasetDamaged naming it. Without it (the converter's own rebuild, after it
     checked or wrote every shard) a finished shard whose tar is missing counts as unfinished."""
-    from .shards import shard_damage  # not at import time: datagen.shards imports this module
 
     folder = Path(dataset_dir)
     header_path = folder / CONVERT_DIR / CONVERT_HEADER
@@ -493,3 +493,31 @@ def merge_converted(dataset_dir: str | os.PathLike, verify: bool = False) -> Man
     header["complete"] = finished == len(planned_shards)
     header.setdefault("format_version", FORMAT_VERSION)
     return Manifest.from_dict(header, str(header_path))
+
+
+# ---------------------------------------------------------------- file digests
+def file_digest(path: str | os.PathLike) -> tuple[int, str]:
+    """(size in bytes, sha256 hex) of a file, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+            size += len(block)
+    return size, h.hexdigest()
+
+
+def shard_damage(path: str | os.PathLike, size: int | None, sha256: str | None) -> str | None:
+    """Why the file at `path` is not the one its writer recorded (`size` bytes, `sha256`), or
+    None when it is. What was not recorded is not compared. The size is compared first, so a
+    truncated copy is named without reading it. Every producer's done-records and the manifest's
+    `shard_digests` hold these two values; generate, convert, merge and validate all ask here."""
+    path = Path(path)
+    if not path.is_file():
+        return "missing"
+    actual = path.stat().st_size
+    if size is not None and actual != size:
+        return f"{actual} bytes, {size} were written (truncated or overwritten)"
+    if sha256 is not None and file_digest(path)[1] != sha256:
+        return "sha256 differs from the one recorded when it was written (corrupt)"
+    return None

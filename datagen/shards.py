@@ -20,7 +20,6 @@ and, where nothing was recorded, by `decode_sample(..., strict=True)`.
 """
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import os
@@ -39,7 +38,7 @@ import numpy as np
 from slamformer.core.io import atomic_path
 
 from . import manifest as manifest_mod
-from .manifest import FORMAT_VERSION, MANIFEST, Manifest, ManifestError, to_jsonable
+from .manifest import FORMAT_VERSION, MANIFEST, Manifest, ManifestError, file_digest, shard_damage, to_jsonable  # noqa: F401 (re-exported)
 
 SHARD_DIR = "shards"
 MEMBERS = ("rgb.jpg", "rgb.png", "depth.png", "depth.npy", "depth.exr", "json")  # every member a sample may hold
@@ -191,8 +190,8 @@ def imdecode_with_warnings(data: bytes, flags: int) -> tuple[np.ndarray | None, 
     with _STDERR_LOCK, tempfile.TemporaryFile() as captured:
         sys.stderr.flush()
         saved = os.dup(2)
-        os.dup2(captured.fileno(), 2)
-        try:
+        try:  # the redirect inside the try: a Ctrl-C right after it must still restore fd 2
+            os.dup2(captured.fileno(), 2)
             image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
         finally:
             os.dup2(saved, 2)
@@ -374,33 +373,6 @@ def iter_shard(path: str | os.PathLike) -> Iterator[dict[str, Any]]:
 
 
 # ---------------------------------------------------------------- integrity
-def file_digest(path: str | os.PathLike) -> tuple[int, str]:
-    """(size in bytes, sha256 hex) of a file, read in 1 MiB blocks."""
-    h = hashlib.sha256()
-    size = 0
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-            size += len(block)
-    return size, h.hexdigest()
-
-
-def shard_damage(path: str | os.PathLike, size: int | None, sha256: str | None) -> str | None:
-    """Why the file at `path` is not the one its writer recorded (`size` bytes, `sha256`), or
-    None when it is. What was not recorded is not compared. The size is compared first, so a
-    truncated copy is named without reading it. Every producer's done-records and the manifest's
-    `shard_digests` hold these two values; generate, convert, merge and validate all ask here."""
-    path = Path(path)
-    if not path.is_file():
-        return "missing"
-    actual = path.stat().st_size
-    if size is not None and actual != size:
-        return f"{actual} bytes, {size} were written (truncated or overwritten)"
-    if sha256 is not None and file_digest(path)[1] != sha256:
-        return "sha256 differs from the one recorded when it was written (corrupt)"
-    return None
-
-
 # ---------------------------------------------------------------- manifest
 # The schema, writer and reader live in datagen.manifest; these are the dict-shaped entry points.
 def write_manifest(dataset_dir: str | os.PathLike, manifest: dict | Manifest) -> Path:
