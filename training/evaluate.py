@@ -2,6 +2,8 @@
 (accuracy, completion, chamfer) against the ground truth, per sequence and averaged.
 
     python -m training.evaluate --checkpoint CKPT --dataset DIR --out OUT [key=value ...]
+    python -m training.evaluate --benchmark {tum,7scenes,replica} --root RAW --checkpoint CKPT --out OUT [--runs K]
+        (the paper's tables from a raw download: `training.paper_benchmarks`)
 
 For each sequence the frames are fed to the SLAM runner (`slamformer.slam.SLAM`) as it would
 take a video; its keyframe trajectory and the GT poses of the same frames are written as TUM
@@ -39,7 +41,7 @@ log = logging.getLogger(__name__)
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "slam" / "evaluate.yaml"
 KEYFRAME_SOURCES = ("detect", "dataset", "all")
 EXIT_NO_RESULT, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 1, 2, 130
-MEAN_KEYS = ("ate_rmse_m", "static_ate_rmse_m", "ate_ratio", "frontend_ate_rmse_m", "rpe_trans_rmse_m", "rpe_rot_rmse_deg", "accuracy_m",
+MEAN_KEYS = ("ate_rmse_m", "ate_all_frames_rmse_m", "static_ate_rmse_m", "ate_ratio", "frontend_ate_rmse_m", "rpe_trans_rmse_m", "rpe_rot_rmse_deg", "accuracy_m",
              "completion_m", "chamfer_m", "completion_ratio", "fps", "frontend_fps", "keyframes", "frames")
 
 
@@ -52,6 +54,7 @@ class EvalConfig:
     # frames the dataset marks is_keyframe, each one a keyframe; all: every frame a keyframe.
     keyframes: str = "detect"
     frontend_only: bool = True                           # also run without backend (frontend ATE)
+    per_frame: bool = False                              # also the ATE of every input frame's pose (second column)
     reconstruction: bool = True
     num_points: int = 200_000                            # sampled from each side (NICER-SLAM)
     gt_points_per_keyframe: int = 20_000                 # GT depth pixels drawn per keyframe before sampling
@@ -138,7 +141,7 @@ def _slam_config(cfg: EvalConfig, backend: bool) -> SLAMConfig:
     if cfg.keyframes in ("dataset", "all"):
         c.keyframe.mode = "all"
     c.backend.enabled = backend and c.backend.enabled
-    c.output.per_frame_poses = False
+    c.output.per_frame_poses = cfg.per_frame and backend
     return c
 
 
@@ -169,6 +172,15 @@ def evaluate_sequence(model, dataset_dir: Path, entry: dict, cfg: EvalConfig, ou
                        rpe_trans_rmse_m=r["trans"]["rmse"], rpe_rot_rmse_deg=r["rot_deg"]["rmse"])
         except (ValueError, np.linalg.LinAlgError) as e:
             row["notes"].append(f"trajectory metrics undefined: {e}")
+        if result.frames is not None and len(result.frames["indices"]) >= 3:  # every input frame's pose
+            try:
+                idx = result.frames["indices"]
+                row["ate_all_frames_rmse_m"] = metrics.ate(gt["pose"][idx], result.frames["cam2world"])["rmse"]
+                if out_dir is not None:
+                    write_tum(out_dir / entry["id"] / "trajectory_all_frames.txt", gt["timestamps"][idx],
+                              result.frames["cam2world"])
+            except (ValueError, np.linalg.LinAlgError) as e:
+                row["notes"].append(f"per-frame ATE undefined: {e}")
     else:
         row["notes"].append(f"failed: only {len(kf)} keyframe(s) of {row['frames']} frames, ATE needs >= 3 (the model "
                             "saw no motion above slam.keyframe.tau: lower it, or keyframes=dataset / all)")
@@ -280,7 +292,11 @@ def results_markdown(results: dict, dataset_dir) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m training.evaluate", description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", required=True)
-    parser.add_argument("--dataset", required=True, help="dataset folder (manifest.json + shards/)")
+    parser.add_argument("--dataset", help="dataset folder (manifest.json + shards/)")
+    parser.add_argument("--benchmark", choices=("tum", "7scenes", "replica"),
+                        help="the paper's evaluation on a raw download (--root), see training.paper_benchmarks")
+    parser.add_argument("--root", help="with --benchmark: the download's folder, as unpacked")
+    parser.add_argument("--runs", type=int, default=1, help="with --benchmark: repeat K times, mean and std")
     parser.add_argument("--out", required=True)
     parser.add_argument("--config", default=str(DEFAULT_CONFIG))
     parser.add_argument("overrides", nargs="*", help="key.sub=value, e.g. slam.pruning.schedule=sqrt keyframes=dataset")
@@ -290,6 +306,11 @@ def main(argv: list[str] | None = None) -> int:
     from slamformer.checkpoint import CheckpointError
     from slamformer.slam import InputError
     from slamformer.slam.__main__ import load_model
+    if args.benchmark:
+        return benchmark_main(args)
+    if not args.dataset:
+        log.error("give --dataset DIR (a shard dataset) or --benchmark NAME --root DIR (a raw download)")
+        return EXIT_BAD_INPUT
     try:
         cfg = validate(load_config(EvalConfig, args.config, args.overrides))
         read_manifest(args.dataset)  # fail on a bad dataset before loading a large model
@@ -313,6 +334,34 @@ def main(argv: list[str] | None = None) -> int:
     log.info("%d/%d sequences scored: ATE %.4f m (a camera that never moves: %.4f m, ratio %s), chamfer %s -> %s",
              mean["sequences_scored"], mean["sequences"], mean["ate_rmse_m"], mean["static_ate_rmse_m"],
              ratio, f"{mean['chamfer_m']:.4f} m" if mean["chamfer_m"] is not None else "-", args.out)
+    return 0
+
+
+def benchmark_main(args) -> int:
+    """`--benchmark`: the paper's protocol on a raw download (training.paper_benchmarks)."""
+    from slamformer.checkpoint import CheckpointError
+    from slamformer.slam import InputError
+    from training.data.convert import ConvertError
+    from training.paper_benchmarks import run_benchmark
+
+    if not args.root:
+        log.error("--benchmark needs --root DIR (the %s download, as unpacked)", args.benchmark)
+        return EXIT_BAD_INPUT
+    try:
+        res = run_benchmark(args.benchmark, args.root, args.checkpoint, args.out, args.overrides, args.runs)
+    except (ConfigError, CheckpointError, InputError, ShardFormatError, ConvertError) as e:
+        log.error("%s", e)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        log.error("interrupted (a rerun reuses the converted data)")
+        return EXIT_INTERRUPTED
+    mean = res["mean"]
+    if not mean["sequences_scored"]:
+        log.error("no sequence could be scored (see %s/results.md)", args.out)
+        return EXIT_NO_RESULT
+    ratio = f"{mean['ate_ratio_to_paper']:.2f} x the paper's" if mean["ate_ratio_to_paper"] else "not over the paper's full list"
+    log.info("%s: %d/%d sequences scored, mean ATE %.4f m (paper %.3f m: %s) -> %s/results.md", args.benchmark,
+             mean["sequences_scored"], mean["sequences"], mean["ate_rmse_m"], mean["paper_ate_m"], ratio, args.out)
     return 0
 
 
