@@ -5,8 +5,9 @@
 
 or from Python: `convert_dataset("scannet", root, out, split="train")`.
 Each layout is one module (`arkitscenes`, `scannet`, `scannetpp`, `hypersim`, `blendedmvs`,
-`megadepth`, `mvs_synth`, `hm3d_authors`, `tum`, `folder`); `base` is the shared driver and
-documents the manifest fields. Must not import torch or the model.
+`megadepth`, `mvs_synth`, `hm3d_authors`, `tum`, `folder`, and the evaluation benchmarks
+`sevenscenes`, `replica`); `base` is the shared driver and documents the manifest fields.
+Must not import torch or the model.
 """
 from __future__ import annotations
 
@@ -27,6 +28,8 @@ CONVERTERS: dict[str, tuple[str, str]] = {
     "hm3d_authors": ("hm3d_authors", "HM3DAuthorsConverter"),
     "tum": ("tum", "TUMConverter"),
     "folder": ("folder", "FolderConverter"),
+    "sevenscenes": ("sevenscenes", "SevenScenesConverter"),
+    "replica": ("replica", "ReplicaConverter"),
 }
 
 

@@ -28,7 +28,9 @@ def build_parser(dataset: str | None) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m training.data.convert",
                                 description="Convert a real dataset's published layout into shards + manifest.json.")
     p.add_argument("--config", default=None, help="YAML with any of the settings below (flags win over it)")
-    p.add_argument("--dataset", choices=sorted(CONVERTERS), help="the layout (required, here or in --config)")
+    p.add_argument("--dataset", choices=sorted(CONVERTERS),
+                   help="the layout (required, here or in --config); `tum`, `sevenscenes` and `replica` are the "
+                        "evaluation benchmarks, `folder` and `tum` the generic fine-tuning layouts")
     p.add_argument("--root", help="the dataset's root folder (layout: see the converter module; required)")
     p.add_argument("--out", help="output dataset folder (manifest.json, shards/); one per split (required)")
     p.add_argument("--split", default="train", help="split to convert (default train)")

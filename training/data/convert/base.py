@@ -263,6 +263,18 @@ def intrinsics_from_array(a: np.ndarray) -> tuple[np.ndarray, tuple[int, int] | 
     raise ValueError(f"intrinsics of shape {a.shape} are none of 3x3, 4x4, [fx fy cx cy], [w h fx fy cx cy]")
 
 
+def intrinsics_option(text, default: tuple[float, float, float, float]) -> np.ndarray:
+    """K from an `--intrinsics "fx fy cx cy"` value (spaces or commas), or from `default`
+    when the option is not given. ConvertError (exit 2) when it is not four numbers."""
+    if not text:
+        return make_intrinsics(*default)
+    try:
+        fx, fy, cx, cy = (float(v) for v in str(text).replace(",", " ").split())
+    except ValueError:
+        raise ConvertError(f"--intrinsics '{text}': expected four numbers 'fx fy cx cy'") from None
+    return make_intrinsics(fx, fy, cx, cy)
+
+
 def camera_from_npz(path: Path) -> tuple[np.ndarray, np.ndarray, tuple[int, int] | None]:
     """(K, cam2world, K_size) from a per-frame camera npz: `intrinsics` plus `cam2world`, or
     `pose`, or `R_cam2world` and `t_cam2world` (all camera-to-world, OpenCV axes)."""
