@@ -1,6 +1,6 @@
 """`training.evaluate --benchmark`: a raw TUM RGB-D download (a fixture written in the layout
 with known poses) converted and scored with the paper's protocol, beside the paper's Table 1:
-ground truth read back equals the poses written, the ATE equals an independent Umeyama on the
+ground truth read back equals the poses written, the ATE equals `evo_ape tum GT EST -as` on the
 written TUM files, sequences missing from the download are listed and keep the mean's ratio to
 the paper undefined, and --runs repeats give a mean and a standard deviation."""
 from __future__ import annotations
@@ -13,23 +13,9 @@ import pytest
 from _model_helpers import active_tiny
 from slamformer.slam.outputs import read_tum
 from test_convert_generic import build_tum
+from test_eval_metrics import evo_number
 from training.evaluate import main
 from training.paper_benchmarks import BENCHMARKS, aggregate, results_markdown
-
-
-def umeyama_sim3_rmse(gt: np.ndarray, est: np.ndarray) -> float:
-    """Sim(3) Umeyama with scale (what `evo_ape ... -as` does), written out here."""
-    mu_g, mu_e = gt.mean(0), est.mean(0)
-    G, E = gt - mu_g, est - mu_e
-    U, D, Vt = np.linalg.svd(G.T @ E / len(gt))
-    S = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        S[2, 2] = -1
-    R = U @ S @ Vt
-    s = np.trace(np.diag(D) @ S) / (E ** 2).sum(1).mean()
-    t = mu_g - s * R @ mu_e
-    aligned = (s * (R @ est.T)).T + t
-    return float(np.sqrt(((aligned - gt) ** 2).sum(1).mean()))
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +49,8 @@ def test_the_paper_protocol_scores_what_the_download_holds(tum_run):
         ts_e, est = read_tum(out / f"run-{k}" / sid / "trajectory.txt")
         assert np.array_equal(ts_e, ts)
         run = json.loads((out / f"run-{k}" / "results.json").read_text())["sequences"][sid]
-        assert run["ate_rmse_m"] == pytest.approx(umeyama_sim3_rmse(gt[:, :3, 3], est[:, :3, 3]), rel=1e-6, abs=1e-9)
+        gt_file, est_file = out / f"run-{k}" / sid / "groundtruth.txt", out / f"run-{k}" / sid / "trajectory.txt"
+        assert run["ate_rmse_m"] == pytest.approx(evo_number("evo_ape", gt_file, est_file), rel=1e-6, abs=1e-9)
     # two runs on a CPU are identical: mean = each, standard deviation 0
     assert row["ate_rmse_m"] == pytest.approx(run["ate_rmse_m"], rel=1e-12) and row["ate_rmse_m_std"] == 0.0
     assert row["ate_all_frames_rmse_m"] is not None  # the second column: every input frame's pose
@@ -104,3 +91,44 @@ def test_bad_benchmark_inputs_are_one_line(tmp_path, capsys):
                  "--out", str(tmp_path / "o2"), "sequences=[nosuch]"]) == 2
     err = capsys.readouterr().err
     assert "nosuch" in err and "360" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("name", ["7scenes", "replica"])
+def test_7scenes_and_replica_from_their_raw_layouts(tmp_path, name):
+    """A download with two of the table's sequences (and, for 7-Scenes, a seq-02 that is not
+    converted): those two scored, beside the table, ground truth = the poses written; Replica's
+    reconstruction in cm beside Table 5."""
+    from slamformer.checkpoint import save_model
+    from test_convert_benchmarks import write_7scenes_seq, write_replica_scene
+
+    rng = np.random.default_rng(11)
+    raw = tmp_path / "raw"
+    written = {}
+    if name == "7scenes":
+        for scene in ("chess", "fire"):
+            written[f"7scenes-{scene}-seq-01"] = write_7scenes_seq(raw / scene / "seq-01", rng, 4, size=(32, 24))
+        write_7scenes_seq(raw / "chess" / "seq-02", rng, 4, size=(32, 24))
+    else:
+        for scene in ("room0", "office1"):
+            written[f"replica-{scene}"] = write_replica_scene(raw / scene, rng, 4, size=(60, 34))
+    ckpt = save_model(active_tiny(seed=2), tmp_path / "m.safetensors")
+    out = tmp_path / "out"
+    rc = main(["--benchmark", name, "--root", str(raw), "--checkpoint", str(ckpt), "--out", str(out), "--quiet",
+               "slam.image_width=42", "keyframes=all", "num_points=300", "gt_points_per_keyframe=300"])
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())
+    table = {"7scenes": ("chess", "fire"), "replica": ("room0", "office1")}[name]
+    assert list(res["sequences"]) == list(table)
+    manifest = json.loads((out / "data" / "manifest.json").read_text())
+    assert sorted(s["id"] for s in manifest["sequences"]) == sorted(written)  # seq-02 not converted
+    for short, sid in zip(table, written):
+        row = res["sequences"][short]
+        assert row["paper_ate_m"] == BENCHMARKS[name].ate[short] and row["ate_rmse_m"] is not None
+        _, gt = read_tum(out / "run-0" / sid / "groundtruth.txt")
+        want = np.stack([f["cam2world"] for f in written[sid]])
+        np.testing.assert_allclose(gt, want[: len(gt)], atol=1e-6)
+        assert row["accuracy_m"] is not None  # both report reconstruction
+    if name == "replica":
+        run = json.loads((out / "run-0" / "results.json").read_text())["sequences"]["replica-room0"]
+        assert res["sequences"]["room0"]["accuracy_m"] == pytest.approx(100 * run["accuracy_m"])  # cm
+        assert "2.40 / 1.86" in (out / "results.md").read_text()

@@ -82,14 +82,24 @@ def protocol_defaults(cfg, bench: Benchmark) -> None:
     cfg.frontend_only = bench.name == "tum"  # Table 6: the frontend-only ablation is on TUM
 
 
-def convert_raw(bench: Benchmark, root: Path, data: Path) -> dict:
+def convert_options(bench: Benchmark, wanted: list[str]) -> dict:
+    """Layout options that keep the conversion to what is evaluated: 7-Scenes holds 46
+    sequences (~40k frames), the paper's table one per scene (seq-01, ~7k)."""
+    if bench.name != "7scenes":
+        return {}
+    folders = {"seq-01"} if not wanted or any(n in bench.sequences for n in wanted) else set()
+    folders |= {n.rsplit("-", 2)[-2] + "-" + n.rsplit("-", 1)[-1] for n in wanted if n.startswith("7scenes-")}
+    return {"sequences": ",".join(sorted(folders))}
+
+
+def convert_raw(bench: Benchmark, root: Path, data: Path, wanted: list[str] | None = None) -> dict:
     """The raw download at `root` in our shard format at `data` (resumable: a rerun keeps it)."""
     from training.data.convert import ConvertError, convert_dataset
 
     if not root.is_dir():
         raise ConfigError(f"--root {root}: not a folder (the {bench.name} download, as unpacked)")
     try:
-        return convert_dataset(bench.converter, root, data)
+        return convert_dataset(bench.converter, root, data, **convert_options(bench, wanted or []))
     except ConvertError as exc:
         raise ConfigError(f"--root {root}: not a {bench.name} layout ({exc})") from None
 
@@ -216,7 +226,7 @@ def run_benchmark(name: str, root, checkpoint, out, overrides: list[str], runs: 
     save_config(cfg, out / "protocol.yaml")
     cfg = load_config(EvalConfig, out / "protocol.yaml", list(overrides))
     cfg = validate(cfg)
-    manifest = convert_raw(bench, root, out / "data")
+    manifest = convert_raw(bench, root, out / "data", cfg.sequences)
     chosen, missing = select(bench, manifest, cfg.sequences)
     if missing:
         log.warning("%s: not in %s, not scored: %s", name, root, ", ".join(missing))
