@@ -57,6 +57,7 @@ def test_the_paper_protocol_scores_what_the_download_holds(tum_run):
     md = (out / "results.md").read_text()
     assert "| xyz | " in md and "0.011" in md and "| **mean** |" in md and "Table 1" in md
     assert "Not in `--root`" in md and "desk2" in md
+    assert row["stage_fps"] and any(v and v > 0 for v in row["stage_fps"].values())  # FPS per stage
 
 
 def test_the_ratio_and_reconstruction_columns_follow_the_table():

@@ -155,7 +155,7 @@ def evaluate_sequence(model, dataset_dir: Path, entry: dict, cfg: EvalConfig, ou
     kf = result.frame_indices
     est, ref, stamps = result.cam2world, gt["pose"][kf], gt["timestamps"][kf]
     row = {"frames": result.stats["frames"], "keyframes": int(len(kf)), "backend_passes": result.stats["backend_passes"],
-           "fps": result.stats["fps"], "notes": []}
+           "fps": result.stats["fps"], "stage_fps": result.stats.get("stage_fps"), "notes": []}
     if out_dir is not None:
         seq_dir = out_dir / entry["id"]
         write_tum(seq_dir / "trajectory.txt", stamps, est)

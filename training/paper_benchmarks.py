@@ -10,7 +10,8 @@
    defaults: the runner's own keyframe test, the full KV cache (no pruning), 518 px wide, ATE
    after Sim(3) alignment with scale on the keyframes (`evo_ape tum GT EST -as`), plus the ATE
    of every input frame's pose as a second column, Acc / Comp / Chamfer where the paper reports
-   them (NICER-SLAM recipe; Replica in centimetres), FPS;
+   them (NICER-SLAM recipe; Replica in centimetres), FPS overall and per stage (input frames
+   over each stage's time: keyframe test, frontend, backend, heads);
 3. `--runs K` repeats the whole evaluation (runs differ on GPUs) and reports mean and standard
    deviation; `OUT/results.md` / `results.json` hold the paper's layout: one row per sequence
    and the mean, ours beside the paper's figure and the ratio. Each run's own files (TUM
@@ -141,6 +142,9 @@ def aggregate(bench: Benchmark, chosen: dict, missing: list[str], runs: list[dic
             row[key + "_std"] = None if std is None else std * factor
         row["ate_ratio_to_paper"] = (row["ate_rmse_m"] / row["paper_ate_m"]
                                      if row["ate_rmse_m"] is not None and row["paper_ate_m"] else None)
+        stages = sorted({k for r in runs for k in (r["sequences"][sid].get("stage_fps") or {})})
+        row["stage_fps"] = {k: _stats([(r["sequences"][sid].get("stage_fps") or {}).get(k) for r in runs])[0]
+                            for k in stages}
         paper_rec = bench.recon.get(name)
         row["paper_recon"] = list(paper_rec) if paper_rec else None
         row["notes"] = sorted({n for r in runs for n in r["sequences"][sid].get("notes", [])})
@@ -176,7 +180,7 @@ def results_markdown(res: dict) -> str:
         head.append("frontend-only ATE")
     if recon:
         head += [f"Acc ({unit})", f"Comp ({unit})", f"Chamfer ({unit})", "paper Acc / Comp" + (" / Chamfer" if unit == "m" else "")]
-    head += ["kf / frames", "FPS"]
+    head += ["kf / frames", "FPS", "FPS per stage"]
     lines = [f"# {res['benchmark']}: SLAM-Former evaluation beside the paper", "",
              f"ATE: {res['table']}; keyframes by the runner's own test, full KV cache, Sim(3) alignment with "
              f"scale (`evo_ape tum GT EST -as`); 'all frames': every input frame's pose, same alignment."
@@ -195,7 +199,9 @@ def results_markdown(res: dict) -> str:
             cells += [pm(r, "accuracy_m", f), pm(r, "completion_m", f), pm(r, "chamfer_m", f),
                       " / ".join(f.format(v) for v in paper) if paper else "-"]
         kf = f"{num(r.get('keyframes'), '{:.0f}')} / {num(r.get('frames'), '{:.0f}')}"
-        cells += [kf, pm(r, "fps", "{:.1f}")]
+        stages = r.get("stage_fps") or {}
+        cells += [kf, pm(r, "fps", "{:.1f}"),
+                  ", ".join(f"{k} {v:.1f}" for k, v in stages.items() if v is not None) or "-"]
         lines.append("| " + " | ".join(cells) + " |")
     if res["missing"]:
         lines += ["", f"Not in `--root` (not scored): {', '.join(res['missing'])}; the mean's ratio to the paper's "
