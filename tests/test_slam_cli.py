@@ -204,3 +204,23 @@ def test_video_with_one_frame(tmp_path, checkpoint, capsys):
     assert len(list(video_frames(path))) == 1
     rc, err = bad_run(capsys, checkpoint, path, tmp_path / "out")
     assert rc == 2 and "one.avi" in err and "at least 2" in err
+
+
+def test_the_confidence_filter_keeps_the_top_share_at_its_default():
+    """At the default 15 (the published PLY drops the lowest 15 %) the filter keeps the points
+    whose confidence is at or above the 15th percentile: 85 of 100 distinct values, the lowest
+    15 gone (at 50 a p <-> 100 - p mix-up cannot show), NaN points dropped."""
+    rng = np.random.default_rng(0)
+    conf = rng.permutation(np.arange(1.0, 101.0)).reshape(1, 10, 10)
+    points = rng.normal(size=(1, 10, 10, 3))
+    colors = rng.integers(0, 255, (1, 10, 10, 3), dtype=np.uint8)
+    kept, kept_colors = confident_points(points, conf, colors, 15.0)
+    threshold = np.percentile(np.arange(1.0, 101.0), 15)  # 15.85
+    want = conf.reshape(-1) >= threshold
+    assert want.sum() == 85 and len(kept) == 85
+    np.testing.assert_array_equal(kept, points.reshape(-1, 3)[want])
+    np.testing.assert_array_equal(kept_colors, colors.reshape(-1, 3)[want])
+    points[0, 0, 0] = np.nan  # a non-finite point never reaches the PLY
+    kept, _ = confident_points(points, conf, colors, 15.0)
+    rest = conf.reshape(-1)[1:]  # the percentile over the finite points only
+    assert np.isfinite(kept).all() and len(kept) == (rest >= np.percentile(rest, 15)).sum()

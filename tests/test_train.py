@@ -131,8 +131,10 @@ def test_a_run_writes_its_folder_and_its_weights_load_by_path(tmp_path, dataset)
 
 
 def test_kill_9_then_resume_gives_the_uninterrupted_weights(tmp_path, dataset):
-    """A run killed (SIGKILL) past its step-4 checkpoint and rerun ends bit-identical to an
-    uninterrupted run without validation."""
+    """A run killed (SIGKILL) past its step-3 checkpoint and rerun ends bit-identical to an
+    uninterrupted run without validation. Checkpoints every 3 steps of 4-step epochs: the
+    resume is mid-epoch (at 3 or 6), where the loader's position matters (at an epoch boundary
+    a wrong position would not show)."""
     steps = 8
     ref_cfg = write_config(tmp_path / "ref" / "cfg.yaml", dataset, validation=False, max_steps=steps)
     r = run(train_cmd(ref_cfg))
@@ -140,19 +142,21 @@ def test_kill_9_then_resume_gives_the_uninterrupted_weights(tmp_path, dataset):
     reference = weights(tmp_path / "ref" / "run" / "model.safetensors")
 
     # The interrupted run also validates every 3 steps: validation must not change training either.
-    cfg = write_config(tmp_path / "cut" / "cfg.yaml", dataset, max_steps=steps, eval_every=3)
+    cfg = write_config(tmp_path / "cut" / "cfg.yaml", dataset, max_steps=steps, eval_every=3, save_every=3)
     out = tmp_path / "cut" / "run"
     cmd = train_cmd(cfg)
     proc = subprocess.Popen(cmd, cwd=REPO, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 300
-    while not (out / "checkpoints" / "step-00000004" / "COMPLETE").is_file():
+    while not (out / "checkpoints" / "step-00000003" / "COMPLETE").is_file():
         assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
         assert time.time() < deadline
         time.sleep(0.05)
-    time.sleep(0.3)  # somewhere in steps 5-6, possibly while writing checkpoint 6
+    time.sleep(0.3)  # somewhere in steps 4-6, possibly while writing checkpoint 6
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert not (out / "model.safetensors").exists()
+    newest = max(p for p in (out / "checkpoints").glob("step-*") if (p / "COMPLETE").is_file())
+    assert json.loads((newest / "trainer_state.json").read_text())["micro_batches_in_epoch"] in (2, 3)  # mid-epoch
     # Leftovers that must never be taken for a checkpoint: a folder being written, one without its marker.
     (out / "checkpoints" / ".tmp-step-00000007").mkdir(exist_ok=True)
     (out / "checkpoints" / "step-00000099").mkdir()
