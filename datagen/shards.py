@@ -239,7 +239,7 @@ def _decode_depth(ext: str, data: bytes, strict: bool) -> np.ndarray:
     return depth
 
 
-def _camera(info: dict) -> tuple[np.ndarray, np.ndarray]:
+def check_camera(info: dict) -> tuple[np.ndarray, np.ndarray]:
     """(K float64 3x3, cam2world float64 4x4) of a decoded json member, checked: a NaN in a
     pose or intrinsics made the whole batch's scale NaN and its targets zero, trained on
     silently, so such a frame does not decode (a bad frame, skipped and counted, or an error)."""
@@ -285,7 +285,7 @@ def decode_sample(sample: dict[str, Any], strict: bool = False) -> DecodedFrame:
         if "json" not in sample:
             raise ShardFormatError("no json member")
         info = json.loads(sample["json"])
-        K, T = _camera(info)
+        K, T = check_camera(info)
         if depth.shape != rgb.shape[:2]:
             raise ShardFormatError(f"inconsistent shapes rgb {rgb.shape} depth {depth.shape}")
     except ShardFormatError as exc:
@@ -317,7 +317,7 @@ def decode_wds_member(key: str, data: bytes) -> Any:
         info = json.loads(data)
         if not isinstance(info, dict):
             raise ShardFormatError("json member is not an object")
-        info["K"], info["cam2world"] = _camera(info)
+        info["K"], info["cam2world"] = check_camera(info)
         return info
     return None
 

@@ -22,7 +22,7 @@ import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from datagen.shards import ShardFormatError, sample_key
+from datagen.shards import ShardFormatError, check_camera, sample_key
 
 from .config import DataConfig, check_data_config
 from .reader import ShardReader, index_source, index_tar, shard_index
@@ -78,11 +78,10 @@ def _frame_problem(members, frame: int) -> str | None:
 
 
 def _camera_problems(shard: str, sequence_id: str, members) -> list[tuple[int, str]]:
-    """(frame, problem) for every frame whose json `K` / `cam2world` is missing or not finite:
-    such a frame's NaN would make its sample's scale NaN and zero every target of the batch."""
+    """(frame, problem) for every frame whose json member the reader would refuse for its camera
+    (`datagen.shards.check_camera`: non-finite or malformed K / cam2world), read without the
+    images: such a frame's NaN would make its sample's scale NaN and zero the batch's targets."""
     import json
-
-    import numpy as np
 
     j = members.exts.index("json")
     found = []
@@ -90,11 +89,9 @@ def _camera_problems(shard: str, sequence_id: str, members) -> list[tuple[int, s
         for i, (offset, size) in enumerate(members.offsets[:, j].tolist()):
             fh.seek(offset)
             try:
-                info = json.loads(fh.read(size))
-                for name in ("K", "cam2world"):
-                    if not np.isfinite(np.asarray(info[name], dtype=np.float64)).all():
-                        found.append((i, f"non-finite {name} in its json member"))
-                        break
+                check_camera(json.loads(fh.read(size)))
+            except ShardFormatError as exc:
+                found.append((i, str(exc)))
             except (ValueError, KeyError, TypeError) as exc:
                 found.append((i, f"json member without a numeric K and cam2world ({exc})"))
     return found
