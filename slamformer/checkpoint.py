@@ -236,6 +236,13 @@ def config_from_metadata(meta: dict[str, str], path) -> "SLAMFormerConfig | None
         raise CheckpointError(f"{path}: unreadable model config in the file's metadata ({e})") from e
 
 
+def non_finite_tensors(tensors) -> list[str]:
+    """Names of the floating-point tensors holding a NaN or inf, of a state dict or of
+    `named_parameters()` (the loaders' and the trainer's check before trusting weights)."""
+    items = tensors.items() if isinstance(tensors, dict) else tensors
+    return [k for k, v in items if v.is_floating_point() and not torch.isfinite(v).all()]
+
+
 def check_written_safetensors(path: str | Path) -> None:
     """OSError unless `path` is as long as its header says: a last check that what was written
     (by `safetensors.save_file`, or copied) is whole before it is hashed or renamed into place."""
@@ -305,7 +312,7 @@ def load_pretrained(path: str | Path, model: nn.Module | None = None, size: str 
     report = LoadReport(path=str(path))
     raw, report.container = read_state_dict(path)
     state_dict = checkpoint_filter_fn(raw, model, report)
-    non_finite = [k for k, v in state_dict.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    non_finite = non_finite_tensors(state_dict)
     if non_finite:
         raise CheckpointError(f"{path}: NaN or inf in {len(non_finite)} tensor(s) ({', '.join(non_finite[:4])}"
                               f"{', ...' if len(non_finite) > 4 else ''}): the file is damaged or its run diverged; "

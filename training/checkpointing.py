@@ -23,7 +23,6 @@ process to write its own part; `training.train` refuses one until that is writte
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import random
 from pathlib import Path
@@ -32,7 +31,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from slamformer.checkpoint import check_written_safetensors
+from datagen.manifest import file_digest
+from slamformer.checkpoint import check_written_safetensors, non_finite_tensors
 from slamformer.core.io import atomic_write_json
 
 FORMAT = "slamformer-train-checkpoint/1"
@@ -46,14 +46,6 @@ SCALER_JSON = "scaler.json"
 
 class CheckpointUnusable(RuntimeError):
     """A checkpoint folder that must not be resumed from (the message names the file and why)."""
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _save(tensors: dict[str, torch.Tensor], path: Path) -> None:
@@ -167,7 +159,7 @@ def _write_files(folder: Path, *, rank: int, main_process: bool, module: torch.n
 
 def write_marker(folder: Path, step: int, epoch: int) -> None:
     """The marker, last: the hash of every file in the folder (all processes' files written)."""
-    files = {p.name: sha256_file(p) for p in sorted(folder.iterdir()) if p.is_file() and p.name != MARKER}
+    files = {p.name: file_digest(p)[1] for p in sorted(folder.iterdir()) if p.is_file() and p.name != MARKER}
     atomic_write_json(folder / MARKER, {"format": FORMAT, "step": step, "epoch": epoch, "files": files})
 
 
@@ -192,7 +184,7 @@ def verify(folder: Path, rank: int) -> dict:
         path = folder / name
         if not path.is_file():
             raise CheckpointUnusable(f"{path}: missing")
-        if sha256_file(path) != digest:
+        if file_digest(path)[1] != digest:
             raise CheckpointUnusable(f"{path}: its sha256 differs from the one recorded when it was written (damaged)")
     return marker
 
@@ -202,7 +194,7 @@ def read_files(folder: Path, *, rank: int, module: torch.nn.Module, optimizer, s
     trainer state. Raises `CheckpointUnusable` when something in it does not fit the run."""
     try:
         weights = load_file(str(folder / MODEL_FILE))
-        bad = [k for k, v in weights.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+        bad = non_finite_tensors(weights)
         if bad:
             raise CheckpointUnusable(f"{folder / MODEL_FILE}: non-finite values in {', '.join(bad[:3])}")
         missing, unexpected = module.load_state_dict(weights, strict=False)

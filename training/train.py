@@ -270,7 +270,7 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     from accelerate import Accelerator
     from accelerate.utils import DistributedDataParallelKwargs, set_seed
 
-    from slamformer.checkpoint import save_model
+    from slamformer.checkpoint import non_finite_tensors, save_model
     from training.curves import write_loss_curve
     from training.data import build_train_loader, check_sources, index_sources
     from training.losses import three_mode_loss
@@ -502,7 +502,7 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     if val_loader is not None:
         last_val = run_validation()
     # Never "done" with weights that are not numbers: nothing is written as the run's result.
-    non_finite = [n for n, p in model.named_parameters() if not torch.isfinite(p).all()]
+    non_finite = non_finite_tensors(model.named_parameters())
     if non_finite:
         raise TrainingError(f"the weights after step {state.step} hold NaN or inf ({', '.join(non_finite[:3])}); "
                             f"out/model.safetensors not written. The last checkpoint is step {last_saved}")
