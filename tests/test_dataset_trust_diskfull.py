@@ -8,24 +8,18 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
+from _mounts import small_tmpfs
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def test_generate_on_a_full_disk_says_so_in_one_line_per_sequence(tmp_path):
-    small = tmp_path / "small"
-    small.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=300k", "tmpfs", str(small)], capture_output=True).returncode:
-        pytest.skip("cannot mount a small tmpfs here (needs root)")
-    try:
+    with small_tmpfs(tmp_path / "small", "300k") as small:
         r = subprocess.run([sys.executable, "-m", "datagen", "generate", "--config", "configs/datagen/procedural.yaml",
                             f"out={small / 'ds'}", "scenes.count=1", "scenes.presets=[apartment]",
                             "trajectories_per_scene=1", "render.width=64", "render.height=48",
                             f"scenes.cache_dir={tmp_path / 'cache'}", "--quiet"],
                            cwd=REPO, capture_output=True, text=True, timeout=600)
-    finally:
-        subprocess.run(["umount", str(small)], check=True)
     assert r.returncode == 1, r.stderr[-3000:]
     assert "Traceback" not in r.stderr, r.stderr[-3000:]
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]

@@ -187,20 +187,14 @@ def test_a_non_finite_camera_input_gives_nan_poses_not_an_svd_error():
 
 def test_a_full_disk_while_saving_is_an_os_error_naming_the_folder(tmp_path):
     """A real full file system: a 64 KiB tmpfs (mounting needs root; skipped elsewhere)."""
-    import subprocess
+    from _mounts import small_tmpfs
 
-    small = tmp_path / "small"
-    small.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(small)], capture_output=True).returncode:
-        pytest.skip("cannot mount a small tmpfs here (needs root)")
-    try:
+    with small_tmpfs(tmp_path / "small", "64k") as small:
         net = torch.nn.Linear(200, 200)  # 160 KB of weights
         opt = torch.optim.AdamW(net.parameters())
         with pytest.raises(OSError, match=rf"{small / 'ckpt'}: the checkpoint could not be written.*No space left"):
             checkpointing.write_files(small / "ckpt", rank=0, main_process=True, module=net, optimizer=opt,
                                       trainer_state={})
-    finally:
-        subprocess.run(["umount", str(small)], check=True)
 
 
 def test_a_bad_frame_in_a_loader_worker_is_one_line(tmp_path, dataset):  # noqa: F811
