@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from slamformer.core.geometry import make_intrinsics, make_pose, quat_xyzw_to_matrix
+from slamformer.core.geometry import make_pose, quat_xyzw_to_matrix
 
 from .base import (MISSING_FILE, MISSING_POSE, BadScene, Converter, ConvertError, FrameRef, SequenceData,
-                   SequenceSpec, read_text_lines, subdirs)
+                   SequenceSpec, intrinsics_option, read_text_lines, subdirs)
 
 TUM_INTRINSICS = {
     "freiburg1": (517.3, 516.5, 318.6, 255.3),
@@ -85,18 +85,10 @@ class TUMConverter(Converter):
         parser.add_argument("--depth-scale", type=float, default=TUM_DEPTH_SCALE, help="depth PNG units per metre")
 
     def _intrinsics(self, seq_name: str) -> np.ndarray | None:
-        text = self.options.get("intrinsics")
-        if text:
-            try:
-                fx, fy, cx, cy = (float(v) for v in str(text).replace(",", " ").split())
-            except ValueError:
-                raise ConvertError(f"--intrinsics '{text}': expected four numbers 'fx fy cx cy'") from None
-        else:
-            vals = default_intrinsics(seq_name)
-            if vals is None:
-                return None
-            fx, fy, cx, cy = vals
-        return make_intrinsics(fx, fy, cx, cy)
+        default = default_intrinsics(seq_name)
+        if default is None and not self.options.get("intrinsics"):
+            return None
+        return intrinsics_option(self.options.get("intrinsics"), default)
 
     def list_sequences(self):
         if (self.root / "rgb.txt").is_file():
