@@ -291,10 +291,13 @@ def write_safetensors(path: str | Path, tensors: dict[str, torch.Tensor], metada
     return path
 
 
-def save_model(model: nn.Module, path: str | Path) -> Path:
+def save_model(model: nn.Module, path: str | Path, state_dict: dict[str, torch.Tensor] | None = None) -> Path:
     """Write a model's weights as safetensors (atomically, reproducibly) with its config in the
-    metadata, so `load_pretrained(path)` rebuilds it with no other argument, whatever its size."""
-    return write_safetensors(path, model.state_dict(), metadata=config_metadata(model.config))
+    metadata, so `load_pretrained(path)` rebuilds it with no other argument, whatever its size.
+    `state_dict`: the weights to write instead of `model.state_dict()` (e.g. gathered whole from
+    a sharded model's parts)."""
+    return write_safetensors(path, model.state_dict() if state_dict is None else state_dict,
+                             metadata=config_metadata(model.config))
 
 
 def load_pretrained(path: str | Path, model: nn.Module | None = None, size: str | None = None,

@@ -18,8 +18,14 @@ skipped (the caller logs the file and takes the previous one). This replaces
 custom objects are read back with `weights_only=False`.
 
 Under DDP every process holds the same model and optimizer: process 0 writes them, every
-process writes its own RNG files, process 0 hashes the folder. (A sharded strategy needs each
-process to write its own part; `training.train` refuses one until that is written.)
+process writes its own RNG files, process 0 hashes the folder. Under FSDP each process holds a
+part of them and writes it itself, so nothing is gathered on one process:
+
+    model-<rank>.safetensors, optimizer-<rank>.safetensors, optimizer-<rank>.json
+
+(`training.sharding`: the local parts of the DTensors, exactly as the process holds them).
+The marker records the strategy and the process count; a checkpoint is resumed only by the
+same strategy (and, sharded, the same count), else the run stops saying what to do.
 """
 from __future__ import annotations
 
@@ -46,6 +52,18 @@ SCALER_JSON = "scaler.json"
 
 class CheckpointUnusable(RuntimeError):
     """A checkpoint folder that must not be resumed from (the message names the file and why)."""
+
+
+class WrongStrategy(RuntimeError):
+    """A whole checkpoint written under another strategy / process count than this run's
+    (every checkpoint of the run folder is: resuming stops instead of trying older ones)."""
+
+
+def model_files(strategy: str, rank: int) -> tuple[str, str, str]:
+    """(model, optimizer tensors, optimizer JSON) file names of one process's part."""
+    if strategy == "fsdp":
+        return f"model-{rank}.safetensors", f"optimizer-{rank}.safetensors", f"optimizer-{rank}.json"
+    return MODEL_FILE, OPTIMIZER_TENSORS, OPTIMIZER_JSON
 
 
 def _save(tensors: dict[str, torch.Tensor], path: Path) -> None:
@@ -122,7 +140,7 @@ def rng_files(rank: int) -> tuple[str, str]:
 
 # ---------------------------------------------------------------- write
 def write_files(folder: Path, *, rank: int, main_process: bool, module: torch.nn.Module, optimizer,
-                trainer_state: dict, scaler=None) -> None:
+                trainer_state: dict, scaler=None, strategy: str = "ddp") -> None:
     """This process's files of a checkpoint into `folder` (the caller renames the folder when
     every process is done and `write_marker` has run). A failed write (a full disk) is an
     OSError naming the folder; the previous checkpoints are untouched."""
@@ -130,7 +148,7 @@ def write_files(folder: Path, *, rank: int, main_process: bool, module: torch.nn
 
     try:
         _write_files(folder, rank=rank, main_process=main_process, module=module, optimizer=optimizer,
-                     trainer_state=trainer_state, scaler=scaler)
+                     trainer_state=trainer_state, scaler=scaler, strategy=strategy)
     except SafetensorError as exc:  # the library's own type for an IO error underneath
         raise OSError(f"{folder}: the checkpoint could not be written ({exc}); the previous complete "
                       "checkpoints are untouched") from None
@@ -140,33 +158,68 @@ def write_files(folder: Path, *, rank: int, main_process: bool, module: torch.nn
 
 
 def _write_files(folder: Path, *, rank: int, main_process: bool, module: torch.nn.Module, optimizer,
-                 trainer_state: dict, scaler=None) -> None:
+                 trainer_state: dict, scaler=None, strategy: str = "ddp") -> None:
+    from training.sharding import local
+
     folder.mkdir(parents=True, exist_ok=True)
     rng_tensors, rng_plain = rng_state()
     rng_st, rng_js = rng_files(rank)
     _save(rng_tensors, folder / rng_st)
     atomic_write_json(folder / rng_js, rng_plain)
+    if strategy == "fsdp" or main_process:  # sharded: every process its part; else process 0 the whole
+        model_st, opt_st, opt_js = model_files(strategy, rank)
+        _save(_tensors({k: local(v) for k, v in module.state_dict().items()}), folder / model_st)
+        opt_state = optimizer.state_dict()
+        opt_state = {**opt_state, "state": {pid: {k: local(v) if torch.is_tensor(v) else v for k, v in entry.items()}
+                                            for pid, entry in opt_state["state"].items()}}
+        opt_tensors, opt_rest = split_optimizer_state(opt_state)
+        _save(opt_tensors, folder / opt_st)
+        atomic_write_json(folder / opt_js, opt_rest)
     if not main_process:
         return
-    _save(_tensors(module.state_dict()), folder / MODEL_FILE)
-    opt_tensors, opt_rest = split_optimizer_state(optimizer.state_dict())
-    _save(opt_tensors, folder / OPTIMIZER_TENSORS)
-    atomic_write_json(folder / OPTIMIZER_JSON, opt_rest)
     atomic_write_json(folder / TRAINER_STATE, trainer_state)
     if scaler is not None:
         atomic_write_json(folder / SCALER_JSON, scaler.state_dict())
 
 
-def write_marker(folder: Path, step: int, epoch: int) -> None:
+def write_marker(folder: Path, step: int, epoch: int, strategy: str = "ddp", processes: int = 1) -> None:
     """The marker, last: the hash of every file in the folder (all processes' files written)."""
     files = {p.name: file_digest(p)[1] for p in sorted(folder.iterdir()) if p.is_file() and p.name != MARKER}
-    atomic_write_json(folder / MARKER, {"format": FORMAT, "step": step, "epoch": epoch, "files": files})
+    atomic_write_json(folder / MARKER, {"format": FORMAT, "step": step, "epoch": epoch, "strategy": strategy,
+                                        "processes": processes, "files": files})
+
+
+STRATEGY_CONFIGS = {"ddp": "a DDP or one-process accelerate config (e.g. configs/accelerate/cpu_2proc.yaml, "
+                           "8gpu_bf16.yaml)",
+                    "fsdp": "an FSDP accelerate config (distributed_type: FSDP, e.g. configs/accelerate/"
+                            "fsdp_cpu_2proc.yaml, fsdp_8gpu_bf16.yaml)"}
+
+
+def check_strategy(folder: Path, marker: dict, strategy: str, processes: int) -> None:
+    """`WrongStrategy` when the checkpoint was written under another strategy (or, sharded,
+    another process count) than this run's, saying how to resume it."""
+    saved = marker.get("strategy", "ddp")
+    saved_processes = marker.get("processes", 1)
+    if saved not in ("ddp", "fsdp") or not isinstance(saved_processes, int) or saved_processes < 1:
+        raise CheckpointUnusable(f"{folder / MARKER}: unknown strategy {saved!r} / process count {saved_processes!r}")
+    if saved != strategy:
+        what = {"ddp": "a DDP run (the whole model and optimizer in one file)",
+                "fsdp": f"an FSDP run over {saved_processes} processes (each process's part in its own files)"}[saved]
+        this_run = "FSDP" if strategy == "fsdp" else ("DDP" if processes > 1 else "one process, unsharded")
+        raise WrongStrategy(f"{folder}: written by {what}, and this run is {this_run}. Resume it with "
+                            f"{STRATEGY_CONFIGS[saved]}{f' of {saved_processes} processes' if saved == 'fsdp' else ''}, "
+                            "or give this run another `out`")
+    if strategy == "fsdp" and saved_processes != processes:
+        raise WrongStrategy(f"{folder}: written by an FSDP run over {saved_processes} processes, and this run has "
+                            f"{processes}: the parts are laid out per process. Resume it with {saved_processes} "
+                            "processes (accelerate launch --num_processes), or give this run another `out`")
 
 
 # ---------------------------------------------------------------- verify, read
-def verify(folder: Path, rank: int) -> dict:
+def verify(folder: Path, rank: int, strategy: str = "ddp", processes: int = 1) -> dict:
     """The folder's marker when every file it lists matches its hash and the files this process
-    needs are listed; else `CheckpointUnusable` naming the file and the problem."""
+    needs are listed; else `CheckpointUnusable` naming the file and the problem (or
+    `WrongStrategy`: `check_strategy`)."""
     try:
         marker = json.loads((folder / MARKER).read_text())
     except (OSError, ValueError) as exc:
@@ -176,7 +229,8 @@ def verify(folder: Path, rank: int) -> dict:
         what = (f"an older accelerate save_state checkpoint ({', '.join(sorted(legacy))}: pickle, not read)"
                 if legacy else f"not a {FORMAT} marker")
         raise CheckpointUnusable(f"{folder}: {what}")
-    needed = [MODEL_FILE, OPTIMIZER_TENSORS, OPTIMIZER_JSON, TRAINER_STATE, *rng_files(rank)]
+    check_strategy(folder, marker, strategy, processes)
+    needed = [*model_files(strategy, rank), TRAINER_STATE, *rng_files(rank)]
     for name in needed:
         if name not in marker["files"]:
             raise CheckpointUnusable(f"{folder / name}: not recorded in its {MARKER} (missing from the checkpoint)")
@@ -189,20 +243,28 @@ def verify(folder: Path, rank: int) -> dict:
     return marker
 
 
-def read_files(folder: Path, *, rank: int, module: torch.nn.Module, optimizer, scaler=None) -> dict:
+def read_files(folder: Path, *, rank: int, module: torch.nn.Module, optimizer, scaler=None,
+               strategy: str = "ddp") -> dict:
     """Load a verified checkpoint into `module`, `optimizer`, the RNGs (and `scaler`); returns the
     trainer state. Raises `CheckpointUnusable` when something in it does not fit the run."""
+    from training.sharding import load_local_shards, optimizer_to_param_layout
+
+    model_st, opt_st, opt_js = model_files(strategy, rank)
     try:
-        weights = load_file(str(folder / MODEL_FILE))
+        weights = load_file(str(folder / model_st))
         bad = non_finite_tensors(weights)
         if bad:
-            raise CheckpointUnusable(f"{folder / MODEL_FILE}: non-finite values in {', '.join(bad[:3])}")
-        missing, unexpected = module.load_state_dict(weights, strict=False)
+            raise CheckpointUnusable(f"{folder / model_st}: non-finite values in {', '.join(bad[:3])}")
+        if strategy == "fsdp":
+            missing, unexpected = load_local_shards(module, weights)
+        else:
+            missing, unexpected = module.load_state_dict(weights, strict=False)
         if missing or unexpected:
-            raise CheckpointUnusable(f"{folder / MODEL_FILE}: does not match the model (missing {list(missing)[:3]}, "
-                                     f"unexpected {list(unexpected)[:3]})")
-        opt_rest = json.loads((folder / OPTIMIZER_JSON).read_text())
-        optimizer.load_state_dict(join_optimizer_state(load_file(str(folder / OPTIMIZER_TENSORS)), opt_rest))
+            raise CheckpointUnusable(f"{folder / model_st}: does not match the model (missing {list(missing)[:3]}, "
+                                     f"unexpected or mis-shaped {list(unexpected)[:3]})")
+        opt_rest = json.loads((folder / opt_js).read_text())
+        optimizer.load_state_dict(join_optimizer_state(load_file(str(folder / opt_st)), opt_rest))
+        optimizer_to_param_layout(optimizer)
         rng_st, rng_js = rng_files(rank)
         set_rng_state(load_file(str(folder / rng_st)), json.loads((folder / rng_js).read_text()))
         if scaler is not None and (folder / SCALER_JSON).is_file():

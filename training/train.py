@@ -11,7 +11,10 @@ fractional epoch), the step (`ThreeModeStep` + `three_mode_loss` under
 `accelerator.accumulate`; a non-finite loss or gradient skips the update on every rank), eval
 (`training.validation`), checkpoint (`training.checkpointing`: safetensors + JSON, no pickle,
 every file hashed, into a temporary folder renamed when complete; resume takes the newest one
-that verifies; the final weights as `out/model.safetensors`).
+that verifies; the final weights as `out/model.safetensors`). The strategy (DDP or FSDP) is the
+accelerate config's: `accelerator.prepare` shards the model under FSDP, and only saving and
+loading differ (`training.sharding`: each process writes its part, the final weights are
+gathered whole).
 
 Run folder `out/`: `config.yaml`, `metrics.jsonl` (one JSON line per logged step, `kind`
 train or val), `tensorboard/`, `checkpoints/step-NNNNNNNN/` (`training.checkpointing`'s files),
@@ -123,6 +126,7 @@ def save_checkpoint(accelerator, out: Path, state: TrainState, keep_last: int, m
     hashes in the marker, rename to `step-N` (a rename is atomic: a folder under the final name
     is always whole); prune old ones."""
     from training import checkpointing
+    from training.sharding import strategy
 
     root = out / CHECKPOINT_DIR
     final = root / f"step-{state.step:08d}"
@@ -133,10 +137,10 @@ def save_checkpoint(accelerator, out: Path, state: TrainState, keep_last: int, m
     accelerator.wait_for_everyone()
     checkpointing.write_files(tmp, rank=accelerator.process_index, main_process=accelerator.is_main_process,
                               module=module, optimizer=optimizer, trainer_state=state.state_dict(),
-                              scaler=accelerator.scaler)
+                              scaler=accelerator.scaler, strategy=strategy(accelerator))
     accelerator.wait_for_everyone()
     if accelerator.is_main_process:
-        checkpointing.write_marker(tmp, state.step, state.epoch)
+        checkpointing.write_marker(tmp, state.step, state.epoch, strategy(accelerator), accelerator.num_processes)
         if final.exists():  # a complete one of the same step (a rerun after a crash past it)
             shutil.rmtree(final)
         os.replace(tmp, final)
@@ -152,18 +156,23 @@ def resume(out: Path, checkpoints: list[tuple[int, Path]], accelerator, module, 
     """Load the newest complete checkpoint whose files verify (`training.checkpointing`) into
     `module`, `optimizer`, the RNGs and `state`; a damaged one is skipped with a warning naming
     its file. The decision is collective: a folder that fails on any process is skipped on all.
-    Returns the folder, None when there is no checkpoint; `TrainingError` when none verifies."""
+    Returns the folder, None when there is no checkpoint; `TrainingError` when none verifies;
+    `ConfigError` when the checkpoints were written under another strategy (DDP / FSDP)."""
     import torch
 
     from training import checkpointing
+    from training.sharding import strategy
 
     problems = []
     for _, folder in reversed(checkpoints):
         problem = None
         try:
-            checkpointing.verify(folder, accelerator.process_index)
+            checkpointing.verify(folder, accelerator.process_index, strategy(accelerator), accelerator.num_processes)
             loaded = checkpointing.read_files(folder, rank=accelerator.process_index, module=module,
-                                              optimizer=optimizer, scaler=accelerator.scaler)
+                                              optimizer=optimizer, scaler=accelerator.scaler,
+                                              strategy=strategy(accelerator))
+        except checkpointing.WrongStrategy as exc:  # the same verdict on every process: no collective needed
+            raise ConfigError(str(exc)) from None
         except checkpointing.CheckpointUnusable as exc:
             problem = str(exc)
         ok = accelerator.reduce(torch.tensor([0.0 if problem else 1.0], device=accelerator.device), reduction="sum")
@@ -256,11 +265,33 @@ def new_log_window() -> dict:
             "updates": 0, "bad_frames": 0}
 
 
-def save_grads(path: Path, model) -> None:
+def save_grads(path: Path, model, main_process: bool) -> None:
+    """The gradients whole (gathered from the parts under FSDP: every process calls this)."""
     from safetensors.torch import save_file
 
-    grads = {n: p.grad.detach().float().contiguous().cpu() for n, p in model.named_parameters() if p.grad is not None}
-    save_file(grads, str(path))
+    from training.sharding import full_tensor
+
+    grads = {n: full_tensor(p.grad.detach()).float().contiguous().cpu()
+             for n, p in model.named_parameters() if p.grad is not None}
+    if main_process:
+        save_file(grads, str(path))
+
+
+def whole_model(accelerator, step_module, model):
+    """The trained network whole on the main process, None on the others: `model` itself
+    unless it is sharded, else a copy built from its gathered parts (every process calls this)."""
+    from training.sharding import consolidated_state_dict, strategy
+
+    if strategy(accelerator) == "ddp":
+        return model if accelerator.is_main_process else None
+    state = consolidated_state_dict(accelerator, accelerator.unwrap_model(step_module))
+    if not accelerator.is_main_process:
+        return None
+    from slamformer.model import SLAMFormer
+
+    copy = SLAMFormer(model.config)
+    copy.load_state_dict({k.removeprefix("model."): v for k, v in state.items()})
+    return copy.to(accelerator.device).train(model.training)
 
 
 # ---------------------------------------------------------------- the run
@@ -274,6 +305,7 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     from training.curves import write_loss_curve
     from training.data import build_train_loader, check_sources, index_sources
     from training.losses import three_mode_loss
+    from training.sharding import check_fsdp_plugin, consolidated_state_dict, enable_fsdp_on_cpu, strategy
     from training.step import ThreeModeStep, learning_rate, param_groups
     from training.validation import build_val_loader, slam_validation, val_data_config, validate
 
@@ -312,12 +344,14 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
         project_dir=str(out),
         kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=cfg.find_unused_parameters)],
     )
+    enable_fsdp_on_cpu(accelerator)
+    check_fsdp_plugin(accelerator, cfg.model.grad_checkpointing)
     main_process = accelerator.is_main_process
     rank, world = accelerator.process_index, accelerator.num_processes
     if main_process:
         save_config(cfg, saved_config)
-    log.info("run %s: %d process(es) on %s, mixed precision %s", out, world, accelerator.device,
-             accelerator.mixed_precision)
+    log.info("run %s: %d process(es) on %s, %s, mixed precision %s", out, world, accelerator.device,
+             strategy(accelerator).upper(), accelerator.mixed_precision)
 
     # ------------------------------------------------------------ data
     # Up front (manifests, tar indexes, one decode per folder), not hours in when a bad frame is drawn.
@@ -377,7 +411,7 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
         t0 = time.perf_counter()
         result = validate(accelerator.unwrap_model(step_module), val_loader, cfg, accelerator)
         if cfg.val.slam_sequences:
-            result.update(slam_validation(accelerator.unwrap_model(step_module).model, cfg, accelerator))
+            result.update(slam_validation(whole_model(accelerator, step_module, model), cfg, accelerator))
         record = {"kind": "val", "step": state.step, "epoch": state.step / steps_per_epoch, **result,
                   "time_s": time.perf_counter() - t0}
         metrics.write(record)
@@ -438,8 +472,8 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
             if not accelerator.sync_gradients:
                 raise TrainingError("internal: the optimizer step fell off a gradient-accumulation boundary")
             if update_ok:
-                if cfg.fault.save_first_step_grads and state.step == 0 and main_process:
-                    save_grads(out / "first_step_grads.safetensors", model)
+                if cfg.fault.save_first_step_grads and state.step == 0:
+                    save_grads(out / "first_step_grads.safetensors", model, main_process)
                 grad_norm = accelerator.clip_grad_norm_(trainable, cfg.optim.clip_grad or float("inf"))
                 if torch.isfinite(grad_norm):
                     optimizer.step()
@@ -502,8 +536,12 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     if val_loader is not None:
         last_val = run_validation()
     # Never "done" with weights that are not numbers: nothing is written as the run's result.
-    non_finite = non_finite_tensors(model.named_parameters())
-    if non_finite:
+    # The weights whole on the main process (gathered from the parts under FSDP), checked there.
+    whole = consolidated_state_dict(accelerator, accelerator.unwrap_model(step_module))
+    final_state = {k.removeprefix("model."): v for k, v in whole.items()}
+    non_finite = non_finite_tensors(final_state) if main_process else []
+    if int(accelerator.reduce(torch.tensor([float(len(non_finite))], device=accelerator.device), reduction="sum")):
+        non_finite = non_finite or ["(found on the main process)"]
         raise TrainingError(f"the weights after step {state.step} hold NaN or inf ({', '.join(non_finite[:3])}); "
                             f"out/model.safetensors not written. The last checkpoint is step {last_saved}")
     checked = ("val/total", "val/full/loss", "val/full/abs_rel")  # the others may be undefined (no translation)
@@ -512,7 +550,7 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
         raise TrainingError(f"the final validation is not finite ({', '.join(bad)}): the weights do not give "
                             f"numbers on held-out data; out/model.safetensors not written")
     if main_process:
-        save_model(accelerator.unwrap_model(step_module).model, out / "model.safetensors")
+        save_model(model, out / "model.safetensors", state_dict=final_state)
         write_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
     from training.curves import read_metrics
 
