@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= outputs/demo
 
-.PHONY: setup demo test test-habitat clean-venv
+.PHONY: setup demo test test-habitat test-slurm clean-venv
 
 setup: $(STAMP)
 
@@ -37,6 +37,16 @@ HABITAT_TESTS := tests/test_sim_*.py tests/test_scenes_hm3d.py
 test-habitat:
 	@$(HABITAT_ENV) $(HABITAT_PY) -c "import habitat_sim" || { echo "make test-habitat: habitat_sim does not import in $(HABITAT_PY)" >&2; exit 1; }
 	$(HABITAT_ENV) OPENBLAS_NUM_THREADS=1 $(HABITAT_PY) -m pytest -q -k "habitat or conformance" $(HABITAT_TESTS)
+
+# The SLURM scripts (scripts/slurm/) on a real single-node SLURM cluster started on this machine:
+# installs slurm-wlm and munge with apt-get when absent (needs root), starts munged, slurmctld and
+# slurmd of its own, submits the generation array + merge and the training job (requeued once,
+# resumed), checks the results and stops the daemons it started. A few minutes; CI does not run it.
+#   make test-slurm                                # in .venv, created as for `make test`
+#   make test-slurm SLURM_PY=/path/to/env/bin/python   # another environment with the project installed
+SLURM_PY ?= $(PY)
+test-slurm: $(if $(filter $(PY),$(SLURM_PY)),$(STAMP))
+	PYTHON=$(SLURM_PY) scripts/slurm/test_slurm.sh
 
 clean-venv:
 	rm -rf $(VENV)
