@@ -98,3 +98,36 @@ def test_generate_sh_refuses_before_submitting(tmp_path, args, message):
                         *args], cwd=REPO, capture_output=True, text=True, env=env)
     assert r.returncode == 2 and message in r.stderr, r.stderr
     assert not (tmp_path / "d").exists()
+
+
+def test_train_sbatch_gives_every_node_its_rank_and_the_same_rendezvous(tmp_path):
+    """Two nodes of 8 GPUs, with srun and scontrol stood in for (srun runs its command once per
+    node with that node's SLURM_NODEID; the interpreter prints its arguments): the multi-node
+    launch that `make test-slurm` (one node) cannot run."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "srun").write_text('#!/bin/bash\nwhile [[ $1 == --* ]]; do echo "srun $1"; shift; done\n'
+                                  'for n in 0 1; do SLURM_NODEID=$n "$@"; done\n')
+    (bin_dir / "scontrol").write_text('#!/bin/bash\n[ "$1 $2" = "show hostnames" ] && printf "gpu017\\ngpu018\\n"\n')
+    (bin_dir / "python").write_text(f'#!/bin/bash\n[ "$1" = -c ] && exec {sys.executable} "$@"\n'
+                                    'printf "node %s:" "$SLURM_NODEID"; printf " %s" "$@"; echo\n')
+    for f in bin_dir.iterdir():
+        f.chmod(0o755)
+    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "PYTHON": str(bin_dir / "python"),
+           "SLURM_NNODES": "2", "SLURM_JOB_NODELIST": "gpu[017-018]", "SLURM_JOB_ID": "123456",
+           "SLURM_CPUS_PER_TASK": "64"}
+    env.pop("PROCS_PER_NODE", None)
+    env.pop("MAIN_PORT", None)
+    r = subprocess.run(["bash", str(SLURM / "train.sbatch"), "configs/accelerate/8gpu_bf16.yaml",
+                        "configs/train/paper.yaml", "data_root=/data", "out=/runs/a b"],
+                       cwd=REPO, capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert "2 node(s) gpu[017-018] x 8 process(es) = 16, rendezvous gpu017:32956" in lines[0]
+    assert {"srun --ntasks=2", "srun --ntasks-per-node=1", "srun --cpus-per-task=64"} <= set(lines)
+    for rank in (0, 1):
+        launch = (f"node {rank}: -m accelerate.commands.launch --config_file configs/accelerate/8gpu_bf16.yaml "
+                  f"--num_machines 2 --machine_rank {rank} --num_processes 16 --main_process_ip gpu017 "
+                  "--main_process_port 32956 -m training.train --config configs/train/paper.yaml data_root=/data "
+                  "out=/runs/a b")
+        assert launch in lines
