@@ -306,8 +306,8 @@ resumed_step=$(grep -o '[0-9]*$' <<<"$resumed" || true)
 [ -n "$resumed_step" ] && [ "$resumed_step" -gt 0 ] \
     || fail "the requeued training did not resume from a checkpoint ($log has no 'resuming from ... (step N' with N > 0)"
 grep -q "done: $TRAIN_STEPS steps" "$log" || fail "the training log does not say 'done: $TRAIN_STEPS steps' ($log)"
-say "ok: training job completed after one requeue; the second start ${resumed}, the log says" \
-    "'$(grep -o "done: $TRAIN_STEPS steps, loss [^;]*" "$log" | tail -n 1)'"
+say "ok: training job completed after one requeue; its second start resumed at step $resumed_step (not 0):" \
+    "'${resumed})'; the log ends '$(grep -o "done: $TRAIN_STEPS steps, loss [^;]*" "$log" | tail -n 1)'"
 "$PYTHON" scripts/slurm/check_outputs.py training "$WORK/train" --steps "$TRAIN_STEPS" --processes "$TRAIN_PROCESSES" \
     || fail "the training run did not finish"
 
