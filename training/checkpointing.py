@@ -26,6 +26,9 @@ part of them and writes it itself, so nothing is gathered on one process:
 (`training.sharding`: the local parts of the DTensors, exactly as the process holds them).
 The marker records the strategy and the process count; a checkpoint is resumed only by the
 same strategy (and, sharded, the same count), else the run stops saying what to do.
+
+With LoRA (`trainable_only`) the model files hold the trainable parameters only (the adapters):
+the frozen rest is the run's `init` (or its seeded random init), rebuilt at every start.
 """
 from __future__ import annotations
 
@@ -139,8 +142,17 @@ def rng_files(rank: int) -> tuple[str, str]:
 
 
 # ---------------------------------------------------------------- write
+def model_state(module: torch.nn.Module, trainable_only: bool) -> dict[str, torch.Tensor]:
+    """What a checkpoint holds of the module: all of its state, or its trainable parameters."""
+    state = module.state_dict()
+    if not trainable_only:
+        return state
+    keep = {n for n, p in module.named_parameters() if p.requires_grad}
+    return {k: v for k, v in state.items() if k in keep}
+
+
 def write_files(folder: Path, *, rank: int, main_process: bool, module: torch.nn.Module, optimizer,
-                trainer_state: dict, scaler=None, strategy: str = "ddp") -> None:
+                trainer_state: dict, scaler=None, strategy: str = "ddp", trainable_only: bool = False) -> None:
     """This process's files of a checkpoint into `folder` (the caller renames the folder when
     every process is done and `write_marker` has run). A failed write (a full disk) is an
     OSError naming the folder; the previous checkpoints are untouched."""
@@ -148,7 +160,7 @@ def write_files(folder: Path, *, rank: int, main_process: bool, module: torch.nn
 
     try:
         _write_files(folder, rank=rank, main_process=main_process, module=module, optimizer=optimizer,
-                     trainer_state=trainer_state, scaler=scaler, strategy=strategy)
+                     trainer_state=trainer_state, scaler=scaler, strategy=strategy, trainable_only=trainable_only)
     except SafetensorError as exc:  # the library's own type for an IO error underneath
         raise OSError(f"{folder}: the checkpoint could not be written ({exc}); the previous complete "
                       "checkpoints are untouched") from None
@@ -158,7 +170,7 @@ def write_files(folder: Path, *, rank: int, main_process: bool, module: torch.nn
 
 
 def _write_files(folder: Path, *, rank: int, main_process: bool, module: torch.nn.Module, optimizer,
-                 trainer_state: dict, scaler=None, strategy: str = "ddp") -> None:
+                 trainer_state: dict, scaler=None, strategy: str = "ddp", trainable_only: bool = False) -> None:
     from training.sharding import local
 
     folder.mkdir(parents=True, exist_ok=True)
@@ -168,7 +180,7 @@ def _write_files(folder: Path, *, rank: int, main_process: bool, module: torch.n
     atomic_write_json(folder / rng_js, rng_plain)
     if strategy == "fsdp" or main_process:  # sharded: every process its part; else process 0 the whole
         model_st, opt_st, opt_js = model_files(strategy, rank)
-        _save(_tensors({k: local(v) for k, v in module.state_dict().items()}), folder / model_st)
+        _save(_tensors({k: local(v) for k, v in model_state(module, trainable_only).items()}), folder / model_st)
         opt_state = optimizer.state_dict()
         opt_state = {**opt_state, "state": {pid: {k: local(v) if torch.is_tensor(v) else v for k, v in entry.items()}
                                             for pid, entry in opt_state["state"].items()}}
@@ -244,7 +256,7 @@ def verify(folder: Path, rank: int, strategy: str = "ddp", processes: int = 1) -
 
 
 def read_files(folder: Path, *, rank: int, module: torch.nn.Module, optimizer, scaler=None,
-               strategy: str = "ddp") -> dict:
+               strategy: str = "ddp", trainable_only: bool = False) -> dict:
     """Load a verified checkpoint into `module`, `optimizer`, the RNGs (and `scaler`); returns the
     trainer state. Raises `CheckpointUnusable` when something in it does not fit the run."""
     from training.sharding import load_local_shards, optimizer_to_param_layout
@@ -255,10 +267,12 @@ def read_files(folder: Path, *, rank: int, module: torch.nn.Module, optimizer, s
         bad = non_finite_tensors(weights)
         if bad:
             raise CheckpointUnusable(f"{folder / model_st}: non-finite values in {', '.join(bad[:3])}")
+        expected = set(model_state(module, trainable_only))
         if strategy == "fsdp":
-            missing, unexpected = load_local_shards(module, weights)
+            missing, unexpected = load_local_shards(module, weights, expected)
         else:
             missing, unexpected = module.load_state_dict(weights, strict=False)
+            missing = sorted(set(missing) & expected)  # the frozen rest (LoRA) is the run's init
         if missing or unexpected:
             raise CheckpointUnusable(f"{folder / model_st}: does not match the model (missing {list(missing)[:3]}, "
                                      f"unexpected or mis-shaped {list(unexpected)[:3]})")

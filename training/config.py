@@ -20,6 +20,15 @@ MIXED_PRECISION = ("", "no", "bf16", "fp16")
 
 
 @dataclass
+class LoRAConfig:
+    """Low-rank adapters (`training.lora`): only they train; the final weights are merged."""
+    rank: int = 0         # 0 = off (full fine-tuning of whatever `model.freeze_*` leaves trainable)
+    alpha: float = 16.0   # the adapters' scale is alpha / rank
+    targets: List[str] = field(default_factory=lambda: ["decoder.*.attn.*", "decoder.*.mlp.*", "*_decoder.blocks.*"])
+    # fnmatch patterns over nn.Linear module names (decoder.3.attn.qkv, camera_decoder.blocks.0.mlp.fc1)
+
+
+@dataclass
 class ModelConfig:
     size: str = "large"            # tiny / small / large (the published network); auto = from `init`
     conv_point_head: bool = False  # the V1.1 point head (a random-init run; `init` decides otherwise)
@@ -29,6 +38,7 @@ class ModelConfig:
     grad_checkpointing: bool = False    # recompute decoder and head activations in backward
     attn_impl: str = "auto"        # auto / blocks / flex / dense (the reference the published code runs)
     init_std: float = 0.02         # random init's Linear std (published 0.02); 0 = 0.02 * sqrt(1024 / width)
+    lora: LoRAConfig = field(default_factory=LoRAConfig)  # rank > 0: adapters only (freeze_* then moot)
 
 
 @dataclass
@@ -136,6 +146,10 @@ def check_train_config(cfg: TrainConfig) -> None:
         bad("optim", "warmup_epochs, clip_grad and weight_decay must be >= 0")
     if cfg.val.resolution and (len(cfg.val.resolution) != 2 or min(cfg.val.resolution) < 14):
         bad("val.resolution", f"[W, H] with multiples of 14, got {list(cfg.val.resolution)}")
+    lora = cfg.model.lora
+    if lora.rank < 0 or lora.alpha <= 0 or (lora.rank and not lora.targets):
+        bad("model.lora", f"rank >= 0 (0 = off), alpha > 0 and at least one target, got rank={lora.rank}, "
+                          f"alpha={lora.alpha}, targets={list(lora.targets)}")
     if cfg.eval_every and not cfg.val.sources:
         bad("eval_every", "validation needs val.sources (held-out sequences)")
     if cfg.val.sources and cfg.val.batch_size < 1:

@@ -199,12 +199,13 @@ def meta_model(cfg: TrainConfig):
     import torch
 
     from slamformer.model import SLAMFormer
+    from training.lora import set_trainable_parts
 
     m = cfg.model
     size = "large" if m.size == "auto" else m.size
     with torch.device("meta"):
         model = SLAMFormer(size, conv_point_head=m.conv_point_head, attn_impl="blocks")
-    model.freeze(encoder=m.freeze_encoder, register_token=m.freeze_register_token, camera=m.freeze_camera_head)
+    set_trainable_parts(model, m)  # frozen parts, or LoRA's adapters only
     if m.grad_checkpointing:
         model.set_grad_checkpointing(decoder=True, heads=True)
     return model.train()

@@ -53,6 +53,12 @@ def check_fsdp_plugin(accelerator, model_checkpointing: bool) -> None:
 
     if strategy(accelerator) != "fsdp":
         return
+    import warnings
+
+    # FSDP2 warns once per output that ThreeModeStep returns views (an in-place op on one would
+    # skip its all-gather hook). Nothing writes into the outputs in place: the loss reads them
+    # (and the first step's gradients equal DDP's, tests/test_train_fsdp.py).
+    warnings.filterwarnings("ignore", message=r"FSDP2-wrapped module .* returned a view tensor")
     plugin = accelerator.state.fsdp_plugin
     if plugin.fsdp_version != 2:
         raise ConfigError("the accelerate config asks for FSDP version 1: set fsdp_version: 2 in its fsdp_config "
@@ -79,10 +85,12 @@ def local_state_dict(module: torch.nn.Module) -> dict[str, torch.Tensor]:
 
 
 @torch.no_grad()
-def load_local_shards(module: torch.nn.Module, tensors: dict[str, torch.Tensor]) -> tuple[list, list]:
-    """Copy saved parts into the module's own (sharded) tensors, in place; returns (missing,
-    mismatched) names. Same process count and layout as when saved, which the caller checked."""
-    own = module.state_dict()
+def load_local_shards(module: torch.nn.Module, tensors: dict[str, torch.Tensor],
+                      keys: set[str] | None = None) -> tuple[list, list]:
+    """Copy saved parts into the module's own (sharded) tensors (those named in `keys`, default
+    all), in place; returns (missing, mismatched) names. Same process count and layout as when
+    saved, which the caller checked."""
+    own = {k: v for k, v in module.state_dict().items() if keys is None or k in keys}
     missing = sorted(set(own) - set(tensors))
     mismatched = sorted(k for k in set(own) & set(tensors) if local(own[k]).shape != tensors[k].shape)
     mismatched += sorted(set(tensors) - set(own))

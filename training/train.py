@@ -66,6 +66,7 @@ class TrainState:
     skipped_steps: int = 0
     consecutive_skips: int = 0
     loader: dict = field(default_factory=dict)  # the epoch loader's state_dict at the save
+    base_sha256: str = ""           # LoRA: the sha256 of `init`, the frozen base the adapters belong to
 
     def state_dict(self) -> dict:
         return asdict(self)
@@ -102,9 +103,13 @@ def flat_items(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def config_differences(saved: dict, current: dict) -> list[str]:
-    """'key: saved -> current' for every key whose value differs (resume-free keys ignored)."""
+def config_differences(saved: dict, current: dict, defaults: dict | None = None) -> list[str]:
+    """'key: saved -> current' for every key whose value differs (resume-free keys ignored). A
+    key the saved config lacks counts as its `defaults` value (a run folder written before the
+    key existed ran with what is now its default)."""
     a, b = flat_items(saved), flat_items(current)
+    for key, value in flat_items(defaults or {}).items():
+        a.setdefault(key, value)
     diffs = []
     for key in sorted(set(a) | set(b)):
         if key.startswith(RESUME_FREE_KEYS) or key in RESUME_FREE_EXACT or a.get(key) == b.get(key):
@@ -121,7 +126,8 @@ def check_run_folder(out: Path) -> None:
         raise ConfigError(f"key 'out': {out} is not writable")
 
 
-def save_checkpoint(accelerator, out: Path, state: TrainState, keep_last: int, module, optimizer) -> Path:
+def save_checkpoint(accelerator, out: Path, state: TrainState, keep_last: int, module, optimizer,
+                    trainable_only: bool = False) -> Path:
     """Every process's files (`training.checkpointing`) into `checkpoints/.tmp-step-N`, the
     hashes in the marker, rename to `step-N` (a rename is atomic: a folder under the final name
     is always whole); prune old ones."""
@@ -137,7 +143,7 @@ def save_checkpoint(accelerator, out: Path, state: TrainState, keep_last: int, m
     accelerator.wait_for_everyone()
     checkpointing.write_files(tmp, rank=accelerator.process_index, main_process=accelerator.is_main_process,
                               module=module, optimizer=optimizer, trainer_state=state.state_dict(),
-                              scaler=accelerator.scaler, strategy=strategy(accelerator))
+                              scaler=accelerator.scaler, strategy=strategy(accelerator), trainable_only=trainable_only)
     accelerator.wait_for_everyone()
     if accelerator.is_main_process:
         checkpointing.write_marker(tmp, state.step, state.epoch, strategy(accelerator), accelerator.num_processes)
@@ -152,7 +158,8 @@ def save_checkpoint(accelerator, out: Path, state: TrainState, keep_last: int, m
     return final
 
 
-def resume(out: Path, checkpoints: list[tuple[int, Path]], accelerator, module, optimizer, state: TrainState):
+def resume(out: Path, checkpoints: list[tuple[int, Path]], accelerator, module, optimizer, state: TrainState,
+           trainable_only: bool = False):
     """Load the newest complete checkpoint whose files verify (`training.checkpointing`) into
     `module`, `optimizer`, the RNGs and `state`; a damaged one is skipped with a warning naming
     its file. The decision is collective: a folder that fails on any process is skipped on all.
@@ -170,7 +177,7 @@ def resume(out: Path, checkpoints: list[tuple[int, Path]], accelerator, module, 
             checkpointing.verify(folder, accelerator.process_index, strategy(accelerator), accelerator.num_processes)
             loaded = checkpointing.read_files(folder, rank=accelerator.process_index, module=module,
                                               optimizer=optimizer, scaler=accelerator.scaler,
-                                              strategy=strategy(accelerator))
+                                              strategy=strategy(accelerator), trainable_only=trainable_only)
         except checkpointing.WrongStrategy as exc:  # the same verdict on every process: no collective needed
             raise ConfigError(str(exc)) from None
         except checkpointing.CheckpointUnusable as exc:
@@ -218,6 +225,7 @@ def build_model(cfg: TrainConfig):
     import torch
     from slamformer.checkpoint import load_pretrained
     from slamformer.model import SLAMFormer
+    from training.lora import set_trainable_parts
 
     torch.manual_seed(cfg.seed)  # the same initial weights on every process
     m = cfg.model
@@ -227,12 +235,12 @@ def build_model(cfg: TrainConfig):
     else:
         model = SLAMFormer(m.size, conv_point_head=m.conv_point_head, attn_impl=m.attn_impl, init_std=m.init_std)
         log.info("init: random %s SLAM-Former", m.size)
-    frozen = model.freeze(encoder=m.freeze_encoder, register_token=m.freeze_register_token, camera=m.freeze_camera_head)
+    trainable_parts = set_trainable_parts(model, m)
     if m.grad_checkpointing:
         model.set_grad_checkpointing(decoder=True, heads=True)
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
-    log.info("model: %.1f M parameters, %.1f M trainable (%d tensors frozen)",
-             sum(p.numel() for p in model.parameters()) / 1e6, trainable / 1e6, len(frozen))
+    log.info("model: %.1f M parameters, %.1f M trainable (%s)",
+             sum(p.numel() for p in model.parameters()) / 1e6, trainable / 1e6, trainable_parts)
     return model.train()
 
 
@@ -277,9 +285,11 @@ def save_grads(path: Path, model, main_process: bool) -> None:
         save_file(grads, str(path))
 
 
-def whole_model(accelerator, step_module, model):
+def whole_model(accelerator, step_module, model, lora_cfg):
     """The trained network whole on the main process, None on the others: `model` itself
-    unless it is sharded, else a copy built from its gathered parts (every process calls this)."""
+    unless it is sharded, else a plain copy built from its gathered parts, adapters merged
+    (every process calls this)."""
+    from training.lora import merge_lora_state_dict
     from training.sharding import consolidated_state_dict, strategy
 
     if strategy(accelerator) == "ddp":
@@ -290,7 +300,8 @@ def whole_model(accelerator, step_module, model):
     from slamformer.model import SLAMFormer
 
     copy = SLAMFormer(model.config)
-    copy.load_state_dict({k.removeprefix("model."): v for k, v in state.items()})
+    state = {k.removeprefix("model."): v for k, v in state.items()}
+    copy.load_state_dict(merge_lora_state_dict(state, lora_cfg) if lora_cfg.rank > 0 else state)
     return copy.to(accelerator.device).train(model.training)
 
 
@@ -304,6 +315,8 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     from slamformer.checkpoint import non_finite_tensors, save_model
     from training.curves import write_loss_curve
     from training.data import build_train_loader, check_sources, index_sources
+    from datagen.manifest import file_digest
+    from training.lora import merge_lora_state_dict
     from training.losses import three_mode_loss
     from training.sharding import check_fsdp_plugin, consolidated_state_dict, enable_fsdp_on_cpu, strategy
     from training.step import ThreeModeStep, learning_rate, param_groups
@@ -326,7 +339,8 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     if checkpoints and saved_config.is_file():
         from omegaconf import OmegaConf
 
-        diffs = config_differences(OmegaConf.to_container(OmegaConf.load(saved_config)), resolved)
+        diffs = config_differences(OmegaConf.to_container(OmegaConf.load(saved_config)), resolved,
+                                   defaults=config_to_dict(TrainConfig()))
         if diffs and not allow_config_change:
             raise ConfigError(f"{out} holds a run with another config; differing keys: " + "; ".join(diffs)
                               + ". Use another `out`, or pass --allow-config-change to resume anyway")
@@ -351,7 +365,7 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     if main_process:
         save_config(cfg, saved_config)
     log.info("run %s: %d process(es) on %s, %s, mixed precision %s", out, world, accelerator.device,
-             strategy(accelerator).upper(), accelerator.mixed_precision)
+             strategy(accelerator).upper() if world > 1 else "unsharded", accelerator.mixed_precision)
 
     # ------------------------------------------------------------ data
     # Up front (manifests, tar indexes, one decode per folder), not hours in when a bad frame is drawn.
@@ -386,7 +400,16 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     set_seed(cfg.seed, device_specific=True)  # seed + process index, as published
 
     metrics = MetricsLog(out / "metrics.jsonl", main_process)
-    resumed = resume(out, checkpoints, accelerator, accelerator.unwrap_model(step_module), optimizer, state)
+    lora = cfg.model.lora.rank > 0
+    base_sha256 = file_digest(Path(cfg.init))[1] if lora and cfg.init else ""
+    resumed = resume(out, checkpoints, accelerator, accelerator.unwrap_model(step_module), optimizer, state,
+                     trainable_only=lora)
+    if resumed is not None and state.base_sha256 != base_sha256:
+        # The checkpoints hold the adapters only: they mean nothing on other base weights.
+        raise ConfigError(f"{resumed}: its LoRA adapters were trained on an `init` whose sha256 was "
+                          f"{state.base_sha256[:12] or '(none: a random init)'}, and {cfg.init or 'the random init'} "
+                          f"is {base_sha256[:12] or '(none)'} now: resume with the same base weights, or another `out`")
+    state.base_sha256 = base_sha256
     if resumed is not None:
         log.info("resuming from %s (step %d, epoch %d, batch %d of the epoch)", resumed, state.step, state.epoch,
                  state.micro_batches_in_epoch)
@@ -411,7 +434,7 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
         t0 = time.perf_counter()
         result = validate(accelerator.unwrap_model(step_module), val_loader, cfg, accelerator)
         if cfg.val.slam_sequences:
-            result.update(slam_validation(whole_model(accelerator, step_module, model), cfg, accelerator))
+            result.update(slam_validation(whole_model(accelerator, step_module, model, cfg.model.lora), cfg, accelerator))
         record = {"kind": "val", "step": state.step, "epoch": state.step / steps_per_epoch, **result,
                   "time_s": time.perf_counter() - t0}
         metrics.write(record)
@@ -523,7 +546,7 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
             if state.step % cfg.save_every == 0 or state.step == total_steps:
                 state.loader = loader.state_dict()
                 save_checkpoint(accelerator, out, state, cfg.checkpoint.keep_last, accelerator.unwrap_model(step_module),
-                                optimizer)
+                                optimizer, trainable_only=lora)
                 last_saved = state.step
                 if main_process:
                     write_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
@@ -539,6 +562,8 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     # The weights whole on the main process (gathered from the parts under FSDP), checked there.
     whole = consolidated_state_dict(accelerator, accelerator.unwrap_model(step_module))
     final_state = {k.removeprefix("model."): v for k, v in whole.items()}
+    if lora:  # the plain model: adapters folded into the weights they adapt
+        final_state = merge_lora_state_dict(final_state, cfg.model.lora)
     non_finite = non_finite_tensors(final_state) if main_process else []
     if int(accelerator.reduce(torch.tensor([float(len(non_finite))], device=accelerator.device), reduction="sum")):
         non_finite = non_finite or ["(found on the main process)"]
@@ -557,6 +582,8 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     train_records = [r for r in read_metrics(out / "metrics.jsonl") if r.get("kind") == "train"] if main_process else []
     summary = {"steps": state.step, "epochs": state.step / steps_per_epoch, "samples_seen": state.samples_seen,
                "skipped_steps": state.skipped_steps, "processes": world,
+               "parameters": sum(p.numel() for p in model.parameters()),  # the adapters included (LoRA)
+               "trainable_parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),
                "first_loss": train_records[0].get("loss/total") if train_records else None,
                "last_loss": train_records[-1].get("loss/total") if train_records else None,
                "validation": last_val, "model": str(out / "model.safetensors")}
