@@ -53,6 +53,57 @@ class TrainingError(RuntimeError):
     """The run cannot go on (exit 1): e.g. too many non-finite steps in a row."""
 
 
+class StopRequested(RuntimeError):
+    """SIGTERM / SIGUSR1 arrived (a scheduler's pre-emption or time limit): a checkpoint of the
+    step reached was written, exit 143; rerunning resumes there."""
+
+
+class StopSignals:
+    """Catches SIGTERM and SIGUSR1 while the loop runs: the signal only sets a flag, the loop
+    stops at the next step boundary (all processes together) and checkpoints that step.
+    The loader's workers ignore those signals (they would die first and fail the step), so the
+    epoch's batch iterator is closed on leaving, however the loop ends: that ends the workers
+    by their own protocol (at interpreter exit multiprocessing would only send them SIGTERM)."""
+
+    SIGNALS = ("SIGTERM", "SIGUSR1")
+
+    def __init__(self):
+        self.received: str | None = None
+        self.previous = {}
+        self.batches = None  # the current epoch's batch iterator (a generator)
+
+    def track(self, batches):
+        """Make `batches` the iterator closed on exit (the previous one is closed now)."""
+        if self.batches is not None:
+            self.batches.close()
+        self.batches = batches
+        return batches
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():  # signal handlers: main thread only
+            for name in self.SIGNALS:
+                sig = getattr(signal, name)
+                self.previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, _frame):
+        import signal
+
+        self.received = signal.Signals(signum).name
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self.batches is not None:
+            self.batches.close()
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+        return False
+
+
 @dataclass
 class TrainState:
     """Everything of the loop's position that a resume needs besides model/optimizer/RNG
@@ -261,6 +312,17 @@ def all_finite(accelerator, value) -> bool:
     return bool(accelerator.gather(flag).min() > 0)
 
 
+def stop_requested(accelerator, stop: StopSignals) -> bool:
+    """True on every process iff a stop signal reached any of them (one all-reduce a step when
+    there are several: they stop at the same step, or the checkpoint's collectives would hang)."""
+    import torch
+
+    if accelerator.num_processes == 1:
+        return stop.received is not None
+    flag = torch.tensor([0.0 if stop.received is None else 1.0], device=accelerator.device)
+    return bool(accelerator.reduce(flag, reduction="sum") > 0)
+
+
 def to_device(batch: dict, device) -> dict:
     import torch
 
@@ -457,103 +519,111 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     window = new_log_window()
     last_val = None
     last_saved = state.step if resumed is not None else -1
-    while state.step < total_steps:
-        loader = epoch_loader(state.epoch)
-        loader.load_state_dict({**loader.state_dict(), "batches_consumed": state.micro_batches_in_epoch})
-        batches = iter(loader)
-        limit = steps_per_epoch * accum
-        while state.micro_batches_in_epoch < limit and state.step < total_steps:
-            lr = learning_rate(state.step / steps_per_epoch, cfg.optim.lr, cfg.optim.min_lr, cfg.optim.warmup_epochs,
-                               total_steps / steps_per_epoch)
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            update_ok = True
-            for _ in range(accum):
-                t_wait = time.perf_counter()
-                batch = to_device(next(batches), accelerator.device)
-                window["wait"] += time.perf_counter() - t_wait
-                if "bad_frames" in batch:  # frames replaced because they did not decode (data.skip_bad_frames)
-                    window["bad_frames"] += int(batch["bad_frames"].sum())
-                state.micro_batches_in_epoch += 1
-                with accelerator.accumulate(step_module):
-                    outputs = step_module(batch["images"])
-                    with torch.autocast(device_type=accelerator.device.type, enabled=False):
-                        outputs = {m: {k: v.float() for k, v in o.items() if k != "map_tokens"}
-                                   for m, o in outputs.items()}
-                        total, logs = three_mode_loss(outputs, batch, cfg.loss)
-                    if state.step in cfg.fault.nan_loss_steps and main_process:
-                        total = total * float("nan")
-                    if all_finite(accelerator, total):
-                        accelerator.backward(total)
-                        for k, v in logs.items():
-                            window["sums"][k] = window["sums"].get(k, 0.0) + v
-                        window["n"] += 1
+    with StopSignals() as stop:  # SIGTERM / SIGUSR1: checkpoint at the next step boundary, exit 143
+        while state.step < total_steps:
+            loader = epoch_loader(state.epoch)
+            loader.load_state_dict({**loader.state_dict(), "batches_consumed": state.micro_batches_in_epoch})
+            batches = stop.track(iter(loader))
+            limit = steps_per_epoch * accum
+            while state.micro_batches_in_epoch < limit and state.step < total_steps:
+                lr = learning_rate(state.step / steps_per_epoch, cfg.optim.lr, cfg.optim.min_lr, cfg.optim.warmup_epochs,
+                                   total_steps / steps_per_epoch)
+                for group in optimizer.param_groups:
+                    group["lr"] = lr
+                update_ok = True
+                for _ in range(accum):
+                    t_wait = time.perf_counter()
+                    batch = to_device(next(batches), accelerator.device)
+                    window["wait"] += time.perf_counter() - t_wait
+                    if "bad_frames" in batch:  # frames replaced because they did not decode (data.skip_bad_frames)
+                        window["bad_frames"] += int(batch["bad_frames"].sum())
+                    state.micro_batches_in_epoch += 1
+                    with accelerator.accumulate(step_module):
+                        outputs = step_module(batch["images"])
+                        with torch.autocast(device_type=accelerator.device.type, enabled=False):
+                            outputs = {m: {k: v.float() for k, v in o.items() if k != "map_tokens"}
+                                       for m, o in outputs.items()}
+                            total, logs = three_mode_loss(outputs, batch, cfg.loss)
+                        if state.step in cfg.fault.nan_loss_steps and main_process:
+                            total = total * float("nan")
+                        if all_finite(accelerator, total):
+                            accelerator.backward(total)
+                            for k, v in logs.items():
+                                window["sums"][k] = window["sums"].get(k, 0.0) + v
+                            window["n"] += 1
+                        else:
+                            update_ok = False
+                            log.warning("step %d (rank %d): non-finite loss on sequences %s; skipping the update",
+                                        state.step, rank, batch["sequence_id"])
+                if not accelerator.sync_gradients:
+                    raise TrainingError("internal: the optimizer step fell off a gradient-accumulation boundary")
+                if update_ok:
+                    if cfg.fault.save_first_step_grads and state.step == 0:
+                        save_grads(out / "first_step_grads.safetensors", model, main_process)
+                    grad_norm = accelerator.clip_grad_norm_(trainable, cfg.optim.clip_grad or float("inf"))
+                    if torch.isfinite(grad_norm):
+                        optimizer.step()
+                        window["grad_norm"] += float(grad_norm)
+                        window["updates"] += 1
                     else:
                         update_ok = False
-                        log.warning("step %d (rank %d): non-finite loss on sequences %s; skipping the update",
-                                    state.step, rank, batch["sequence_id"])
-            if not accelerator.sync_gradients:
-                raise TrainingError("internal: the optimizer step fell off a gradient-accumulation boundary")
-            if update_ok:
-                if cfg.fault.save_first_step_grads and state.step == 0:
-                    save_grads(out / "first_step_grads.safetensors", model, main_process)
-                grad_norm = accelerator.clip_grad_norm_(trainable, cfg.optim.clip_grad or float("inf"))
-                if torch.isfinite(grad_norm):
-                    optimizer.step()
-                    window["grad_norm"] += float(grad_norm)
-                    window["updates"] += 1
+                        log.warning("step %d: non-finite gradient norm (%s); skipping the update", state.step, float(grad_norm))
+                optimizer.zero_grad(set_to_none=True)
+                state.step += 1
+                state.samples_seen += cfg.batch_size * world * accum
+                window["samples"] += cfg.batch_size * world * accum
+                if update_ok:
+                    state.consecutive_skips = 0
                 else:
-                    update_ok = False
-                    log.warning("step %d: non-finite gradient norm (%s); skipping the update", state.step, float(grad_norm))
-            optimizer.zero_grad(set_to_none=True)
-            state.step += 1
-            state.samples_seen += cfg.batch_size * world * accum
-            window["samples"] += cfg.batch_size * world * accum
-            if update_ok:
-                state.consecutive_skips = 0
-            else:
-                state.skipped_steps += 1
-                state.consecutive_skips += 1
-                if state.consecutive_skips >= cfg.max_consecutive_skips:
-                    raise TrainingError(f"{state.consecutive_skips} consecutive steps with a non-finite loss or gradient "
-                                        f"(last: step {state.step - 1}); stopping. The last complete checkpoint is "
-                                        f"step {last_saved} in {out / CHECKPOINT_DIR}")
-            bar.update(1)
+                    state.skipped_steps += 1
+                    state.consecutive_skips += 1
+                    if state.consecutive_skips >= cfg.max_consecutive_skips:
+                        raise TrainingError(f"{state.consecutive_skips} consecutive steps with a non-finite loss or gradient "
+                                            f"(last: step {state.step - 1}); stopping. The last complete checkpoint is "
+                                            f"step {last_saved} in {out / CHECKPOINT_DIR}")
+                bar.update(1)
 
-            # -------------------------------------------------------- logging
-            if state.step % cfg.logging.log_every == 0 or state.step == total_steps:
-                elapsed = time.perf_counter() - window["t0"]
-                names = sorted(window["sums"])
-                local = torch.tensor([float(window["sums"][k]) / max(window["n"], 1) for k in names] or [0.0],
-                                     dtype=torch.float64, device=accelerator.device)
-                mean = accelerator.reduce(local, reduction="mean")
-                record = {"kind": "train", "step": state.step, "epoch": state.step / steps_per_epoch, "lr": lr,
-                          **{f"loss/{k}": float(mean[i]) for i, k in enumerate(names)},
-                          "grad_norm": window["grad_norm"] / max(window["updates"], 1),
-                          "samples_per_s": window["samples"] / elapsed, "frames_per_s": window["samples"] * views / elapsed,
-                          "data_wait_share": window["wait"] / elapsed, "peak_memory_mb": peak_memory_mb(accelerator.device),
-                          "skipped_steps": state.skipped_steps, "bad_frames": window["bad_frames"]}
-                metrics.write(record)
-                if cfg.logging.tensorboard:
-                    accelerator.log({k: v for k, v in record.items() if k != "kind"}, step=state.step)
-                if "loss/total" in record:
-                    bar.set_postfix(loss=f"{record['loss/total']:.4g}", samples_s=f"{record['samples_per_s']:.2f}")
-                window = new_log_window()
+                # -------------------------------------------------------- logging
+                if state.step % cfg.logging.log_every == 0 or state.step == total_steps:
+                    elapsed = time.perf_counter() - window["t0"]
+                    names = sorted(window["sums"])
+                    local = torch.tensor([float(window["sums"][k]) / max(window["n"], 1) for k in names] or [0.0],
+                                         dtype=torch.float64, device=accelerator.device)
+                    mean = accelerator.reduce(local, reduction="mean")
+                    record = {"kind": "train", "step": state.step, "epoch": state.step / steps_per_epoch, "lr": lr,
+                              **{f"loss/{k}": float(mean[i]) for i, k in enumerate(names)},
+                              "grad_norm": window["grad_norm"] / max(window["updates"], 1),
+                              "samples_per_s": window["samples"] / elapsed, "frames_per_s": window["samples"] * views / elapsed,
+                              "data_wait_share": window["wait"] / elapsed, "peak_memory_mb": peak_memory_mb(accelerator.device),
+                              "skipped_steps": state.skipped_steps, "bad_frames": window["bad_frames"]}
+                    metrics.write(record)
+                    if cfg.logging.tensorboard:
+                        accelerator.log({k: v for k, v in record.items() if k != "kind"}, step=state.step)
+                    if "loss/total" in record:
+                        bar.set_postfix(loss=f"{record['loss/total']:.4g}", samples_s=f"{record['samples_per_s']:.2f}")
+                    window = new_log_window()
 
-            # -------------------------------------------------------- eval, checkpoint
-            if val_loader is not None and cfg.eval_every and state.step % cfg.eval_every == 0 and state.step < total_steps:
-                last_val = run_validation()
-            if state.step % cfg.save_every == 0 or state.step == total_steps:
-                state.loader = loader.state_dict()
-                save_checkpoint(accelerator, out, state, cfg.checkpoint.keep_last, accelerator.unwrap_model(step_module),
-                                optimizer, trainable_only=lora)
-                last_saved = state.step
-                if main_process:
-                    write_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
-        if state.micro_batches_in_epoch >= limit:
-            state.epoch += 1
-            state.micro_batches_in_epoch = 0
-    bar.close()
+                # -------------------------------------------------------- eval, checkpoint
+                stopping = stop_requested(accelerator, stop)
+                if (val_loader is not None and cfg.eval_every and state.step % cfg.eval_every == 0
+                        and state.step < total_steps and not stopping):
+                    last_val = run_validation()
+                if state.step % cfg.save_every == 0 or state.step == total_steps or stopping:
+                    state.loader = loader.state_dict()
+                    save_checkpoint(accelerator, out, state, cfg.checkpoint.keep_last, accelerator.unwrap_model(step_module),
+                                    optimizer, trainable_only=lora)
+                    last_saved = state.step
+                    if main_process:
+                        write_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
+                if stopping and state.step < total_steps:
+                    bar.close()
+                    raise StopRequested(f"{stop.received or 'a stop signal'} received: stopped after step {state.step} "
+                                        f"of {total_steps} with its checkpoint written ({out / CHECKPOINT_DIR}); "
+                                        "rerun the same command to resume there")
+            if state.micro_batches_in_epoch >= limit:
+                state.epoch += 1
+                state.micro_batches_in_epoch = 0
+        bar.close()
 
     # ------------------------------------------------------------ the end
     if val_loader is not None:
@@ -630,6 +700,8 @@ def main(argv: list[str] | None = None) -> None:
         fail(2, str(exc), every_process=False)
     except (TrainingError, BadFrameLimit) as exc:
         fail(1, str(exc), every_process=False)
+    except StopRequested as exc:
+        fail(143, str(exc), every_process=False)
     except KeyboardInterrupt:
         fail(130, "interrupted; rerun the same command to resume from the last complete checkpoint", every_process=False)
     except (ValueError, OSError) as exc:  # bad data (missing shard, bad manifest), full disk, ...

@@ -16,9 +16,10 @@
 # Requeue: SLURM sends SIGUSR1 to this script 300 s before the time limit (--signal below) and the
 # script requeues the job; a job is also requeued after a node failure or preemption
 # (--requeue). The requeued job starts this script again with the same arguments, and the
-# trainer, given the same `out`, resumes from the newest complete checkpoint there (the steps
-# after that checkpoint are computed again: keep `save_every` steps shorter than the signal's
-# lead time). A finished run that is started again exits 0 at once ("already complete").
+# trainer, given the same `out`, resumes from the newest complete checkpoint there. The requeue
+# sends the job's processes SIGTERM: the trainer finishes its step, checkpoints it and exits 143
+# (nothing is computed twice if the cluster's KillWait covers a step and a checkpoint write).
+# A finished run that is started again exits 0 at once ("already complete").
 # The log is appended to (--open-mode=append), one header line per start.
 #SBATCH --job-name=slamformer-train
 #SBATCH --ntasks-per-node=1

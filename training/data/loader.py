@@ -64,6 +64,13 @@ def _worker_init(_: int) -> None:
     # One opencv thread per worker: workers are the parallelism, and oversubscribed cores cost
     # more than they give.
     cv2.setNumThreads(1)
+    # A scheduler's SIGTERM / SIGUSR1 (SLURM signals every process of the job) is for the trainer,
+    # which checkpoints at the next step and exits: a worker dying of it first would fail that
+    # step instead. Workers still end with their parent (daemonic, and they watch it).
+    import signal
+
+    for sig in (signal.SIGTERM, signal.SIGUSR1):
+        signal.signal(sig, signal.SIG_IGN)
 
 
 def _worker_kwargs(num_workers: int, prefetch_factor: int) -> dict[str, Any]:
