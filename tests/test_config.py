@@ -116,3 +116,25 @@ def test_free_form_dict_takes_new_keys_but_dataclasses_stay_strict(tmp_path):
         load_config(WithParams, p, ["render.bogus=1"])
     with pytest.raises(ConfigError, match="bogus"):
         load_config(WithParams, write(tmp_path, "render: {bogus: 1}\n", "bad.yaml"))
+
+
+@dataclass
+class Viewer:
+    SHORTHAND = "kind"  # class attribute, not a field: `viewer=x` sets viewer.kind
+    kind: str = "none"
+    save: str = ""
+
+
+@dataclass
+class WithShorthand:
+    viewer: Viewer = field(default_factory=Viewer)
+    render: Render = field(default_factory=Render)
+
+
+def test_shorthand_override_sets_the_named_field():
+    cfg = load_config(WithShorthand, None, ["viewer=rerun", "viewer.save=a.rrd"])
+    assert (cfg.viewer.kind, cfg.viewer.save) == ("rerun", "a.rrd")
+    assert load_config(WithShorthand, None, ["viewer.save=b.rrd", "viewer=rerun"]).viewer.save == "b.rrd"  # order free
+    # a section without a SHORTHAND still refuses a scalar, naming the key
+    with pytest.raises(ConfigError, match="command line: 'render=3'.*render"):
+        load_config(WithShorthand, None, ["render=3"])

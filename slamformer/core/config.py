@@ -6,6 +6,8 @@ validated into a typed dataclass.
 The dataclass is the schema (OmegaConf structured config): an unknown key or a value of the
 wrong type is rejected with a `ConfigError` that names the key and where it came from (the YAML
 file or the command line). `save_config` writes the resolved config next to a run's output.
+A section whose dataclass names a `SHORTHAND` field takes a scalar on the command line for
+that field: `viewer=rerun` is `viewer.kind=rerun`.
 """
 from __future__ import annotations
 
@@ -62,6 +64,22 @@ def _open_free_dicts(node) -> None:
             _open_free_dicts(child)
 
 
+def _shorthand_key(cfg: DictConfig, key: str, value: Any) -> str:
+    """`viewer=rerun` for `viewer.kind=rerun`: a scalar given to a section whose dataclass names
+    a SHORTHAND field (class attribute) sets that field; any other key is returned as it is."""
+    if isinstance(value, (dict, list)):
+        return key
+    try:
+        node = OmegaConf.select(cfg, key, throw_on_missing=False)
+    except OmegaConfBaseException:
+        return key
+    if isinstance(node, DictConfig):
+        field_name = getattr(node._metadata.object_type, "SHORTHAND", None)
+        if isinstance(field_name, str):
+            return f"{key}.{field_name}"
+    return key
+
+
 def load_config(schema: type[T], path: str | Path | None = None, overrides: Sequence[str] = ()) -> T:
     """Schema defaults <- YAML file <- overrides, validated, returned as a `schema` instance.
 
@@ -92,6 +110,7 @@ def load_config(schema: type[T], path: str | Path | None = None, overrides: Sequ
             value = OmegaConf.from_dotlist([f"v={text}"])["v"]
             if isinstance(value, (DictConfig, ListConfig)):
                 value = OmegaConf.to_container(value)
+            key = _shorthand_key(cfg, key, value)
             OmegaConf.update(cfg, key, value, merge=True)
         except OmegaConfBaseException as exc:
             raise ConfigError(f"command line: '{item}': {_describe(exc)}") from exc
