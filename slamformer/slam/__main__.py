@@ -3,8 +3,11 @@
 Runs streaming SLAM on an image folder, a video file or `-` (standard input, see
 `slamformer.slam.inputs`) and writes trajectory.txt, points.ply, keyframes.npz and
 summary.json into DIR (`slamformer.slam.outputs`). Config: configs/slam/default.yaml plus
-overrides (`slamformer.slam.config`). Exit codes: 0 done, 2 bad input / config / checkpoint,
-130 interrupted; nothing is written unless the run completes.
+overrides (`slamformer.slam.config`). Exit codes: 0 done, 2 bad input / config / checkpoint /
+viewer request, 130 interrupted; nothing is written into DIR unless the run completes.
+
+`viewer=rerun` shows the run live in rerun (`slamformer.slam.viewer`; the `viz` extra);
+`viewer.save=run.rrd` writes the recording as the run goes (`rerun run.rrd` opens it).
 """
 from __future__ import annotations
 
@@ -35,14 +38,15 @@ def load_model(checkpoint: str, model_size: str = "", device: str = "auto"):
     return model.eval().to(target)
 
 
-def run(model, frames, cfg, out_dir: Path, input_name: str = "") -> dict:
-    """Feed `frames` ((rgb, timestamp, name) tuples) through a SLAM run and write its outputs."""
+def run(model, frames, cfg, out_dir: Path, input_name: str = "", viewer=None) -> dict:
+    """Feed `frames` ((rgb, timestamp, name) tuples) through a SLAM run and write its outputs
+    (`viewer`: an open `SLAMViewer` the run is logged to; the caller closes it)."""
     from slamformer.slam import SLAM, InputError
     from slamformer.slam.outputs import write_outputs
 
     if out_dir.exists() and not out_dir.is_dir():  # before the run, not after it
         raise InputError(f"--out {out_dir}: exists and is not a folder")
-    slam = SLAM(model, cfg)
+    slam = SLAM(model, cfg, viewer=viewer)
     t0 = time.perf_counter()
     bar = progress(desc="slam", unit="frame")
     taken = 0
@@ -83,23 +87,38 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.quiet, args.verbose)
 
     from slamformer.checkpoint import CheckpointError
+    from slamformer.core.viewer import ViewerError
     from slamformer.slam import InputError
     from slamformer.slam.config import SLAMConfig, validate
     from slamformer.slam.inputs import open_input
+    viewer = None
     try:
         cfg = validate(load_config(SLAMConfig, args.config, args.overrides))
         frames = open_input(args.input)
+        if cfg.viewer.kind != "none":  # before the model loads: a viewer mistake is found in a second
+            from slamformer.slam.viewer import SLAMViewer
+            viewer = SLAMViewer(cfg.viewer, name=Path(args.input).name or "stdin", conf_percentile=cfg.output.conf_percentile)
         model = load_model(args.checkpoint, cfg.model_size, cfg.device)
-        summary = run(model, frames, cfg, Path(args.out), args.input)
-    except (ConfigError, CheckpointError, InputError) as e:
+        summary = run(model, frames, cfg, Path(args.out), args.input, viewer)
+    except (ConfigError, CheckpointError, InputError, ViewerError) as e:
         log.error("%s", e)
+        _close(viewer)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        log.error("interrupted; nothing written")
+        log.error("interrupted; nothing written%s", " (but the recording so far)" if viewer and viewer.stream.save else "")
+        _close(viewer)
         return EXIT_INTERRUPTED
     log.info("%d frames, %d keyframes, %d backend passes, %.2f FPS -> %s", summary["frames"], summary["keyframes"],
              summary["backend_passes"], summary["fps"] or 0.0, args.out)
+    if viewer is not None:
+        viewer.close()  # live=serve: keeps serving until Ctrl-C
     return 0
+
+
+def _close(viewer) -> None:
+    """Flush a recording after a failed or interrupted run (what it holds so far), no waiting."""
+    if viewer is not None:
+        viewer.stream.close(wait_if_serving=False)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,8 @@ from slamformer.core.config import ConfigError
 
 SCHEDULES = ("none", "constant", "sqrt", "log")
 KEYFRAME_MODES = ("detect", "all")
+VIEWERS = ("none", "rerun")
+VIEWER_LIVE = ("auto", "spawn", "connect", "serve", "off")  # slamformer.core.viewer.LIVE_MODES
 DTYPES = ("float32", "bfloat16", "float16")
 
 
@@ -48,6 +50,22 @@ class OutputConfig:
 
 
 @dataclass
+class ViewerConfig:
+    """`viewer=rerun` (the short form of viewer.kind=rerun) logs the run as it goes: each keyframe's
+    image, depth, pose and frustum, the trajectory so far and the growing point cloud, then the
+    final (backend-refined) poses and map; see slamformer.slam.viewer. Needs the `viz` extra."""
+    SHORTHAND = "kind"          # `viewer=rerun` on the command line sets viewer.kind
+    kind: str = "none"          # none | rerun
+    save: str = ""              # write the recording to this .rrd as the run goes (open later: rerun PATH)
+    live: str = "auto"          # auto | spawn | connect | serve | off; auto: none with save=, else spawn (needs a display)
+    url: str = ""               # live=connect: the viewer's gRPC URL (default rerun+http://127.0.0.1:9876/proxy)
+    grpc_port: int = 9876       # live=spawn / serve: the viewer's gRPC port
+    web_port: int = 9090        # live=serve: the web viewer's HTTP port
+    points_per_keyframe: int = 20000   # live cloud: at most this many of each keyframe's confident points
+    max_map_points: int = 2_000_000    # final map (points.ply's points): a random subset beyond this
+
+
+@dataclass
 class SLAMConfig:
     image_width: int = 518          # width after resize (518 or 224 for the published weights)
     stride: int = 1                 # keep every stride-th input frame
@@ -60,6 +78,7 @@ class SLAMConfig:
     backend: BackendConfig = field(default_factory=BackendConfig)
     pruning: PruningConfig = field(default_factory=PruningConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    viewer: ViewerConfig = field(default_factory=ViewerConfig)
 
 
 def validate(cfg: SLAMConfig) -> SLAMConfig:
@@ -93,4 +112,17 @@ def validate(cfg: SLAMConfig) -> SLAMConfig:
         bad("output.conf_percentile", f"must be in [0, 100), got {cfg.output.conf_percentile}")
     if cfg.output.voxel_size_m < 0:
         bad("output.voxel_size_m", f"must be >= 0, got {cfg.output.voxel_size_m}")
+    v = cfg.viewer
+    if v.kind not in VIEWERS:
+        bad("viewer.kind", f"must be one of {VIEWERS}, got {v.kind!r}")
+    if v.live not in VIEWER_LIVE:
+        bad("viewer.live", f"must be one of {VIEWER_LIVE}, got {v.live!r}")
+    if v.kind == "none" and (v.save or v.live not in ("auto", "off")):
+        bad("viewer.kind", "is none, but viewer.save / viewer.live are set: add viewer=rerun")
+    for key in ("points_per_keyframe", "max_map_points"):
+        if getattr(v, key) < 1:
+            bad(f"viewer.{key}", f"must be >= 1, got {getattr(v, key)}")
+    for key in ("grpc_port", "web_port"):
+        if not 0 < getattr(v, key) < 65536:
+            bad(f"viewer.{key}", f"must be a port number, got {getattr(v, key)}")
     return cfg

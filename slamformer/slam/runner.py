@@ -14,6 +14,10 @@ Optional per-frame poses: a non-keyframe's pose is measured relative to the last
 the current cache's frame (a camera-only frontend pass on the cache, nothing appended; before
 the frontend is initialised, the keyframe test's pair pass) and composed with that keyframe's
 final pose at the end.
+
+A viewer (`slamformer.slam.viewer.SLAMViewer`, `cfg.viewer`) is given each keyframe as the
+frontend maps it (the heads on its new map tokens: one extra head pass per keyframe), the
+refined poses after each backend pass and the final result; without one none of this runs.
 Imports torch, numpy and the model modules; never `datagen` or `training`.
 """
 from __future__ import annotations
@@ -96,11 +100,20 @@ def resolve_device(name: str) -> torch.device:
 class SLAM:
     """SLAM(model, cfg).add_frame(rgb, timestamp) ... .finish() -> SLAMResult."""
 
-    def __init__(self, model: SLAMFormer, cfg: SLAMConfig | None = None) -> None:
+    def __init__(self, model: SLAMFormer, cfg: SLAMConfig | None = None, viewer=None) -> None:
         """Runs on the model's device and leaves the model as it is (no .eval(), no .to():
         the network has no dropout or batch norm, and a trainer may be holding it); the CLIs
-        move the model to `cfg.device` first (`resolve_device`)."""
+        move the model to `cfg.device` first (`resolve_device`).
+
+        `viewer`: a `slamformer.slam.viewer.SLAMViewer` the caller opened and closes; None with
+        `cfg.viewer.kind=rerun` opens one from `cfg.viewer` (closed by `finish()`)."""
         self.cfg = validate(cfg or SLAMConfig())
+        self._owns_viewer = viewer is None and self.cfg.viewer.kind != "none"
+        if self._owns_viewer:
+            from slamformer.slam.viewer import SLAMViewer
+            viewer = SLAMViewer(self.cfg.viewer, conf_percentile=self.cfg.output.conf_percentile)
+        self.viewer = viewer
+        self.viewer_seconds = 0.0                    # extra head passes and logging for the viewer
         self.model = model
         self.device = next(model.parameters()).device
         c = model.config
@@ -228,6 +241,22 @@ class SLAM:
         self.cache_tokens.append((self.num_keyframes, self.cache.num_tokens))
         if self._need_ref:
             self._ref_pose = passes.camera_poses(self.model, map_tokens[:, -1:], self.image_size)[0, 0].double().cpu()
+        if self.viewer is not None:
+            self._show_keyframes(map_tokens)
+
+    def _show_keyframes(self, map_tokens: torch.Tensor) -> None:
+        """The viewer's live log of the keyframes just mapped: heads on their frontend map tokens."""
+        t0 = time.perf_counter()
+        out = passes.predict_chunked(self.model, map_tokens, self.image_size, self.cfg.head_chunk)
+        first = len(self.map_tokens) - map_tokens.shape[1]
+        local, conf = out["local_points"][0].numpy(), out["conf"][0].numpy()
+        K = estimate_intrinsics(local, conf)
+        for i in range(map_tokens.shape[1]):
+            k = first + i
+            self.viewer.keyframe(k, self.keyframe_frames[k], self.keyframe_timestamps[k], self.keyframe_colors[k].numpy(),
+                                 {"cam2world": out["camera_poses"][0, i].double().numpy(), "local_points": local[i],
+                                  "conf": conf[i], "K": K[i]})
+        self.viewer_seconds += time.perf_counter() - t0
 
     def _backend(self) -> None:
         tokens = torch.cat(self.map_tokens, dim=1)
@@ -258,6 +287,10 @@ class SLAM:
         self.cache_tokens.append((n, cache.num_tokens))
         if self._need_ref:
             self._ref_pose = passes.camera_poses(self.model, out[:, -1:], self.image_size)[0, 0].double().cpu()
+        if self.viewer is not None:
+            t0 = time.perf_counter()
+            self.viewer.refined(passes.camera_poses(self.model, out, self.image_size)[0].double().cpu().numpy())
+            self.viewer_seconds += time.perf_counter() - t0
 
     def _record_non_keyframe(self, image: torch.Tensor, index: int, timestamp: float, pair_relative: torch.Tensor) -> None:
         ref = self.num_keyframes - 1
@@ -298,12 +331,20 @@ class SLAM:
             recs = sorted(self._frame_records, key=lambda r: r[0])
             frames = {"indices": np.array([r[0] for r in recs]), "timestamps": np.array([r[1] for r in recs], dtype=np.float64),
                       "cam2world": np.stack([cam2world[r[2]] @ r[3].numpy() for r in recs])}
-        return SLAMResult(
+        result = SLAMResult(
             frame_indices=np.array(self.keyframe_frames), timestamps=np.array(self.keyframe_timestamps, dtype=np.float64),
             cam2world=cam2world, points=out["points"][0].numpy(), local_points=local_points, conf=conf,
             colors=torch.stack(self.keyframe_colors).numpy(), K=estimate_intrinsics(local_points, conf),
             image_size=tuple(self.image_size), input_size=tuple(self.input_size), frames=frames, frontend=frontend,
             stats=self.stats())
+        if self.viewer is not None:
+            t0 = time.perf_counter()
+            self.viewer.finish(result, self.cfg.output)
+            self.viewer_seconds += time.perf_counter() - t0
+            result.stats["viewer_seconds"] = self.viewer_seconds  # not in the stages' times (nor FPS)
+            if self._owns_viewer:
+                self.viewer.close()
+        return result
 
     def stats(self) -> dict:
         total = sum(self.times.values())
