@@ -14,6 +14,9 @@ between consecutive keyframes; the frontend-only ATE (a second run with the back
 paper's Table 6 ablation); accuracy / completion / chamfer by the NICER-SLAM recipe against the
 keyframes' GT depth back-projected with the GT poses. Also FPS and the keyframe count; `trajectory.png` shows GT and aligned estimate from above. Writes
 `OUT/results.json` ({"sequences": {...}, "mean": {...}}), `OUT/results.md`, `OUT/config.yaml`.
+With `recording=true` also `OUT/<sequence_id>/recording.rrd` (rerun, the `viz` extra): the run
+as `python -m slamformer.slam ... viewer.save=` logs it, plus the keyframes' ground truth and the
+Sim(3)-aligned estimate in the dataset's world (`slamformer.slam.viewer`); `rerun FILE` opens it.
 
 `evaluate_sequences(model, dataset_dir, sequence_ids, cfg)` is the same evaluation as a function
 (trainer validation, the demo). Exit codes: 0 done, 1 no sequence could be scored, 2 bad input,
@@ -62,10 +65,14 @@ class EvalConfig:
     icp_threshold_m: float = 0.1
     completion_threshold_m: float = 0.05
     seed: int = 0
+    recording: bool = False                              # OUT/<sequence>/recording.rrd (rerun; the viz extra)
 
 
 def validate(cfg: EvalConfig) -> EvalConfig:
     validate_slam(cfg.slam)
+    if cfg.slam.viewer.kind != "none":  # two runs per sequence, many sequences: one file each is ours to name
+        raise ConfigError("key 'slam.viewer.kind': training.evaluate does not take the runner's viewer; "
+                          "recording=true writes OUT/<sequence>/recording.rrd for each sequence")
     if cfg.keyframes not in KEYFRAME_SOURCES:
         raise ConfigError(f"key 'keyframes': must be one of {KEYFRAME_SOURCES}, got {cfg.keyframes!r}")
     for key in ("num_points", "gt_points_per_keyframe", "max_sequences"):
@@ -102,12 +109,14 @@ def frame_timestamps(frames_info: list[dict], n: int) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- one run
-def run_slam(model, dataset_dir: Path, entry: dict, cfg: EvalConfig, slam_cfg: SLAMConfig, rng, collect_gt: bool):
-    """Feed a sequence to a fresh SLAM run. Returns (result, gt) where gt holds the GT pose,
-    timestamp of every taken frame and GT points of the keyframes (when collect_gt)."""
+def run_slam(model, dataset_dir: Path, entry: dict, cfg: EvalConfig, slam_cfg: SLAMConfig, rng, collect_gt: bool,
+             viewer=None):
+    """Feed a sequence to a fresh SLAM run (logged to `viewer` if given). Returns (result, gt)
+    where gt holds the GT pose, K, timestamp of every taken frame, the image size (w, h) and
+    GT points of the keyframes (when collect_gt)."""
     from slamformer.slam import SLAM
-    slam = SLAM(model, slam_cfg)
-    gt_pose, gt_info, gt_points, kf_points_for = {}, {}, [], []
+    slam = SLAM(model, slam_cfg, viewer=viewer)
+    gt_pose, gt_K, gt_info, gt_points, size = {}, {}, {}, [], (0, 0)
     bar = progress(desc=f"{entry['id']}{'' if slam_cfg.backend.enabled else ' (frontend only)'}", total=entry.get("num_frames"),
                    unit="frame")
     for frame in sequence_frames(dataset_dir, entry):
@@ -118,7 +127,9 @@ def run_slam(model, dataset_dir: Path, entry: dict, cfg: EvalConfig, slam_cfg: S
         if info is None:
             continue
         gt_pose[info.index] = frame.cam2world
+        gt_K[info.index] = frame.K
         gt_info[info.index] = frame.info
+        size = (frame.rgb.shape[1], frame.rgb.shape[0])
         if info.is_keyframe and collect_gt:
             valid = frame.depth_m > 0
             pts = depth_to_world_points(frame.depth_m, frame.K, frame.cam2world)[valid]
@@ -131,7 +142,8 @@ def run_slam(model, dataset_dir: Path, entry: dict, cfg: EvalConfig, slam_cfg: S
     result = slam.finish()
     n = slam.num_frames
     stamps = frame_timestamps([gt_info[i] for i in range(n)], n)
-    return result, {"pose": np.stack([gt_pose[i] for i in range(n)]), "timestamps": stamps,
+    return result, {"pose": np.stack([gt_pose[i] for i in range(n)]), "K": np.stack([gt_K[i] for i in range(n)]),
+                    "timestamps": stamps, "size": size,
                     "points": np.concatenate(gt_points) if gt_points else np.zeros((0, 3))}
 
 
@@ -145,13 +157,32 @@ def _slam_config(cfg: EvalConfig, backend: bool) -> SLAMConfig:
     return c
 
 
+def _open_recording(cfg: EvalConfig, entry: dict, out_dir: Path | None):
+    """The sequence's recording (OUT/<sequence>/recording.rrd) when `recording=true`, else None."""
+    if not cfg.recording:
+        return None
+    if out_dir is None:
+        log.warning("recording=true needs an output folder; no recording of %s is written", entry["id"])
+        return None
+    from slamformer.slam.config import ViewerConfig
+    from slamformer.slam.viewer import SLAMViewer
+    vcfg = ViewerConfig(kind="rerun", save=str(out_dir / entry["id"] / "recording.rrd"), live="off")
+    return SLAMViewer(vcfg, name=entry["id"], conf_percentile=cfg.slam.output.conf_percentile, evaluation=True)
+
+
 def evaluate_sequence(model, dataset_dir: Path, entry: dict, cfg: EvalConfig, out_dir: Path | None = None) -> dict:
     """Metrics of one sequence (None where undefined, with the reason in `notes`)."""
     from slamformer import metrics
     from slamformer.slam.outputs import confident_points, write_tum
 
     rng = np.random.default_rng(cfg.seed)
-    result, gt = run_slam(model, dataset_dir, entry, cfg, _slam_config(cfg, True), rng, cfg.reconstruction)
+    viewer = _open_recording(cfg, entry, out_dir)
+    try:
+        result, gt = run_slam(model, dataset_dir, entry, cfg, _slam_config(cfg, True), rng, cfg.reconstruction, viewer)
+    except BaseException:
+        if viewer is not None:
+            viewer.close()  # what was logged so far stays readable
+        raise
     kf = result.frame_indices
     est, ref, stamps = result.cam2world, gt["pose"][kf], gt["timestamps"][kf]
     row = {"frames": result.stats["frames"], "keyframes": int(len(kf)), "backend_passes": result.stats["backend_passes"],
@@ -207,6 +238,10 @@ def evaluate_sequence(model, dataset_dir: Path, entry: dict, cfg: EvalConfig, ou
                 row["frontend_ate_rmse_m"] = metrics.ate(fe_gt["pose"][fkf], fe.cam2world)["rmse"]
             except (ValueError, np.linalg.LinAlgError) as e:
                 row["notes"].append(f"frontend ATE undefined: {e}")
+    if viewer is not None:
+        aligned = metrics.apply_sim3_to_poses(sim3, est) if sim3 is not None else None
+        viewer.evaluation(ref, aligned, gt["K"][kf], gt["size"], gt["points"])
+        viewer.close()
     if out_dir is not None:
         atomic_write_json(out_dir / entry["id"] / "metrics.json", row)
         if sim3 is not None:
@@ -304,6 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     setup_logging(args.quiet, args.verbose)
     from slamformer.checkpoint import CheckpointError
+    from slamformer.core.viewer import ViewerError, require_rerun
     from slamformer.slam import InputError
     from slamformer.slam.__main__ import load_model
     if args.benchmark:
@@ -317,10 +353,12 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out)
         if out.exists() and not out.is_dir():  # before the runs, not after them
             raise InputError(f"--out {out}: exists and is not a folder")
+        if cfg.recording:
+            require_rerun()
         model = load_model(args.checkpoint, cfg.slam.model_size, cfg.slam.device)
         results = evaluate_sequences(model, args.dataset, None, cfg, out)
         save_config(cfg, out / "config.yaml")
-    except (ConfigError, CheckpointError, InputError, ShardFormatError) as e:
+    except (ConfigError, CheckpointError, InputError, ShardFormatError, ViewerError) as e:
         log.error("%s", e)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
@@ -342,6 +380,7 @@ def benchmark_main(args) -> int:
     from slamformer.checkpoint import CheckpointError
     from slamformer.slam import InputError
     from training.data.convert import ConvertError
+    from slamformer.core.viewer import ViewerError
     from training.paper_benchmarks import run_benchmark
 
     if not args.root:
@@ -349,7 +388,7 @@ def benchmark_main(args) -> int:
         return EXIT_BAD_INPUT
     try:
         res = run_benchmark(args.benchmark, args.root, args.checkpoint, args.out, args.overrides, args.runs)
-    except (ConfigError, CheckpointError, InputError, ShardFormatError, ConvertError) as e:
+    except (ConfigError, CheckpointError, InputError, ShardFormatError, ConvertError, ViewerError) as e:
         log.error("%s", e)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
