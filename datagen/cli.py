@@ -3,6 +3,7 @@
     python -m datagen generate --config configs/datagen/procedural.yaml out=DIR [key=value ...]
                                [--workers N] [--shard-index i --num-shards n] [--retry-skipped]
     python -m datagen inspect DATASET [--max-sequences N] [--out DIR]
+    python -m datagen inspect DATASET --viewer [spawn|serve|connect] [--save PATH.rrd] [--sequence ID ...]
     python -m datagen validate DATASET [--max-sequences N]
     python -m datagen merge DATASET      # rebuild manifest.json from the records (generated or converted)
 
@@ -89,9 +90,26 @@ def _dataset_command(name, argv) -> int:
     if name == "inspect":
         p.add_argument("--out", default=None, help="folder for the PNGs and summaries (default DATASET/inspect; "
                                                   "give one for a dataset on read-only storage)")
+        v = p.add_argument_group("viewer (rerun, the viz extra; instead of the PNGs, writes nothing into DATASET)")
+        v.add_argument("--viewer", nargs="?", const="auto", default=None, choices=("auto", "spawn", "serve", "connect"),
+                       help="show the sequences in rerun: planned and perturbed poses, frames, depth, the scene mesh. "
+                            "auto (default): a viewer window where there is a display; serve: a web viewer; "
+                            "connect: a running viewer (--viewer-url)")
+        v.add_argument("--save", default=None, metavar="PATH.rrd", help="write the recording there (implies --viewer; "
+                                                                        "open it later with: rerun PATH.rrd)")
+        v.add_argument("--viewer-url", default="", help="--viewer connect: the viewer's gRPC URL "
+                                                        "(default rerun+http://127.0.0.1:9876/proxy)")
+        v.add_argument("--sequence", action="append", default=[], metavar="ID", help="only this sequence (repeatable)")
+        v.add_argument("--no-mesh", action="store_true", help="leave the scene mesh out (HM3D meshes are large)")
     add_logging_args(p)
     args = p.parse_args(argv)
     setup_logging(args.quiet, args.verbose)
+    if name == "inspect" and (args.viewer or args.save):
+        from .viewer import show_dataset
+
+        show_dataset(args.dataset, save=args.save or "", live=args.viewer or "off", url=args.viewer_url,
+                     sequences=args.sequence, max_sequences=args.max_sequences, mesh=not args.no_mesh)
+        return 0
     if name == "inspect":
         from .inspect import inspect_dataset
 

@@ -61,42 +61,50 @@ def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-def check_save_path(save: str, what: str = "viewer.save") -> Path:
+def check_save_path(save: str, flag: str = "viewer.save") -> Path:
     """The recording path, checked before any work: an .rrd file whose folder exists or can be made."""
+    what = _opt(flag, save)
     path = Path(save).expanduser()
     if path.suffix != ".rrd":
-        raise ViewerError(f"{what}={save}: a recording file must end in .rrd (rerun opens it by its extension)")
+        raise ViewerError(f"{what}: a recording file must end in .rrd (rerun opens it by its extension)")
     if path.is_dir():
-        raise ViewerError(f"{what}={save}: is a folder; give a file name such as {path / 'run.rrd'}")
+        raise ViewerError(f"{what}: is a folder; give a file name such as {path / 'run.rrd'}")
     parent = path.parent
     if parent.exists() and not parent.is_dir():
-        raise ViewerError(f"{what}={save}: {parent} is not a folder")
+        raise ViewerError(f"{what}: {parent} is not a folder")
     try:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise ViewerError(f"{what}={save}: cannot create {parent} ({exc.strerror or exc})") from None
+        raise ViewerError(f"{what}: cannot create {parent} ({exc.strerror or exc})") from None
     if not os.access(parent, os.W_OK):
-        raise ViewerError(f"{what}={save}: {parent} is not writable")
+        raise ViewerError(f"{what}: {parent} is not writable")
     return path
 
 
-def resolve_live(live: str, save: str, flag: str = "viewer.live") -> str:
-    """The live mode `auto` stands for here, or ViewerError when nothing could be shown."""
+def _opt(flag: str, value: str) -> str:
+    """How a user writes an option: `viewer.live=serve` (config key) or `--viewer serve` (flag)."""
+    return f"{flag} {value}" if flag.startswith("-") else f"{flag}={value}"
+
+
+def resolve_live(live: str, save: str, flag: str = "viewer.live", save_flag: str = "viewer.save") -> str:
+    """The live mode `auto` stands for here, or ViewerError when nothing could be shown.
+    `flag` / `save_flag`: how the caller's users spell the two options (for the messages)."""
     if live not in LIVE_MODES:
-        raise ViewerError(f"{flag}={live}: must be one of {LIVE_MODES}")
+        raise ViewerError(f"{_opt(flag, live)}: must be one of {LIVE_MODES}")
     if live == "auto":
         if save:
             return "off"
         if has_display():
             return "spawn"
         raise ViewerError(f"no display here (DISPLAY is not set) to open a viewer window on: write a recording with "
-                          f"viewer.save=run.rrd (then `rerun run.rrd` where there is a screen), serve a web viewer "
-                          f"with {flag}=serve, or stream to a viewer elsewhere with {flag}=connect")
+                          f"{_opt(save_flag, 'run.rrd')} (then `rerun run.rrd` where there is a screen), serve a web "
+                          f"viewer with {_opt(flag, 'serve')}, or stream to a viewer elsewhere with {_opt(flag, 'connect')}")
     if live == "off" and not save:
-        raise ViewerError(f"{flag}=off and no recording file: nothing would be shown or written (give viewer.save=PATH)")
+        raise ViewerError(f"{_opt(flag, 'off')} and no recording file: nothing would be shown or written "
+                          f"(give {_opt(save_flag, 'PATH')})")
     if live == "spawn" and not has_display():
-        raise ViewerError(f"{flag}=spawn: no display here (DISPLAY is not set); use viewer.save=PATH, "
-                          f"{flag}=serve or {flag}=connect")
+        raise ViewerError(f"{_opt(flag, 'spawn')}: no display here (DISPLAY is not set); use {_opt(save_flag, 'PATH')}, "
+                          f"{_opt(flag, 'serve')} or {_opt(flag, 'connect')}")
     return live
 
 
@@ -139,12 +147,13 @@ def _rerun_executable() -> str | None:
 
 
 def open_stream(app_id: str, *, save: str = "", live: str = "auto", url: str = "", grpc_port: int = 9876,
-                web_port: int = 9090, blueprint=None, name: str = "", live_flag: str = "viewer.live") -> Stream:
+                web_port: int = 9090, blueprint=None, name: str = "", live_flag: str = "viewer.live",
+                save_flag: str = "viewer.save") -> Stream:
     """A new recording stream (its own, not rerun's global one) sending to the sinks asked
     for (see the module doc). Raises ViewerError for a user mistake."""
     rr = require_rerun()
-    path = check_save_path(save) if save else None
-    mode = resolve_live(live, save, live_flag)
+    path = check_save_path(save, save_flag) if save else None
+    mode = resolve_live(live, save, live_flag, save_flag)
     rec = rr.RecordingStream(app_id)
     if name:
         rec.send_recording_name(name)
@@ -156,8 +165,8 @@ def open_stream(app_id: str, *, save: str = "", live: str = "auto", url: str = "
         try:
             rr.spawn(port=grpc_port, connect=False, executable_path=_rerun_executable(), recording=rec)
         except Exception as exc:  # the binary missing or failing to start: the user's environment
-            raise ViewerError(f"{live_flag}=spawn: could not start the rerun viewer ({exc}); "
-                              "use viewer.save=PATH and open the file later") from None
+            raise ViewerError(f"{_opt(live_flag, 'spawn')}: could not start the rerun viewer ({exc}); "
+                              f"use {_opt(save_flag, 'PATH')} and open the file later") from None
         stream.url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
     elif mode == "connect":
         stream.url = url or DEFAULT_URL
@@ -168,8 +177,8 @@ def open_stream(app_id: str, *, save: str = "", live: str = "auto", url: str = "
             server = rr.GrpcServerSink(port=grpc_port)
             rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=server.uri)
         except Exception as exc:  # a port in use
-            raise ViewerError(f"{live_flag}=serve: could not serve on ports {grpc_port} / {web_port} ({exc}); "
-                              "choose others with viewer.grpc_port= / viewer.web_port=") from None
+            raise ViewerError(f"{_opt(live_flag, 'serve')}: could not serve on ports {grpc_port} (gRPC) / {web_port} "
+                              f"(web page) ({exc}); is another viewer or run serving there? Choose other ports") from None
         sinks.append(server)
         from urllib.parse import quote
         stream.url = server.uri
