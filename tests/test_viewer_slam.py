@@ -69,9 +69,14 @@ def test_recording_holds_every_entity_and_one_image_per_keyframe(run):
     out, rows = run
     kf = np.load(out / "keyframes.npz")
     expected = {"/world", "/world/camera", "/world/camera/image", "/world/camera/depth", "/world/trajectory", "/world/map",
-                *(f"/world/keyframes/kf_{k:06d}{s}" for k in range(N) for s in ("", "/points"))}
+                *(f"/world/keyframes/kf_{k:06d}{s}" for k in range(N) for s in ("", "/frustum", "/points"))}
     assert expected <= set(rows), sorted(expected - set(rows))
     assert rows["/world"][0]["ViewCoordinates:xyz"] == [[3, 2, 5]]  # RDF: right, down, forward (OpenCV)
+    # 3D content under a Pinhole is in its image plane: rerun refuses to draw it in 3D
+    pinholes = {e for e, rs in rows.items() if any("Pinhole:image_from_camera" in r for r in rs)}
+    for e, rs in rows.items():
+        if any("Points3D:positions" in r or "LineStrips3D:strips" in r for r in rs):
+            assert not [p for p in pinholes if e.startswith(p + "/")], f"{e} is under a pinhole"
     images = rows["/world/camera/image"]
     assert len(images) == N == json.loads((out / "summary.json").read_text())["keyframes"]
     assert [r["frame"] for r in images] == list(kf["frame_indices"])
@@ -96,7 +101,7 @@ def test_final_poses_trajectory_and_map_equal_the_written_files(run):
         np.testing.assert_allclose(got[:3, 3], T[k, :3, 3], rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(got[:3, :3], kf["cam2world"][k, :3, :3], atol=1e-6)  # the full 3x3, not a quaternion
         np.testing.assert_allclose(got[:3, :3], T[k, :3, :3], atol=1e-4)
-        K = np.asarray(row["Pinhole:image_from_camera"][0]).reshape(3, 3).T
+        K = np.asarray(latest(rows[f"/world/keyframes/kf_{k:06d}/frustum"])["Pinhole:image_from_camera"][0]).reshape(3, 3).T
         np.testing.assert_allclose(K, kf["K"][k], rtol=1e-5)
         # the live points are cleared at the end: the map takes over
         assert "Clear:is_recursive" in latest(rows[f"/world/keyframes/kf_{k:06d}/points"])

@@ -181,7 +181,7 @@ def open_stream(app_id: str, *, save: str = "", live: str = "auto", url: str = "
                               f"(web page) ({exc}); is another viewer or run serving there? Choose other ports") from None
         sinks.append(server)
         from urllib.parse import quote
-        stream.url = server.uri
+        stream.url = f"rerun+http://localhost:{grpc_port}/proxy"  # server.uri names 0.0.0.0, the bind address
         stream.web_url = f"http://localhost:{web_port}/?url={quote(stream.url, safe='')}"
         log.info("viewer: serving the web viewer at %s (from another machine: ssh -L %d:localhost:%d -L %d:localhost:%d)",
                  stream.web_url, web_port, web_port, grpc_port, grpc_port)

@@ -11,10 +11,12 @@ Entities (`world` is the network's frame: camera 0's OpenCV axes, x right, y dow
     world/camera                       the newest keyframe: Transform3D (cam2world) + Pinhole (its K)
     world/camera/image                 its RGB at the network resolution (JPEG), one row per keyframe
     world/camera/depth                 its z-depth (network scale)
-    world/keyframes/kf_NNNNNN          keyframe N's pose and frustum; re-logged after each backend
+    world/keyframes/kf_NNNNNN          keyframe N's pose (Transform3D); re-logged after each backend
                                        pass and at the end with the poses trajectory.txt holds
+    world/keyframes/kf_NNNNNN/frustum  its camera (Pinhole: K, drawn as a frustum)
     world/keyframes/kf_NNNNNN/points   its confident points in its own camera frame (so they move
-                                       with its pose): the growing cloud; cleared at the end
+                                       with its pose; not under the Pinhole, which would make them
+                                       2D): the growing cloud; cleared at the end
     world/trajectory                   the camera centres so far; at the end those of trajectory.txt
     world/map                          at the end: the points of points.ply (a random subset of
                                        viewer.max_map_points beyond that)
@@ -100,7 +102,8 @@ class SLAMViewer:
         rec.log("world/camera/image", rr.Image(np.ascontiguousarray(colors, dtype=np.uint8)).compress(jpeg_quality=90))
         rec.log("world/camera/depth", rr.DepthImage(np.where(np.isfinite(local[..., 2]), local[..., 2], 0).astype(np.float16),
                                                     meter=1.0))
-        rec.log(keyframe_entity(k), transform(rr, T), pinhole(rr, K, w, h, plane=self.plane[k], color=KEYFRAME_COLOR))
+        rec.log(keyframe_entity(k), transform(rr, T))
+        rec.log(f"{keyframe_entity(k)}/frustum", pinhole(rr, K, w, h, plane=self.plane[k], color=KEYFRAME_COLOR))
         pts, cols = self._confident(local, conf, colors, k)
         rec.log(f"{keyframe_entity(k)}/points", rr.Points3D(pts, colors=cols))
         self._trajectory()
@@ -146,7 +149,8 @@ class SLAMViewer:
                 self.frames.append(int(result.frame_indices[k]))
                 self.poses.append(T)
             self.poses[k] = T
-            rec.log(keyframe_entity(k), transform(rr, T), pinhole(rr, result.K[k], w, h, plane=self.plane[k], color=KEYFRAME_COLOR))
+            rec.log(keyframe_entity(k), transform(rr, T))
+            rec.log(f"{keyframe_entity(k)}/frustum", pinhole(rr, result.K[k], w, h, plane=self.plane[k], color=KEYFRAME_COLOR))
             rec.log(f"{keyframe_entity(k)}/points", rr.Clear(recursive=False))
         traj = result.frames["cam2world"] if output_cfg.per_frame_poses and result.frames is not None else result.cam2world
         self._trajectory(np.asarray(traj)[:, :3, 3])
@@ -175,8 +179,7 @@ class SLAMViewer:
                 continue
             rec.log(f"evaluation/{name}", rr.LineStrips3D([poses[:, :3, 3]], colors=[color]))
             for k, T in enumerate(poses):
-                rec.log(f"evaluation/{name}/kf_{k:06d}", transform(rr, T),
-                        pinhole(rr, K[k], w, h, plane=plane, color=color))
+                rec.log(f"evaluation/{name}/kf_{k:06d}", transform(rr, T), pinhole(rr, K[k], w, h, plane=plane, color=color))
         if gt_points is not None and len(gt_points):
             pts = gt_points
             if len(pts) > self.cfg.max_map_points:
