@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= outputs/demo
 
-.PHONY: setup demo test test-habitat clean-venv
+.PHONY: setup demo test test-viz test-habitat clean-venv
 
 setup: $(STAMP)
 
@@ -24,6 +24,14 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# The viewer's tests (rerun-sdk, the `viz` extra, is not in `dev`: ~670 MB installed). Installs the
+# extra into .venv, then runs them; the web-page screenshot test also needs a chromium binary
+# (apt install chromium) and skips without one.
+VIZ_TESTS := tests/test_viewer_slam.py tests/test_viewer_eval.py tests/test_viewer_datagen.py tests/test_viewer_web.py
+test-viz: $(STAMP)
+	$(PY) -m pip install -q -e ".[viz]"
+	$(PY) -m pytest -q $(VIZ_TESTS)
 
 # The habitat backend's tests (every test named or parametrised "habitat", and the simulator
 # conformance suite with both backends side by side) in an environment where habitat-sim imports

@@ -23,3 +23,7 @@ output:
   voxel_size_m: 0.0
   dense_npz: false
   frontend_outputs: false
+viewer:                 # the run in rerun (pip install -e ".[viz]"); on the command line viewer=rerun
+  kind: none            # none | rerun
+  save: ""              # .rrd written as the run goes (rerun PATH opens it)
+  live: auto            # auto (none with save, else spawn) | spawn | connect | serve | off

@@ -11,7 +11,7 @@ Where the data goes (`open_stream`):
 - `save`: an `.rrd` file written as the run goes (`rerun PATH` opens it later, also
   half-written after an interrupted run);
 - `live`: `spawn` a native viewer (needs a display), `connect` to a running one (`url`, e.g.
-  through an SSH tunnel: `ssh -L 9876:localhost:9876 host`, then `rerun` on your machine),
+  `rerun` on your machine and `ssh -R 9876:localhost:9876 host` to the one that runs),
   `serve` a web viewer (gRPC on `grpc_port`, the page on `web_port`; the process keeps
   serving after the run until Ctrl-C), `off`, or `auto`: nothing live when `save` is given,
   else `spawn` where there is a display and a `ViewerError` naming the choices where there is
