@@ -12,6 +12,7 @@ itself is only read; a folder that cannot be written is refused up front, in one
                             between consecutive walking keyframes, regions per sequence
                             (datagen.quality): numbers and histograms
 Needs only the dataset folder (not the scene files). Must not import torch.
+`--viewer` / `--save PATH.rrd` show the dataset in rerun instead (datagen.viewer).
 """
 from __future__ import annotations
 
