@@ -173,6 +173,12 @@ def test_viewer_mistakes_are_one_line_and_exit_2(tmp_path, checkpoint, capsys, m
     assert "is a folder" in bad("viewer=rerun", f"viewer.save={tmp_path / 'adir.rrd'}")
     assert "add viewer=rerun" in bad(f"viewer.save={tmp_path / 'x.rrd'}")
     assert "viewer.live" in bad("viewer=rerun", "viewer.live=window")
+    import socket
+    with socket.socket() as sock:  # a port nothing listens on
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    line = bad("viewer=rerun", "viewer.live=connect", f"viewer.url=rerun+http://127.0.0.1:{port}/proxy")
+    assert "no viewer listens" in line and str(port) in line
     monkeypatch.setitem(sys.modules, "rerun", None)  # as if rerun-sdk were not installed
     line = bad("viewer=rerun", f"viewer.save={tmp_path / 'x.rrd'}")
     assert "rerun-sdk" in line and ".[viz]" in line

@@ -125,7 +125,10 @@ class Stream:
         reads from this process)."""
         if self.closed:
             return
-        self.rec.flush()
+        try:
+            self.rec.flush()
+        except RuntimeError as exc:  # a viewer that went away mid-run: the outputs and the file are still fine
+            log.warning("viewer: not everything reached %s (%s)", self.url or "the viewer", str(exc).splitlines()[0])
         if self.live == "serve" and wait_if_serving:
             import time
             log.info("viewer: the run is done; the web viewer keeps serving it at %s until Ctrl-C", self.web_url)
@@ -138,6 +141,24 @@ class Stream:
         self.closed = True
         if self.save is not None:
             log.info("recording written: %s (open it with: rerun %s)", self.save, self.save)
+
+
+def _listening(url: str, timeout_s: float = 0.0) -> bool:
+    """Whether something accepts TCP connections at the host:port of a rerun gRPC URL."""
+    import socket
+    import time
+    from urllib.parse import urlparse
+    parsed = urlparse(url.replace("rerun+http", "http", 1).replace("rerun+https", "https", 1).replace("rerun://", "https://", 1))
+    host, port = parsed.hostname or "127.0.0.1", parsed.port or 9876
+    t_end = time.monotonic() + timeout_s
+    while True:
+        try:
+            with socket.create_connection((host, port), timeout=2.0):
+                return True
+        except OSError:
+            if time.monotonic() >= t_end:
+                return False
+            time.sleep(0.25)
 
 
 def _rerun_executable() -> str | None:
@@ -168,8 +189,15 @@ def open_stream(app_id: str, *, save: str = "", live: str = "auto", url: str = "
             raise ViewerError(f"{_opt(live_flag, 'spawn')}: could not start the rerun viewer ({exc}); "
                               f"use {_opt(save_flag, 'PATH')} and open the file later") from None
         stream.url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+        if not _listening(stream.url, timeout_s=5.0):  # it exits at once without a usable graphics driver
+            raise ViewerError(f"{_opt(live_flag, 'spawn')}: the rerun viewer did not start (its messages above say why, "
+                              f"e.g. a graphics driver it cannot draw with); use {_opt(save_flag, 'PATH')} and open the "
+                              f"file elsewhere, or {_opt(live_flag, 'serve')} for a web viewer")
     elif mode == "connect":
         stream.url = url or DEFAULT_URL
+        if not _listening(stream.url):
+            raise ViewerError(f"{_opt(live_flag, 'connect')}: no viewer listens at {stream.url}; start one there "
+                              f"(`rerun`, or through `ssh -R 9876:localhost:9876` from the machine that has it)")
     if stream.url:
         sinks.append(rr.GrpcSink(stream.url))
     if mode == "serve":
