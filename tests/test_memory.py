@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from slamformer.core.config import load_config
+from slamformer.core.config import ConfigError, load_config
 from slamformer.model import SLAMFormer
 from training.config import TrainConfig
 from training.losses import three_mode_loss
@@ -118,3 +118,18 @@ def test_cli_prints_the_figures_and_json_last():
     r = subprocess.run([sys.executable, "-m", "training.memory", "--config", "configs/train/tiny.yaml", "optim.lrr=1"],
                        cwd=REPO, capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "optim.lrr" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_the_accelerate_config_gives_the_total_processes_and_the_strategy(tmp_path):
+    from training.memory import processes_from_accelerate
+
+    repo = Path(__file__).resolve().parents[1] / "configs" / "accelerate"
+    assert processes_from_accelerate(str(repo / "fsdp_8gpu_bf16.yaml")) == (8, "fsdp")
+    assert processes_from_accelerate(str(repo / "8gpu_bf16.yaml")) == (8, "ddp")
+    multi = tmp_path / "multi.yaml"  # accelerate's num_processes is the total over the machines
+    multi.write_text("distributed_type: FSDP\nnum_machines: 4\nnum_processes: 32\n")
+    assert processes_from_accelerate(str(multi)) == (32, "fsdp")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("num_processes: eight\n")
+    with pytest.raises(ConfigError, match="num_processes must be a whole number"):
+        processes_from_accelerate(str(bad))

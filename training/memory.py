@@ -285,8 +285,14 @@ def processes_from_accelerate(path: str | None) -> tuple[int, str] | None:
         acc = yaml.safe_load(Path(path).read_text()) or {}
     except (OSError, yaml.YAMLError) as exc:
         raise ConfigError(f"{path}: not a readable accelerate config ({exc})") from None
+    if not isinstance(acc, dict):
+        raise ConfigError(f"{path}: not an accelerate config (a YAML mapping with num_processes, distributed_type)")
     strategy = "fsdp" if str(acc.get("distributed_type", "")).upper() == "FSDP" else "ddp"
-    return int(acc.get("num_processes", 1)) * int(acc.get("num_machines", 1) or 1), strategy
+    processes = acc.get("num_processes", 1)
+    if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
+        raise ConfigError(f"{path}: num_processes must be a whole number >= 1, got {processes!r}")
+    # accelerate's num_processes is the total over all machines (num_machines x per machine)
+    return processes, strategy
 
 
 def format_table(e: MemoryEstimate) -> str:
