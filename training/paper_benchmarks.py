@@ -214,7 +214,7 @@ def run_benchmark(name: str, root, checkpoint, out, overrides: list[str], runs: 
     """Convert, evaluate `runs` times, aggregate and write OUT/results.{json,md}; returns the results."""
     from slamformer.core.config import load_config, save_config
     from slamformer.slam.__main__ import load_model
-    from training.evaluate import DEFAULT_CONFIG, EvalConfig, evaluate_sequences, validate
+    from training.evaluation import DEFAULT_CONFIG, EvalConfig, evaluate_sequences, validate
 
     if name not in BENCHMARKS:
         raise ConfigError(f"--benchmark {name!r}: one of {', '.join(BENCHMARKS)}")

@@ -124,7 +124,7 @@ def slam_validation(model, cfg, accelerator) -> dict[str, float]:
     (the runner is sequential); the others wait. Keyframes are the dataset's (a young model's
     own keyframe test may accept none), at the validation width."""
     from training.data.reader import index_source
-    from training.evaluate import EvalConfig, evaluate_sequences
+    from training.evaluation import EvalConfig, evaluate_sequences
 
     result: dict[str, float] = {}
     if accelerator.is_main_process:
