@@ -240,7 +240,7 @@ class Manifest:
         if not isinstance(d, dict):
             raise ManifestError(f"{where}: top level is not an object")
         version = d.get("format_version", FORMAT_VERSION)
-        if version not in READABLE_VERSIONS:
+        if isinstance(version, bool) or version not in READABLE_VERSIONS:  # True == 1 in Python
             raise ManifestError(f"{where}: format_version {version!r}, this reader knows {list(READABLE_VERSIONS)}")
         d = _upgrade_v1(d) if version == 1 else dict(d)
         seqs = d.pop("sequences", []) or []
