@@ -200,15 +200,18 @@ def test_route_counts_the_pairs_own_regions_and_caps_the_legs():
     assert capped.regions == [0, 1, 2, 3] and len(capped.goals) == 4
 
 
-def test_route_does_not_chain_across_islands():
+@pytest.mark.parametrize("leg_min", [0.5, 0.0])
+def test_route_does_not_chain_across_islands(leg_min):
     """Past the island border (x = 10) there is no path: the route ends at region 4 although
-    min_regions asks for 8 and legs remain."""
+    min_regions asks for 8 and legs remain; also with no lower bound on a leg's length (an
+    empty path's length, 0, is then within bounds)."""
     from datagen.route import extend_route
 
     sim = Corridor(split=True)
     cands = _cands(sim, np.arange(1.0, 20.0, 2.0))
     pair = _points([0.2, 1.8])
-    route = extend_route(sim, np.random.default_rng(0), pair, pair[-1], cands, _route_cfg(min_regions=8))
+    route = extend_route(sim, np.random.default_rng(0), pair, pair[-1], cands,
+                         _route_cfg(min_regions=8, leg_min_geodesic_m=leg_min))
     assert route.regions == [0, 1, 2, 3, 4] and route.path[:, 0].max() < 10
 
 
