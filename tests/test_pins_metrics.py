@@ -294,3 +294,40 @@ def test_reconstruction_accuracy_is_prediction_to_gt():
     assert got["completion"] == pytest.approx(d.min(0).mean(), rel=1e-9)
     assert got["completion_ratio"] == pytest.approx((d.min(0) < 0.05).mean())
     assert got["accuracy"] > 2 * got["completion"] > 0.2
+
+
+def test_runner_detected_keyframes_keep_their_frame_index_and_timestamp(monkeypatch):
+    """The real runner (tiny model) with its keyframe test scripted to accept frames 2, 3 and 6
+    of 8 (frame 0 always is one): `frame_indices` are the input-frame indices 0, 2, 3, 6 (what
+    evaluate indexes its GT with) and `timestamps` the timestamps those frames were given, not
+    the keyframe ordinals; the per-frame trajectory keeps every frame's own timestamp."""
+    import dataclasses
+
+    from _model_helpers import IMAGE_SIZE, active_tiny
+    from slamformer.slam import SLAM, SLAMConfig, keyframes
+
+    real, calls = keyframes.decide, []
+
+    def scripted(P0, P1, tau, rotation_deg=0.0):
+        calls.append(len(calls) + 1)  # the frame index of the frame being tested (frame 0 is not)
+        return dataclasses.replace(real(P0, P1, tau, rotation_deg), is_keyframe=calls[-1] in DETECTED)
+
+    monkeypatch.setattr(keyframes, "decide", scripted)
+    cfg = SLAMConfig(image_width=IMAGE_SIZE[1])
+    cfg.output.per_frame_poses = True
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # passes this small run ~100x slower with 2 threads on a busy 2-core machine
+    try:
+        slam = SLAM(active_tiny(seed=3), cfg)
+        rng = np.random.default_rng(0)
+        infos = [slam.add_frame(rng.integers(0, 256, (*IMAGE_SIZE, 3), dtype=np.uint8), float(t)) for t in STAMPS]
+        res = slam.finish()
+    finally:
+        torch.set_num_threads(threads)
+    assert [i.index for i in infos] == list(range(N_FRAMES)) and calls == list(range(1, N_FRAMES))
+    assert [i.index for i in infos if i.is_keyframe] == DETECTED
+    assert res.frame_indices.tolist() == DETECTED
+    np.testing.assert_array_equal(res.timestamps, STAMPS[DETECTED])
+    assert res.cam2world.shape == (len(DETECTED), 4, 4)
+    assert res.frames["indices"].tolist() == list(range(N_FRAMES))
+    np.testing.assert_array_equal(res.frames["timestamps"], STAMPS)
