@@ -252,6 +252,13 @@ def check_camera(info: dict) -> tuple[np.ndarray, np.ndarray]:
     if not (K[0, 0] > 0 and K[1, 1] > 0) or np.abs(T[3] - (0, 0, 0, 1)).max() > 1e-6:
         raise ShardFormatError(f"not a pinhole K with positive focal lengths and a rigid cam2world "
                                f"(K {K.tolist()}, last row of cam2world {T[3].tolist()})")
+    # A mirrored, scaled or sheared rotation would be trained on as a pose. The tolerance is the
+    # converters' (training.data.convert accepts 1e-3: poses stored as text in float32).
+    R = T[:3, :3]
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > 1e-3 or np.linalg.det(R) <= 0:
+        raise ShardFormatError(f"cam2world's rotation is not a rotation (max |R^T R - I| = {err:.2e}, "
+                               f"det {np.linalg.det(R):.4f})")
     return K, T
 
 

@@ -335,3 +335,26 @@ def test_validator_rigidity_check_on_general_rotations():
         bottom = T.copy()
         bottom[3, 0] = 0.1
         assert "last row" in _rigid_problem(bottom, "cam2world")
+
+
+@pytest.mark.parametrize("bad,what", [
+    (np.diag([1.0, 1.0, -1.0]), "mirrored"),
+    (np.diag([1.0, 1.0, 1.1]), "scaled"),
+    (np.array([[1.0, 0.2, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]), "sheared"),
+])
+def test_the_readers_camera_check_refuses_a_rotation_that_is_not_one(bad, what):
+    from datagen.shards import ShardFormatError, check_camera
+
+    K = [[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]]
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", [20, -35, 50], degrees=True).as_matrix()  # roll, pitch and yaw
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    K_out, T_out = check_camera({"K": K, "cam2world": T.tolist()})
+    assert np.array_equal(T_out, T)
+    noisy = T.copy()
+    noisy[:3, :3] += 2e-4  # float32-text noise, as converted datasets hold: accepted
+    check_camera({"K": K, "cam2world": noisy.tolist()})
+    T_bad = T.copy()
+    T_bad[:3, :3] = T[:3, :3] @ bad
+    with pytest.raises(ShardFormatError, match="not a rotation"):
+        check_camera({"K": K, "cam2world": T_bad.tolist()})
