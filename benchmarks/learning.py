@@ -16,7 +16,10 @@ Stages (each the CLI a user types; a rerun resumes every one of them):
    the pretraining scenes -> `DIR/pretrain/model.safetensors`;
 3. fine-tune: `python -m training.train --config configs/train/finetune.yaml init=...` from
    that checkpoint on the domain mixed with synthetic data (the recipe's mix), shrunk to CPU
-   sizes -> `DIR/finetune/model.safetensors`;
+   sizes -> `DIR/finetune/model.safetensors`; and the same with LoRA adapters only
+   (`model.lora.rank`, same data, same steps, the adapters' own learning rate) ->
+   `DIR/finetune_lora/model.safetensors` (merged), compared side by side: held-out scores,
+   trainable parameters, time and peak memory;
 4. scores of the random init, the pretrained and the fine-tuned weights on the held-out scenes
    and on the domain's held-out sequences: full-mode depth AbsRel / delta1 (per-view median
    scale), relative rotation and translation-direction errors over all view pairs, each beside
@@ -68,10 +71,15 @@ class LearningConfig:
     pretrain_lr: float = 1e-3
     finetune_steps: int = 200
     finetune_lr: float = 3e-4
+    lora_rank: int = 8               # the LoRA fine-tune: adapters on the decoder's and the heads' blocks
+    lora_alpha: float = 16.0
+    lora_lr: float = 1e-3            # adapters start at zero and are few: the usual higher LoRA rate
     eval_every: int = 200
     slam_frames: int = 120           # first frames of each held-out sequence scored by SLAM (0 = all)
     score_samples: int = 8           # view draws per held-out source for the depth / pose scores
     workers: int = 2
+    pretrained: str = ""             # fine-tune this checkpoint instead of pretraining (stage 2 skipped, still scored)
+    results: str = "learning"        # benchmarks/results/<results>.json / .md / _curves.png
 
 
 def sh(stage: str, args: list[str], env: dict | None = None) -> None:
@@ -168,19 +176,21 @@ def from_scratch_loss() -> dict:
     return yaml.safe_load((ROOT / "configs/train/tiny.yaml").read_text())["loss"]
 
 
-def finetune(cfg: LearningConfig, paths: dict, init: Path, run: Path) -> None:
+def finetune(cfg: LearningConfig, paths: dict, init: Path, run: Path, lora: bool = False) -> None:
     """configs/train/finetune.yaml (domain 800 : synthetic 200 per epoch, val.at_start) at CPU
     sizes: the resolution, views, steps, no bf16, no checkpointing, one worker; with the loss
-    settings the checkpoint was pretrained with."""
-    sh("finetune", ["training.train", "--config", "configs/train/finetune.yaml", f"out={run}", f"init={init}",
+    settings the checkpoint was pretrained with. `lora`: adapters only, at `lora_lr`."""
+    lr = cfg.lora_lr if lora else cfg.finetune_lr
+    extra = [f"model.lora.rank={cfg.lora_rank}", f"model.lora.alpha={cfg.lora_alpha}"] if lora else []
+    sh("finetune_lora" if lora else "finetune", ["training.train", "--config", "configs/train/finetune.yaml", f"out={run}", f"init={init}",
                     f"data_root={paths['domain'].parent}", f"data.sources.1.paths=[{paths['pretrain']}]",
                     f"data.sources.0.num_views={cfg.views}", f"data.sources.1.num_views={cfg.views}",
                     f"val.sources.0.num_views={cfg.views}", f"val.sources.0.samples_per_epoch={cfg.score_samples}",
                     # the pretrained checkpoint's loss settings (tiny.yaml: its confidence head outputs log sigma)
                     *[f"loss.{k}={v}" for k, v in from_scratch_loss().items()],
                     "mixed_precision=no", "model.grad_checkpointing=false", "data.buckets.zoom_px=8",
-                    f"max_steps={cfg.finetune_steps}", f"optim.lr={cfg.finetune_lr}", "optim.min_lr=1e-6",
-                    *common_train_args(cfg)])
+                    f"max_steps={cfg.finetune_steps}", f"optim.lr={lr}", "optim.min_lr=1e-6",
+                    *extra, *common_train_args(cfg)])
 
 
 # ---------------------------------------------------------------- scoring
@@ -214,7 +224,7 @@ def score_views(checkpoint: Path | None, dataset: Path, cfg: LearningConfig) -> 
 
 def score_slam(checkpoint: Path, dataset: Path, cfg: LearningConfig, out: Path) -> dict:
     from slamformer import load_pretrained
-    from training.evaluate import EvalConfig, evaluate_sequences
+    from training.evaluation import EvalConfig, evaluate_sequences
 
     model, _ = load_pretrained(str(checkpoint))
     ec = EvalConfig(keyframes="dataset", frontend_only=False, num_points=20_000, gt_points_per_keyframe=2_000)
@@ -263,11 +273,13 @@ def markdown(res: dict) -> str:
              "Every score is on data the weights never saw, beside the trivial predictor of the same views "
              "(constant depth after the same per-view median scale fit; identity poses, whose translation direction "
              "is undefined: 90 deg; a camera that never moves, Sim(3)-aligned like the estimate).", ""]
+    if res["config"].get("pretrained"):
+        lines += [f"The fine-tunes start from `{res['config']['pretrained']}` (given; no pretraining in this run).", ""]
     for where, label in (("heldout", "held-out procedural scenes (scene seed 1000)"),
                          ("domain_val", "the new domain's held-out sequences")):
         lines += [f"## On {label}", "", "| weights | AbsRel | constant | ratio | delta1 | rot (deg) | identity | ratio | "
                   "t dir (deg) | SLAM ATE (m) | static (m) | ratio |", "|---|" + "---|" * 12]
-        for name in ("random", "pretrain", "finetune"):
+        for name in ("random", "pretrain", "finetune", "finetune_lora"):
             s = res["scores"].get(name, {}).get(where)
             if not s:
                 continue
@@ -278,11 +290,23 @@ def markdown(res: dict) -> str:
                          f"{f(v['rot_err_deg'] / v['baseline_rot_err_deg'], 2)} | {f(v['trans_dir_err_deg'], 1)} | "
                          f"{f(sl.get('ate_rmse_m'))} | {f(sl.get('static_ate_rmse_m'))} | {f(sl.get('ate_ratio'), 2)} |")
         lines.append("")
+    if res.get("finetune_vs_lora"):
+        lines += ["## Full fine-tuning vs LoRA (the same data and steps, from the same checkpoint)", "",
+                  "| fine-tune | trainable parameters | lr | time (s) | peak memory (MB) | domain AbsRel | domain rot (deg) | "
+                  "heldout AbsRel | heldout rot (deg) |", "|---|" + "---|" * 8]
+        for name, c in res["finetune_vs_lora"].items():
+            lines.append(f"| {name} | {c['trainable_parameters']:,} of {c['parameters']:,} | {c['lr']:g} | {c['time_s']:.0f} | "
+                         f"{c['peak_memory_mb']:.0f} | {c['domain_abs_rel']:.4f} | {c['domain_rot_err_deg']:.2f} | "
+                         f"{c['heldout_abs_rel']:.4f} | {c['heldout_rot_err_deg']:.2f} |")
+        lines += ["", "Peak memory is the process's resident peak on this CPU machine (the metrics' "
+                  "`peak_memory_mb`, max over the run); times are each stage's wall clock in this run, so on a "
+                  "machine shared with other work they carry its load (`load_average` in the JSON: the 1-minute "
+                  "load when each stage ended).", ""]
     lines += ["## Targets (issue 21)", ""]
     for k, v in res["targets"].items():
         lines.append(f"- {k}: {v}")
     lines += ["", f"Times: {', '.join(f'{k} {v:.0f} s' for k, v in res['times_s'].items())}.", "",
-              "Curves: `learning_curves.png`."]
+              f"Curves: `{res['config'].get('results', 'learning')}_curves.png`."]
     return "\n".join(lines) + "\n"
 
 
@@ -300,16 +324,26 @@ def main(argv: list[str] | None = None) -> None:
     t0 = time.perf_counter()
     paths = make_data(cfg, out / "data")
     times["data"] = time.perf_counter() - t0
+    pretrained = Path(cfg.pretrained) if cfg.pretrained else out / "pretrain" / "model.safetensors"
+    if not cfg.pretrained:
+        t0 = time.perf_counter()
+        pretrain(cfg, paths, out / "pretrain")
+        times["pretrain"] = time.perf_counter() - t0
+    elif not pretrained.is_file():
+        raise SystemExit(f"learning: pretrained={pretrained}: no such checkpoint")
     t0 = time.perf_counter()
-    pretrain(cfg, paths, out / "pretrain")
-    times["pretrain"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    finetune(cfg, paths, out / "pretrain" / "model.safetensors", out / "finetune")
+    finetune(cfg, paths, pretrained, out / "finetune")
     times["finetune"] = time.perf_counter() - t0
+    loads = {"finetune": os.getloadavg()[0]}
+    t0 = time.perf_counter()
+    finetune(cfg, paths, pretrained, out / "finetune_lora", lora=True)
+    times["finetune_lora"] = time.perf_counter() - t0
+    loads["finetune_lora"] = os.getloadavg()[0]
     t0 = time.perf_counter()
     scores = {}
-    for name, ckpt in (("random", None), ("pretrain", out / "pretrain" / "model.safetensors"),
-                       ("finetune", out / "finetune" / "model.safetensors")):
+    for name, ckpt in (("random", None), ("pretrain", pretrained),
+                       ("finetune", out / "finetune" / "model.safetensors"),
+                       ("finetune_lora", out / "finetune_lora" / "model.safetensors")):
         scores[name] = {}
         for where in ("heldout", "domain_val"):
             s = {"views": score_views(ckpt, paths[where], cfg)}
@@ -335,12 +369,25 @@ def main(argv: list[str] | None = None) -> None:
              "heldout rotation change": hv_ft["rot_err_deg"] / hv["rot_err_deg"] - 1.0}
     targets["finetune: domain metrics improve >= 25 %"] = min(gains["domain AbsRel"], gains["domain rotation"]) >= 0.25
     targets["finetune: heldout metrics degrade <= 10 %"] = max(gains["heldout AbsRel change"], gains["heldout rotation change"]) <= 0.10
-    curves_png({"pretrain": out / "pretrain", "finetune": out / "finetune"}, RESULTS / "learning_curves.png")
+    runs = {"pretrain": pretrained.parent, "finetune": out / "finetune", "finetune_lora": out / "finetune_lora"}
+    curves_png({k: v for k, v in runs.items() if (v / "metrics.jsonl").is_file()}, RESULTS / f"{cfg.results}_curves.png")
+    comparison = {}
+    for name, lr in (("finetune", cfg.finetune_lr), ("finetune_lora", cfg.lora_lr)):
+        summary = json.loads((out / name / "summary.json").read_text())
+        records = [json.loads(line) for line in (out / name / "metrics.jsonl").read_text().splitlines()]
+        sc = scores[name]
+        comparison[name] = {"parameters": summary["parameters"], "trainable_parameters": summary["trainable_parameters"],
+                            "lr": lr, "time_s": times[name], "load_average": loads[name],
+                            "peak_memory_mb": max(r.get("peak_memory_mb", 0.0) for r in records),
+                            "domain_abs_rel": sc["domain_val"]["views"]["abs_rel"],
+                            "domain_rot_err_deg": sc["domain_val"]["views"]["rot_err_deg"],
+                            "heldout_abs_rel": sc["heldout"]["views"]["abs_rel"],
+                            "heldout_rot_err_deg": sc["heldout"]["views"]["rot_err_deg"]}
     res = {"config": asdict(cfg), "machine": f"{platform.machine()}, {os.cpu_count()} CPUs", "times_s": times,
-           "scores": scores, "finetune_changes": gains, "targets": targets}
+           "scores": scores, "finetune_changes": gains, "finetune_vs_lora": comparison, "targets": targets}
     RESULTS.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(RESULTS / "learning.json", res)
-    atomic_write_text(RESULTS / "learning.md", markdown(res))
+    atomic_write_json(RESULTS / f"{cfg.results}.json", res)
+    atomic_write_text(RESULTS / f"{cfg.results}.md", markdown(res))
     print(markdown(res))
 
 
