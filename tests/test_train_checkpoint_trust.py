@@ -211,3 +211,27 @@ def test_a_bad_frame_in_a_loader_worker_is_one_line(tmp_path, dataset):  # noqa:
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr[-3000:]
     assert lines[0].startswith("train: ") and "rgb does not decode" in lines[0] and "train-000000.tar" in lines[0]
+
+
+def test_the_checkpoints_carry_their_config_when_the_run_folders_one_is_lost(tmp_path, dataset):  # noqa: F811
+    """out/config.yaml deleted (or never there: a folder copied without it): the newest
+    checkpoint's own config.json still refuses a changed config, naming the key; with neither,
+    resuming is refused unless asked for."""
+    cfg = write_config(tmp_path / "cfg.yaml", dataset, validation=False, max_steps=2, save_every=1)
+    out = tmp_path / "run"
+    r = run(train_cmd(cfg))
+    assert r.returncode == 0, r.stderr[-3000:]
+    newest = out / "checkpoints" / "step-00000002"
+    assert json.loads((newest / "config.json").read_text())["max_steps"] == 2
+    assert "config.json" in json.loads((newest / "COMPLETE").read_text())["files"]  # hashed with the rest
+    (out / "config.yaml").unlink()
+    r = run(train_cmd(cfg, "max_steps=4"))
+    assert r.returncode == 2 and "max_steps: 2 -> 4" in r.stderr, r.stderr[-3000:]
+    for d in (out / "checkpoints").iterdir():  # checkpoints from before config.json was written there
+        marker = json.loads((d / "COMPLETE").read_text())
+        del marker["files"]["config.json"]
+        (d / "config.json").unlink()
+        (d / "COMPLETE").write_text(json.dumps(marker))
+    (out / "config.yaml").unlink(missing_ok=True)
+    r = run(train_cmd(cfg, "max_steps=4"))
+    assert r.returncode == 2 and "whose run config is gone" in r.stderr, r.stderr[-3000:]

@@ -169,6 +169,25 @@ def config_differences(saved: dict, current: dict, defaults: dict | None = None)
     return diffs
 
 
+CHECKPOINT_CONFIG = "config.json"  # the resolved run config, in every checkpoint (hashed with it)
+
+
+def run_config_of(checkpoints: list[tuple[int, Path]], saved_config: Path) -> dict | None:
+    """The config the checkpoints were written under: the newest one's own `config.json`, else
+    (checkpoints from before it was written there) `out/config.yaml`; None when neither reads."""
+    import yaml
+    from omegaconf import OmegaConf
+
+    try:
+        return json.loads((checkpoints[-1][1] / CHECKPOINT_CONFIG).read_text())
+    except (OSError, ValueError):
+        pass
+    try:
+        return OmegaConf.to_container(OmegaConf.load(saved_config)) if saved_config.is_file() else None
+    except (OSError, ValueError, yaml.YAMLError):  # a damaged YAML: as if absent
+        return None
+
+
 def check_run_folder(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise ConfigError(f"key 'out': {out} exists and is not a folder")
@@ -178,7 +197,7 @@ def check_run_folder(out: Path) -> None:
 
 
 def save_checkpoint(accelerator, out: Path, state: TrainState, keep_last: int, module, optimizer,
-                    trainable_only: bool = False) -> Path:
+                    trainable_only: bool = False, config: dict | None = None) -> Path:
     """Every process's files (`training.checkpointing`) into `checkpoints/.tmp-step-N`, the
     hashes in the marker, rename to `step-N` (a rename is atomic: a folder under the final name
     is always whole); prune old ones."""
@@ -197,6 +216,8 @@ def save_checkpoint(accelerator, out: Path, state: TrainState, keep_last: int, m
                               scaler=accelerator.scaler, strategy=strategy(accelerator), trainable_only=trainable_only)
     accelerator.wait_for_everyone()
     if accelerator.is_main_process:
+        if config is not None:  # the run config it belongs to, whatever becomes of out/config.yaml
+            atomic_write_json(tmp / CHECKPOINT_CONFIG, config)
         checkpointing.write_marker(tmp, state.step, state.epoch, strategy(accelerator), accelerator.num_processes)
         if final.exists():  # a complete one of the same step (a rerun after a crash past it)
             shutil.rmtree(final)
@@ -398,11 +419,13 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     resolved = config_to_dict(cfg)
     checkpoints = complete_checkpoints(out)
     saved_config = out / "config.yaml"
-    if checkpoints and saved_config.is_file():
-        from omegaconf import OmegaConf
-
-        diffs = config_differences(OmegaConf.to_container(OmegaConf.load(saved_config)), resolved,
-                                   defaults=config_to_dict(TrainConfig()))
+    previous = run_config_of(checkpoints, saved_config) if checkpoints else None
+    if checkpoints and previous is None and not allow_config_change:
+        raise ConfigError(f"{out / CHECKPOINT_DIR} holds checkpoints whose run config is gone ({saved_config} and the "
+                          "checkpoints' config.json are missing): there is no telling whether this run's config is "
+                          "theirs. Use another `out`, or pass --allow-config-change to resume anyway")
+    if previous is not None:
+        diffs = config_differences(previous, resolved, defaults=config_to_dict(TrainConfig()))
         if diffs and not allow_config_change:
             raise ConfigError(f"{out} holds a run with another config; differing keys: " + "; ".join(diffs)
                               + ". Use another `out`, or pass --allow-config-change to resume anyway")
@@ -611,7 +634,7 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
                 if state.step % cfg.save_every == 0 or state.step == total_steps or stopping:
                     state.loader = loader.state_dict()
                     save_checkpoint(accelerator, out, state, cfg.checkpoint.keep_last, accelerator.unwrap_model(step_module),
-                                    optimizer, trainable_only=lora)
+                                    optimizer, trainable_only=lora, config=resolved)
                     last_saved = state.step
                     if main_process:
                         write_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
