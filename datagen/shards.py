@@ -256,9 +256,10 @@ def check_camera(info: dict) -> tuple[np.ndarray, np.ndarray]:
     # converters' (training.data.convert accepts 1e-3: poses stored as text in float32).
     R = T[:3, :3]
     err = float(np.abs(R.T @ R - np.eye(3)).max())
-    if err > 1e-3 or np.linalg.det(R) <= 0:
-        raise ShardFormatError(f"cam2world's rotation is not a rotation (max |R^T R - I| = {err:.2e}, "
-                               f"det {np.linalg.det(R):.4f})")
+    if err > 1e-3:
+        raise ShardFormatError(f"cam2world's rotation is not orthonormal (max |R^T R - I| = {err:.2e})")
+    if np.linalg.det(R) <= 0:
+        raise ShardFormatError(f"cam2world's rotation has determinant {np.linalg.det(R):.4f}, not +1 (a mirror)")
     return K, T
 
 

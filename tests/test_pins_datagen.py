@@ -356,5 +356,5 @@ def test_the_readers_camera_check_refuses_a_rotation_that_is_not_one(bad, what):
     check_camera({"K": K, "cam2world": noisy.tolist()})
     T_bad = T.copy()
     T_bad[:3, :3] = T[:3, :3] @ bad
-    with pytest.raises(ShardFormatError, match="not a rotation"):
+    with pytest.raises(ShardFormatError, match="not orthonormal|determinant -1.0000, not [+]1"):
         check_camera({"K": K, "cam2world": T_bad.tolist()})
