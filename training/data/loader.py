@@ -73,6 +73,26 @@ def _worker_init(_: int) -> None:
         signal.signal(sig, signal.SIG_IGN)
 
 
+def _end_workers_at_exit() -> None:
+    """Kill the loader workers still alive when the process exits. They ignore SIGTERM
+    (`_worker_init`), and multiprocessing's own exit handler ends daemonic children with
+    SIGTERM and then waits for them: after an error re-raised from a worker, whose traceback
+    keeps the loader (and its workers) alive, that wait never ended. Registered after
+    multiprocessing's handler, so it runs first (atexit is last in, first out)."""
+    import multiprocessing
+    import signal
+
+    children = [c for c in multiprocessing.active_children() if c.daemon]
+    if children:
+        # torch's SIGCHLD handler would report each as "killed by signal" (a traceback at exit)
+        signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+    for child in children:
+        child.kill()
+
+
+_exit_hook_registered = False
+
+
 def _worker_kwargs(num_workers: int, prefetch_factor: int) -> dict[str, Any]:
     """DataLoader arguments for worker processes ({} without workers), called just before the
     workers fork.
@@ -85,6 +105,15 @@ def _worker_kwargs(num_workers: int, prefetch_factor: int) -> dict[str, Any]:
         return {}
     if cv2.getNumThreads() != 1:
         cv2.setNumThreads(1)
+    global _exit_hook_registered
+    if not _exit_hook_registered:
+        import atexit
+        import multiprocessing.util  # its exit handler is registered at its import: before ours, so it runs after
+
+        assert multiprocessing.util  # (imported for that order)
+
+        atexit.register(_end_workers_at_exit)
+        _exit_hook_registered = True
     return {"worker_init_fn": _worker_init, "prefetch_factor": prefetch_factor}
 
 
