@@ -1,19 +1,15 @@
 """The meshes benchmarks/render.py measures on: the subdivided scene must be the source's surface
 (same area and extent, no texture) at the asked triangle count, so its speed figures are about the
 geometry issue 12 names and not another one."""
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import trimesh
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
-
-from render import build_subdivided_scene  # noqa: E402
-
-from datagen.sim.render_mesh import KIND_FACE_COLOR, load_render_mesh  # noqa: E402
+# imported as benchmarks.render (a namespace package from the repository root): putting
+# benchmarks/ itself on sys.path would shadow the datagen package with benchmarks/datagen.py,
+# in this process and in every spawned worker of later tests (they inherit sys.path)
+from benchmarks.render import build_subdivided_scene
+from datagen.sim.render_mesh import KIND_FACE_COLOR, load_render_mesh
 
 
 def test_subdivided_scene_is_the_source_surface_at_the_asked_size(tmp_path):

@@ -17,10 +17,11 @@ import pytest
 
 from slamformer.core.viewer import rerun_available
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "benchmarks"))
+# benchmarks.viewer_screenshot, not benchmarks/ on sys.path: that would shadow the datagen
+# package with benchmarks/datagen.py here and in spawned workers of later tests
+from benchmarks.viewer_screenshot import find_chromium, free_port, screenshot, serve_recording, viewer_url
 
-from viewer_screenshot import find_chromium, free_port, screenshot, serve_recording, viewer_url  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 pytestmark = [
     pytest.mark.slow,
