@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= outputs/demo
 
-.PHONY: setup demo test test-habitat clean-venv
+.PHONY: setup demo test test-fast test-habitat clean-venv
 
 setup: $(STAMP)
 
@@ -22,8 +22,19 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(PY) -m training.demo --config configs/demo.yaml out=$(DEMO_OUT)
 
+# The suite in parallel: pytest-xdist, one worker per core (TEST_WORKERS=1 for one process).
+# Tests are handed out one by one; a file whose module-scoped fixture is expensive (a generated
+# dataset) keeps its tests on one worker (`pytestmark = pytest.mark.xdist_group(...)`).
+# tests/conftest.py gives each worker one torch thread and hands the slow files out first.
+TEST_WORKERS ?= auto
+PYTEST_PARALLEL = -n $(TEST_WORKERS) --dist loadgroup
+
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q $(PYTEST_PARALLEL)
+
+# The development loop: every test not marked `slow` (well under a minute on two cores).
+test-fast: $(STAMP)
+	$(PY) -m pytest -q $(PYTEST_PARALLEL) -m "not slow"
 
 # The habitat backend's tests (every test named or parametrised "habitat", and the simulator
 # conformance suite with both backends side by side) in an environment where habitat-sim imports

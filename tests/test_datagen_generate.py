@@ -58,6 +58,10 @@ def _sequences(out: Path) -> list:
     return read_manifest(out)["sequences"]
 
 
+# Its module-scoped fixture is built once: the file's tests stay on one xdist worker (`make test`).
+pytestmark = pytest.mark.xdist_group("datagen_generate")
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("dg") / "ref"

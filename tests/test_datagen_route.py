@@ -11,6 +11,10 @@ from datagen.sim import open_scene
 from datagen.startgoal import region_candidates, sample_start_goal, scene_floor_levels
 
 
+# Its module-scoped fixture is built once: the file's tests stay on one xdist worker (`make test`).
+pytestmark = pytest.mark.xdist_group("datagen_route")
+
+
 @pytest.fixture(scope="module")
 def house(tmp_path_factory):
     desc = generate(3, tmp_path_factory.mktemp("house"), preset="house", texture_size=32)

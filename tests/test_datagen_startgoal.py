@@ -8,6 +8,10 @@ from datagen.config import StartGoalConfig  # noqa: E402
 from datagen.startgoal import NoValidPair, region_candidates, sample_start_goal  # noqa: E402
 
 
+# Its module-scoped fixture is built once: the file's tests stay on one xdist worker (`make test`).
+pytestmark = pytest.mark.xdist_group("datagen_startgoal")
+
+
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
     from datagen.scenes.procedural import generate

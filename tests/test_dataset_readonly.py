@@ -57,6 +57,10 @@ def _state(folder: Path) -> dict:
             for p in sorted(folder.rglob("*"))}
 
 
+# Its module-scoped fixture is built once: the file's tests stay on one xdist worker (`make test`).
+pytestmark = pytest.mark.xdist_group("dataset_readonly")
+
+
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("ro") / "ds"

@@ -18,6 +18,10 @@ from training.evaluate import main
 from training.paper_benchmarks import BENCHMARKS, aggregate, results_markdown
 
 
+# Its module-scoped fixture is built once: the file's tests stay on one xdist worker (`make test`).
+pytestmark = pytest.mark.xdist_group("eval_benchmarks")
+
+
 @pytest.fixture(scope="module")
 def tum_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("bench")

@@ -3,7 +3,8 @@
 optimiser: depth AbsRel <= 0.3 x the batch's constant-depth AbsRel, rotation error <= 0.3 x the
 identity poses', translation direction <= 20 deg, with `configs/train/tiny.yaml`'s model and
 from-scratch loss settings (main's tiny model and published loss stayed at the constant-depth
-floor on such a batch). About 2.5 minutes for 300 steps on two cores."""
+floor on such a batch). About 2.5 minutes for 300 steps, on one core (`make test`'s workers run
+torch with one thread each) or on two."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -71,8 +72,7 @@ def batch(tmp_path_factory):
 
 def run(batch, cfg, loss_cfg, steps):
     """The config's model (tiny, the V1.1 conv point head) from its random init."""
-    torch.manual_seed(0)
-    torch.set_num_threads(2)
+    torch.manual_seed(0)  # torch's thread count is the session's (one per `make test` worker)
     model = SLAMFormer(cfg.model.size, conv_point_head=cfg.model.conv_point_head, init_std=cfg.model.init_std).train()
     return overfit_batch(model, batch, loss_cfg, steps=steps, lr=cfg.optim.lr, min_lr=cfg.optim.min_lr, warmup_steps=10)
 

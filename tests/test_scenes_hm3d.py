@@ -15,6 +15,10 @@ from datagen.scenes.procedural import generate
 from datagen.scenes.semantic import RegionLookup, SemanticError, parse_semantic_txt
 
 
+# Its module-scoped fixture is built once: the file's tests stay on one xdist worker (`make test`).
+pytestmark = pytest.mark.xdist_group("scenes_hm3d")
+
+
 @pytest.fixture(scope="module")
 def tree(tmp_path_factory):
     """root/minival with: 2 annotated scenes, 1 without semantics, 1 basis-only, 1 missing glb,

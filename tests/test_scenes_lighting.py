@@ -14,6 +14,8 @@ from datagen.scenes.lighting import AreaLight, LightingParams, bake_vertex_light
 from datagen.scenes.textures import TEXTURE_TILE_M
 from datagen.sim.camera import look_at
 
+# The module-scoped scenes below are built once: the file's tests stay on one xdist worker (`make test`).
+pytestmark = pytest.mark.xdist_group("scenes_lighting")
 PARAMS = LightingParams()
 
 

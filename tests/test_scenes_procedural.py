@@ -18,6 +18,10 @@ from datagen.scenes.textures import KINDS, make_texture
 PRESET_FLOORS = {"apartment": {1}, "loft": {1}, "multi-floor": {2, 3}, "house": {2}}
 
 
+# Its module-scoped fixture is built once: the file's tests stay on one xdist worker (`make test`).
+pytestmark = pytest.mark.xdist_group("scenes_procedural")
+
+
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
     out = tmp_path_factory.mktemp("proc")
