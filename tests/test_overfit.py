@@ -3,8 +3,11 @@
 optimiser: depth AbsRel <= 0.3 x the batch's constant-depth AbsRel, rotation error <= 0.3 x the
 identity poses', translation direction <= 20 deg, with `configs/train/tiny.yaml`'s model and
 from-scratch loss settings (main's tiny model and published loss stayed at the constant-depth
-floor on such a batch). About 2.5 minutes for 300 steps, on one core (`make test`'s workers run
-torch with one thread each) or on two."""
+floor on such a batch).
+
+Four views of 56x42 (4 x 3 patches): the bar still tells the settings apart at that size (after
+300 steps: 0.28 x constant depth; the linear patch head 0.55 x, the published loss 0.59 x), in
+about 80 s of one core (six views of 84x56 took 155 s and ended at the same 0.28 x)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -23,7 +26,7 @@ from training.config import TrainConfig
 from training.overfit import baseline_scores, first_batch, is_overfit, overfit_batch
 
 REPO = Path(__file__).resolve().parents[1]
-W, H, VIEWS = 84, 56, 6
+W, H, VIEWS = 56, 42, 4
 
 
 def rendered_walk(root: Path, seed: int = 3, n: int = VIEWS) -> Path:
