@@ -8,8 +8,13 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def test_demo_runs_every_stage_and_resumes(tmp_path):
+    # Every stage at a small size: keyframes 0.3 m / 20 deg apart on a 5 cm walk (the default's
+    # 0.1 m on 2 cm gave 919 keyframes, whose validate and inspect took longer than the rest),
+    # the model stage on four 56x42 views.
     cmd = [sys.executable, "-m", "training.demo", "--config", "configs/demo.yaml", f"out={tmp_path}", "--quiet",
-           "datagen_overrides=[render.width=64,render.height=48,scenes.count=2,trajectories_per_scene=2]",
+           "datagen_overrides=[render.width=64,render.height=48,scenes.count=2,trajectories_per_scene=2,"
+           "trajectory.step_m=0.05,trajectory.keyframe_translation_m=0.3,trajectory.keyframe_rotation_deg=20]",
+           "resolution=[56,42]", "num_views=4",
            "train_steps=4", "train_resolution=[56,42]", "train_views=4", "eval_frames=20", "train_overrides=[eval_every=0]"]
     first = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
     assert first.returncode == 0, first.stderr[-3000:]
