@@ -6,84 +6,52 @@ from __future__ import annotations
 
 import json
 import math
-import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 import torch
-import yaml
-from safetensors.torch import load_file
 
-from data_fixtures import make_dataset
-
-REPO = Path(__file__).resolve().parents[1]
-# One intra-op thread per process: deterministic, and two processes do not fight over two cores.
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+# the trainer's test helpers (also imported from here by other test files)
+from train_fixtures import (ENV, REPO, TINY_RUN_STEPS, metrics, run, tiny_run_config, train_cmd,  # noqa: F401
+                            weights, write_config)
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    ids = {f"{scene}_{t:03d}": 10 for scene in ("a", "b", "c") for t in range(2)}
-    return make_dataset(tmp_path_factory.mktemp("train_data") / "ds", ids, seqs_per_shard=2, H=48, W=64)
+def dataset(train_dataset):
+    """conftest's `train_dataset` (built once per session): six 10-frame sequences, *_001 held out."""
+    return train_dataset
 
 
 @pytest.fixture(scope="module")
-def overfit_dataset(tmp_path_factory):
-    """Two sequences of exactly 4 frames: with 4 views, no zoom and no jitter every sample of a
-    sequence is the same, so a tiny model can memorise them."""
-    return make_dataset(tmp_path_factory.mktemp("overfit_data") / "ds", {"x_000": 4, "y_000": 4}, H=48, W=64)
+def overfit_dataset(train_overfit_dataset):
+    """conftest's `train_overfit_dataset`: two sequences of exactly 4 frames (with 4 views, no zoom
+    and no jitter every sample of a sequence is the same, so a tiny model can memorise them)."""
+    return train_overfit_dataset
 
 
-def write_config(path: Path, dataset: Path, validation: bool = True, **top) -> Path:
-    """A trainer config for the small dataset (held-out *_001 sequences as validation)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cfg = {
-        "out": str(path.parent / "run"),
-        "seed": 0,
-        "max_steps": 6,
-        "batch_size": 1,
-        "num_workers": 0,
-        "save_every": 2,
-        "model": {"size": "tiny", "freeze_encoder": False, "freeze_register_token": False},
-        "optim": {"lr": 2e-3, "min_lr": 1e-5, "warmup_epochs": 0.0},
-        "data": {"sources": [{"name": "syn", "paths": [str(dataset)], "exclude_sequences": ["*_001"],
-                              "samples_per_epoch": 4, "num_views": 4, "max_interval": 2}],
-                 "buckets": {"resolutions": [[56, 42]], "weights": [1.0], "zoom_px": 4}},
-        "val": {"sources": [{"name": "syn_val", "paths": [str(dataset)], "sequences": ["*_001"],
-                             "samples_per_epoch": 2, "num_views": 4, "max_interval": 2}],
-                "resolution": [56, 42]},
-        "logging": {"log_every": 1, "tensorboard": False},
-    }
-    if not validation:
-        cfg["val"] = {"sources": []}
-    cfg.update(top)
-    path.write_text(yaml.safe_dump(cfg))
-    return path
+def overfit_data(dataset) -> dict:
+    """The overfit dataset's samples as they are: all 4 views, no zoom, no colour jitter."""
+    return {"sources": [{"name": "syn", "paths": [str(dataset)], "samples_per_epoch": 2, "num_views": 4,
+                         "max_interval": 1}],
+            "buckets": {"resolutions": [[56, 42]], "weights": [1.0], "zoom_px": 0}, "jitter": {"prob": 0.0}}
 
 
-def train_cmd(config: Path, *overrides: str, processes: int = 1, quiet: bool = True) -> list[str]:
-    if processes == 1:
-        head = [sys.executable, "-m", "training.train"]
-    else:
-        head = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", str(processes),
-                "--main_process_port", str(29500 + os.getpid() % 1000), "-m", "training.train"]
-    return head + ["--config", str(config), *(["--quiet"] if quiet else []), *overrides]
+@pytest.fixture(scope="module")
+def batch2_first_step_grads(build_once, overfit_dataset):
+    """The first step's gradients (taken before clipping: the learning rate plays no part) of
+    one process with batch 2 on the overfit data: what two processes of batch 1, and batch 1
+    accumulated twice, must give. One run for both tests."""
+    def build(folder):
+        cfg = write_config(folder / "cfg.yaml", overfit_dataset, validation=False, max_steps=1,
+                           data=overfit_data(overfit_dataset))
+        r = run(train_cmd(cfg, "fault.save_first_step_grads=true", "batch_size=2", "save_every=100"))
+        assert r.returncode == 0, r.stderr[-3000:]
 
-
-def run(cmd, timeout=600):
-    return subprocess.run(cmd, cwd=REPO, env=ENV, capture_output=True, text=True, timeout=timeout)
-
-
-def metrics(out: Path, kind: str = "train") -> list[dict]:
-    return [r for r in map(json.loads, (out / "metrics.jsonl").read_text().splitlines()) if r["kind"] == kind]
-
-
-def weights(path: Path) -> dict[str, torch.Tensor]:
-    return load_file(str(path))
+    return weights(build_once("batch2_first_step_grads", build) / "run" / "first_step_grads.safetensors")
 
 
 def test_a_run_writes_its_folder_and_its_weights_load_by_path(tmp_path, dataset):
@@ -130,16 +98,13 @@ def test_a_run_writes_its_folder_and_its_weights_load_by_path(tmp_path, dataset)
     assert weights(out / "model.safetensors").keys() == final.keys()
 
 
-def test_kill_9_then_resume_gives_the_uninterrupted_weights(tmp_path, dataset):
+def test_kill_9_then_resume_gives_the_uninterrupted_weights(tmp_path, dataset, tiny_train_run):
     """A run killed (SIGKILL) past its step-3 checkpoint and rerun ends bit-identical to an
-    uninterrupted run without validation. Checkpoints every 3 steps of 4-step epochs: the
-    resume is mid-epoch (at 3 or 6), where the loader's position matters (at an epoch boundary
-    a wrong position would not show)."""
-    steps = 8
-    ref_cfg = write_config(tmp_path / "ref" / "cfg.yaml", dataset, validation=False, max_steps=steps)
-    r = run(train_cmd(ref_cfg))
-    assert r.returncode == 0, r.stderr[-4000:]
-    reference = weights(tmp_path / "ref" / "run" / "model.safetensors")
+    uninterrupted run without validation (conftest's `tiny_train_run`: 8 steps, checkpoints
+    every 2). Checkpoints every 3 steps of 4-step epochs: the resume is mid-epoch (at 3 or 6),
+    where the loader's position matters (at an epoch boundary a wrong position would not show)."""
+    steps = TINY_RUN_STEPS
+    reference = weights(tiny_train_run / "model.safetensors")
 
     # The interrupted run also validates every 3 steps: validation must not change training either.
     cfg = write_config(tmp_path / "cut" / "cfg.yaml", dataset, max_steps=steps, eval_every=3, save_every=3)
@@ -170,15 +135,17 @@ def test_kill_9_then_resume_gives_the_uninterrupted_weights(tmp_path, dataset):
     assert not (out / "checkpoints" / ".tmp-step-00000007").exists()
 
 
-def test_resume_with_a_changed_config_names_the_keys(tmp_path, dataset):
-    cfg = write_config(tmp_path / "cfg.yaml", dataset, validation=False, max_steps=2)
-    assert run(train_cmd(cfg)).returncode == 0
-    r = run(train_cmd(cfg, "optim.lr=0.01", "max_steps=4"))
+def test_resume_with_a_changed_config_names_the_keys(tmp_path, dataset, tiny_train_run):
+    """A copy of a finished run (conftest's `tiny_train_run`), rerun with its config."""
+    shutil.copytree(tiny_train_run, tmp_path / "run")
+    cfg = tiny_run_config(tmp_path / "cfg.yaml", dataset)
+    more = f"max_steps={TINY_RUN_STEPS + 2}"
+    r = run(train_cmd(cfg, "optim.lr=0.01", more))
     assert r.returncode == 2
     assert "optim.lr" in r.stderr and "max_steps" in r.stderr and "Traceback" not in r.stderr
-    r = run(train_cmd(cfg, "max_steps=4", "--allow-config-change"))
+    r = run(train_cmd(cfg, more, "--allow-config-change"))
     assert r.returncode == 0, r.stderr[-3000:]
-    assert [m["step"] for m in metrics(tmp_path / "run")] == [1, 2, 3, 4]
+    assert [m["step"] for m in metrics(tmp_path / "run")] == list(range(1, TINY_RUN_STEPS + 3))
 
 
 def test_non_finite_steps_are_skipped_then_stop_the_run(tmp_path, dataset):
@@ -194,22 +161,17 @@ def test_non_finite_steps_are_skipped_then_stop_the_run(tmp_path, dataset):
     assert "2 consecutive steps" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_two_processes_equal_one_with_twice_the_batch_and_overfit(tmp_path, overfit_dataset):
+def test_two_processes_equal_one_with_twice_the_batch_and_overfit(tmp_path, overfit_dataset, batch2_first_step_grads):
     """accelerate launch --multi_gpu --num_processes 2 (gloo on CPU): the first step's averaged
     gradients equal a 1-process run with batch 2 on the same draws; the loss falls by half;
     a NaN on rank 0 alone makes both ranks skip (no hang)."""
-    data = {"sources": [{"name": "syn", "paths": [str(overfit_dataset)], "samples_per_epoch": 2, "num_views": 4,
-                         "max_interval": 1}],
-            "buckets": {"resolutions": [[56, 42]], "weights": [1.0], "zoom_px": 0}, "jitter": {"prob": 0.0}}
+    steps = 16  # the loss halves within 4 steps; the last three logged (steps 11-16) stay below half
     common = ["fault.save_first_step_grads=true", "optim.lr=3e-3", "optim.min_lr=1e-4", "save_every=100"]
-    one = run(train_cmd(write_config(tmp_path / "one" / "cfg.yaml", overfit_dataset, validation=False, max_steps=1,
-                                     data=data), *common, "batch_size=2"))
-    assert one.returncode == 0, one.stderr[-3000:]
-    two = run(train_cmd(write_config(tmp_path / "two" / "cfg.yaml", overfit_dataset, validation=False, max_steps=40,
-                                     data=data), *common, "fault.nan_loss_steps=[20]", "logging.log_every=2",
-                        processes=2), timeout=900)
+    two = run(train_cmd(write_config(tmp_path / "two" / "cfg.yaml", overfit_dataset, validation=False, max_steps=steps,
+                                     data=overfit_data(overfit_dataset)), *common, "fault.nan_loss_steps=[8]",
+                        "logging.log_every=2", processes=2), timeout=900)
     assert two.returncode == 0, two.stderr[-4000:]
-    g1 = weights(tmp_path / "one" / "run" / "first_step_grads.safetensors")
+    g1 = batch2_first_step_grads
     g2 = weights(tmp_path / "two" / "run" / "first_step_grads.safetensors")
     assert g1.keys() == g2.keys() and len(g1) > 50
     # float32 sums in another order: each tensor within 1e-3 of its own norm, plus a floor of
@@ -218,7 +180,7 @@ def test_two_processes_equal_one_with_twice_the_batch_and_overfit(tmp_path, over
     for k in g1:
         assert (g2[k] - g1[k]).norm() <= 1e-3 * g1[k].norm() + 1e-6 * total, k
     summary = json.loads((tmp_path / "two" / "run" / "summary.json").read_text())
-    assert summary["processes"] == 2 and summary["skipped_steps"] == 1 and summary["samples_seen"] == 80
+    assert summary["processes"] == 2 and summary["skipped_steps"] == 1 and summary["samples_seen"] == 2 * steps
     losses = [m["loss/total"] for m in metrics(tmp_path / "two" / "run") if "loss/total" in m]
     assert max(losses[-3:]) <= 0.5 * losses[0], losses
 
@@ -246,25 +208,20 @@ def test_cli_errors_are_one_line_with_exit_2(tmp_path, dataset):
     assert r.stderr.count("1 resolutions but 2 weights") == 1 and "train (process 0):" in r.stderr, r.stderr[-3000:]
 
 
-def test_accumulation_bf16_and_checkpointing(tmp_path, overfit_dataset):
+def test_accumulation_bf16_and_checkpointing(tmp_path, overfit_dataset, batch2_first_step_grads):
     """optim.grad_accum=2 x batch 1 (accelerator.accumulate) gives the first-step gradients of
     batch 2; bf16 autocast with gradient checkpointing trains with finite losses."""
-    data = {"sources": [{"name": "syn", "paths": [str(overfit_dataset)], "samples_per_epoch": 2, "num_views": 4,
-                         "max_interval": 1}],
-            "buckets": {"resolutions": [[56, 42]], "weights": [1.0], "zoom_px": 0}, "jitter": {"prob": 0.0}}
-    grads = {}
-    for name, extra in (("batch2", ["batch_size=2"]), ("accum2", ["optim.grad_accum=2"])):
-        cfg = write_config(tmp_path / name / "cfg.yaml", overfit_dataset, validation=False, max_steps=1, data=data)
-        r = run(train_cmd(cfg, "fault.save_first_step_grads=true", *extra))
-        assert r.returncode == 0, r.stderr[-3000:]
-        grads[name] = weights(tmp_path / name / "run" / "first_step_grads.safetensors")
-    total = torch.sqrt(sum((g ** 2).sum() for g in grads["batch2"].values()))
-    for k, g in grads["batch2"].items():
-        assert (grads["accum2"][k] - g).norm() <= 1e-3 * g.norm() + 1e-6 * total, k
-    cfg = write_config(tmp_path / "bf16" / "cfg.yaml", overfit_dataset, validation=False, max_steps=3, data=data)
-    r = run(train_cmd(cfg, "mixed_precision=bf16", "model.grad_checkpointing=true"))
+    data = overfit_data(overfit_dataset)
+    cfg = write_config(tmp_path / "accum2" / "cfg.yaml", overfit_dataset, validation=False, max_steps=1, data=data)
+    r = run(train_cmd(cfg, "fault.save_first_step_grads=true", "optim.grad_accum=2"))
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "mixed precision bf16" in run(train_cmd(cfg, "mixed_precision=bf16", "model.grad_checkpointing=true",
-                                                   quiet=False)).stderr
+    accum2 = weights(tmp_path / "accum2" / "run" / "first_step_grads.safetensors")
+    total = torch.sqrt(sum((g ** 2).sum() for g in batch2_first_step_grads.values()))
+    for k, g in batch2_first_step_grads.items():
+        assert (accum2[k] - g).norm() <= 1e-3 * g.norm() + 1e-6 * total, k
+    cfg = write_config(tmp_path / "bf16" / "cfg.yaml", overfit_dataset, validation=False, max_steps=3, data=data)
+    r = run(train_cmd(cfg, "mixed_precision=bf16", "model.grad_checkpointing=true", quiet=False))  # its log says so
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "mixed precision bf16" in r.stderr
     losses = [m["loss/total"] for m in metrics(tmp_path / "bf16" / "run")]
     assert len(losses) == 3 and all(math.isfinite(x) for x in losses)

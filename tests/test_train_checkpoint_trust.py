@@ -17,6 +17,7 @@ import torch
 
 from test_train import ENV, REPO, run, train_cmd, weights, write_config  # noqa: F401  (the trainer's test helpers)
 from test_train import dataset  # noqa: F401  (the module-scoped fixture)
+from train_fixtures import TINY_RUN_CHECKPOINTS, tiny_run_config
 
 from training import checkpointing
 
@@ -97,15 +98,13 @@ def test_verify_names_the_damaged_file(tmp_path):
 
 
 # ---------------------------------------------------------------- the trainer, as a user runs it
-def test_resume_reads_no_pickle_skips_a_damaged_checkpoint_and_stays_exact(tmp_path, dataset):  # noqa: F811
-    steps = 6
-    ref_cfg = write_config(tmp_path / "ref" / "cfg.yaml", dataset, validation=False, max_steps=steps,
-                           checkpoint={"keep_last": 3})
-    r = run(train_cmd(ref_cfg))
-    assert r.returncode == 0, r.stderr[-4000:]
-    ref = tmp_path / "ref" / "run"
+def test_resume_reads_no_pickle_skips_a_damaged_checkpoint_and_stays_exact(tmp_path, dataset,  # noqa: F811
+                                                                           tiny_train_run):
+    """On a copy of conftest's `tiny_train_run` (8 steps, checkpoints step-4, 6 and 8 kept)."""
+    ref = tiny_train_run
+    oldest, previous, newest = TINY_RUN_CHECKPOINTS
     ckpts = sorted(p.name for p in (ref / "checkpoints").iterdir())
-    assert ckpts == ["step-00000002", "step-00000004", "step-00000006"]
+    assert ckpts == [oldest, previous, newest]
     assert not list((ref / "checkpoints").rglob("*.pkl")) and not list((ref / "checkpoints").rglob("*.bin"))
 
     # A copy of the run folder whose final weights were lost, with every file of the newest
@@ -116,18 +115,17 @@ def test_resume_reads_no_pickle_skips_a_damaged_checkpoint_and_stays_exact(tmp_p
     (cut / "model.safetensors").unlink()
     (cut / "summary.json").unlink()
     marker = tmp_path / "payload-ran"
-    for f in (cut / "checkpoints" / "step-00000006").iterdir():
+    for f in (cut / "checkpoints" / newest).iterdir():
         plant(f, marker)
     for name in ("custom_checkpoint_0.pkl", "random_states_0.pkl", "optimizer.bin", "scheduler.bin"):
-        plant(cut / "checkpoints" / "step-00000004" / name, marker)
-    cfg = write_config(tmp_path / "cut" / "cfg.yaml", dataset, validation=False, max_steps=steps,
-                       checkpoint={"keep_last": 3})
+        plant(cut / "checkpoints" / previous / name, marker)
+    cfg = tiny_run_config(tmp_path / "cut" / "cfg.yaml", dataset)
     r = run(train_cmd(cfg, quiet=False))
     assert r.returncode == 0, r.stderr[-4000:]
     assert not marker.exists(), "a checkpoint file was unpickled"
-    assert "not resuming from step-00000006" in r.stderr and "COMPLETE" in r.stderr
-    assert "resuming from" in r.stderr and "step-00000004" in r.stderr
-    # Resumed from step 4 and retrained 5-6: the uninterrupted run's weights, bit for bit, and
+    assert f"not resuming from {newest}" in r.stderr and "COMPLETE" in r.stderr
+    assert "resuming from" in r.stderr and previous in r.stderr
+    # Resumed from step 6 and retrained 7-8: the uninterrupted run's weights, bit for bit, and
     # the same bytes on disk (the safetensors header no longer comes in hash-map order).
     a, b = weights(ref / "model.safetensors"), weights(cut / "model.safetensors")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
@@ -135,7 +133,7 @@ def test_resume_reads_no_pickle_skips_a_damaged_checkpoint_and_stays_exact(tmp_p
 
     # No checkpoint verifies: one line, exit 1, nothing unpickled, no result written.
     (cut / "model.safetensors").unlink()
-    for step in ("step-00000002", "step-00000004", "step-00000006"):
+    for step in TINY_RUN_CHECKPOINTS:
         folder = cut / "checkpoints" / step
         target = folder / checkpointing.MODEL_FILE
         data = bytearray(target.read_bytes())
