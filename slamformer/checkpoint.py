@@ -202,10 +202,14 @@ _SHAPES: dict[tuple[str, bool], dict[str, tuple]] = {}
 
 def infer_size(state_dict: dict, conv: bool) -> str | None:
     """The named size (tiny / small / large) whose keys and shapes the state dict has exactly."""
-    from slamformer.model import SIZES
+    from slamformer.model import SIZES, SLAMFormerConfig
 
     shapes = {k: tuple(v.shape) for k, v in state_dict.items()}
+    register = shapes.get("register_token")
     for size in SIZES:
+        # a decoder of another width cannot match: skip building that size (large: 1.3 s on meta)
+        if register is not None and register[-1:] != (SLAMFormerConfig.named(size).dim,):
+            continue
         if _expected_shapes(size, conv) == shapes:
             return size
     return None
