@@ -171,6 +171,7 @@ def scaled_K(K: np.ndarray, s: float) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- 7-Scenes
+@pytest.mark.slow
 def test_sevenscenes_round_trip(tmp_path):
     rng = np.random.default_rng(11)
     src = tmp_path / "7scenes"
@@ -237,6 +238,7 @@ def test_sevenscenes_bad_frames_are_counted(tmp_path):
 
 
 # ---------------------------------------------------------------- Replica
+@pytest.mark.slow
 def test_replica_round_trip(tmp_path):
     rng = np.random.default_rng(21)
     src = tmp_path / "Replica"

@@ -113,6 +113,7 @@ def test_limit_scenes(tmp_path):
     assert [s["id"] for s in m["sequences"]] == ["scannet-scene0000_00"]
 
 
+@pytest.mark.slow
 def test_cli(tmp_path):
     exp = build_tum(tmp_path / "src", np.random.default_rng(26))
     cmd = [sys.executable, "-m", "training.data.convert", "--dataset", "tum", "--root", str(tmp_path / "src"),

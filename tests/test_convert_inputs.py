@@ -114,6 +114,7 @@ def _cli(*args, timeout=120):
                           capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.slow
 def test_config_file_and_overrides(tmp_path):
     exp = build_tum(tmp_path / "src", np.random.default_rng(58))
     cfg = tmp_path / "tum.yaml"
@@ -134,6 +135,7 @@ def test_config_file_and_overrides(tmp_path):
         assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
+@pytest.mark.slow
 def test_user_mistakes_end_without_a_traceback(tmp_path):
     build_folder(tmp_path / "src", np.random.default_rng(59))
     afile = tmp_path / "a_file"
@@ -151,6 +153,7 @@ def test_user_mistakes_end_without_a_traceback(tmp_path):
     assert r.returncode == 2 and "root" in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.slow
 def test_ctrl_c_says_interrupted_and_exits_130(tmp_path):
     """SIGINT while converting (a layout whose frame loading is slowed down by a wrapper)."""
     import os

@@ -30,6 +30,7 @@ def _without_time(m: dict) -> dict:
     return {k: v for k, v in m.items() if k != "written_at"}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dataset", sorted(BUILDERS))
 def test_validate_inspect_merge_on_converted_data(tmp_path, dataset):
     if dataset in NEEDS_EXR:
@@ -129,6 +130,7 @@ def test_an_unchanged_manifest_is_not_rewritten(tmp_path):
     assert path.stat().st_mtime_ns != stamp
 
 
+@pytest.mark.slow
 def test_a_finished_dataset_is_only_read(tmp_path):
     """What read-only storage needs: a conversion rerun, merge, validate, inspect with --out
     elsewhere, the source check and a training epoch change no file of the dataset."""

@@ -41,6 +41,7 @@ def _modules_importable_without_torch():
     return names + ["slamformer", "slamformer.core.geometry", "slamformer.core.config", "slamformer.core.logs"]
 
 
+@pytest.mark.slow
 def test_datagen_imports_without_torch():
     mods = _modules_importable_without_torch()
     code = BLOCK_TORCH + "import importlib\n" + "".join(f"importlib.import_module({m!r})\n" for m in mods)

@@ -58,8 +58,9 @@ def _sequences(out: Path) -> list:
     return read_manifest(out)["sequences"]
 
 
-# Its module-scoped fixture is built once: the file's tests stay on one xdist worker (`make test`).
-pytestmark = pytest.mark.xdist_group("datagen_generate")
+# Every test here runs the generator or reads what it generated (slow). The module-scoped dataset
+# is built once: the file's tests stay on one xdist worker (`make test`).
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("datagen_generate")]
 
 
 @pytest.fixture(scope="module")

@@ -30,6 +30,7 @@ def _dense(path, step=0.05):
     return np.concatenate(out)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("trajectory", [0, 1])
 def test_chained_route_crosses_min_regions_rooms(house, trajectory):
     sim = house

@@ -24,6 +24,7 @@ def scenes(tmp_path_factory):
         s.close()
 
 
+@pytest.mark.slow
 def test_pairs_satisfy_constraints(scenes):
     from datagen.scenes.semantic import RegionLookup
 

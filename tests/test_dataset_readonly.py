@@ -57,8 +57,9 @@ def _state(folder: Path) -> dict:
             for p in sorted(folder.rglob("*"))}
 
 
-# Its module-scoped fixture is built once: the file's tests stay on one xdist worker (`make test`).
-pytestmark = pytest.mark.xdist_group("dataset_readonly")
+# Every test here runs the CLIs on a generated or converted dataset (slow). The module-scoped
+# dataset is built once: the file's tests stay on one xdist worker (`make test`).
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("dataset_readonly")]
 
 
 @pytest.fixture(scope="module")

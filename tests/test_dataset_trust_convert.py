@@ -47,6 +47,7 @@ def test_rerun_converts_a_truncated_or_corrupt_shard_again(tmp_path):
     assert (rec["shard_bytes"], rec["shard_sha256"]) == (len(clean[b.name]), hashlib.sha256(clean[b.name]).hexdigest())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("damage", ["deleted", "truncated", "record_deleted"])
 def test_merge_never_rewrites_a_finished_manifest_with_something_missing(tmp_path, damage):
     build_scannet(tmp_path / "src", np.random.default_rng(41))

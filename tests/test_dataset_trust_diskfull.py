@@ -8,7 +8,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from _mounts import small_tmpfs
+
+pytestmark = pytest.mark.slow  # the generator's CLI on a full disk
 
 REPO = Path(__file__).resolve().parents[1]
 

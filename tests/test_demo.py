@@ -4,9 +4,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_demo_runs_every_stage_and_resumes(tmp_path):
     # Every stage at a small size: keyframes 0.3 m / 20 deg apart on a 5 cm walk (the default's
     # 0.1 m on 2 cm gave 919 keyframes, whose validate and inspect took longer than the rest),

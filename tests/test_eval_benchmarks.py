@@ -34,6 +34,7 @@ def tum_run(tmp_path_factory):
     return rc, out, exp
 
 
+@pytest.mark.slow
 def test_the_paper_protocol_scores_what_the_download_holds(tum_run):
     rc, out, exp = tum_run
     assert rc == 0
@@ -98,6 +99,7 @@ def test_bad_benchmark_inputs_are_one_line(tmp_path, capsys):
     assert "nosuch" in err and "360" in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["7scenes", "replica"])
 def test_7scenes_and_replica_from_their_raw_layouts(tmp_path, name):
     """A download with two of the table's sequences (and, for 7-Scenes, a seq-02 that is not

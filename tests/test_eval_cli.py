@@ -31,6 +31,7 @@ def small_cfg(**kw):
     return cfg
 
 
+@pytest.mark.slow
 def test_evaluate_writes_matching_files(dataset, tmp_path):
     model = active_tiny(seed=4)
     cfg = small_cfg()

@@ -71,6 +71,7 @@ def evo_number(tool, gt, est, *args):
         return float(json.loads(z.read("stats.json"))["rmse"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
 def test_ate_and_rpe_equal_evo(tmp_path, seed):
     rng = np.random.default_rng(seed)

@@ -17,6 +17,8 @@ from slamformer.model import SLAMFormer
 from training.config import TrainConfig
 from training.losses import three_mode_loss
 from training.memory import MB, count_step_activations, estimate, most_views, step_batch
+
+pytestmark = pytest.mark.slow  # real and meta-device three-mode steps, the CLI
 from training.step import ThreeModeStep, param_groups
 
 REPO = Path(__file__).resolve().parents[1]

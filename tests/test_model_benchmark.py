@@ -8,7 +8,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from slamformer.model import SLAMFormerConfig
+
+pytestmark = pytest.mark.slow  # the benchmark script end to end
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -66,6 +66,7 @@ def test_unknown_size_is_rejected():
         SLAMFormerConfig.named("huge")
 
 
+@pytest.mark.slow
 def test_large_forward_shapes_on_meta_device():
     """The large network's three modes wired end to end at 518x392 (shapes only, no memory)."""
     with torch.device("meta"):

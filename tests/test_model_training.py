@@ -67,6 +67,7 @@ def test_freeze_helpers():
     assert paper.point_head.proj.weight.requires_grad
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["causal", "mixed"])
 def test_torch_compile_traces_without_graph_breaks(mode):
     """fullgraph=True fails on any graph break (e.g. data-dependent Python branching)."""

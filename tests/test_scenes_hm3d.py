@@ -189,6 +189,7 @@ def test_check_glb_rejects_non_glb(tmp_path):
         parse_semantic_txt(tmp_path / "missing.semantic.txt")
 
 
+@pytest.mark.slow
 def test_semantic_format_does_not_import_the_hm3d_reader():
     """The semantic format (parser + region lookup) stands alone; the HM3D reader builds on it."""
     import ast

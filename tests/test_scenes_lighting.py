@@ -218,6 +218,7 @@ def lit_and_unlit(tmp_path_factory):
             procedural.generate(3, out / "unlit", preset="apartment", texture_size=64, lighting=False))
 
 
+@pytest.mark.slow
 def test_colour_0_survives_export_and_reload(lit_and_unlit):
     from datagen.sim.render_mesh import KIND_TEXTURE, KIND_TEXTURE_VERTEX_COLOR, load_render_mesh
 
@@ -316,6 +317,7 @@ def test_rendered_corner_shows_an_edge_only_when_lit(lit_and_unlit):
     assert checked >= 6
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset", procedural.PRESETS)
 def test_triangle_budget_of_every_preset(preset):
     """Meshing alone (no bake), a few seeds per preset: lit scenes stay under TRIANGLE_BUDGET

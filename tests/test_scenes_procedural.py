@@ -112,6 +112,7 @@ def _region_by_rect(doc, p):
     return -1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset", list(PRESET_FLOORS))
 def test_preset_files_semantics_and_layout(scenes, preset):
     s = scenes[preset]
@@ -154,6 +155,7 @@ def test_preset_files_semantics_and_layout(scenes, preset):
     assert n_tris == s.metadata["num_triangles"] < 50_000
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset", list(PRESET_FLOORS))
 def test_walkable_and_long_routes(scenes, preset):
     """Independent check: all rooms walkable and connected, a route of >= 10 m between rooms."""
@@ -182,6 +184,7 @@ def test_walkable_and_long_routes(scenes, preset):
     assert np.mean(got == regions[sample]) > 0.97
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset", ["apartment", "house"])
 def test_no_floor_pockets_behind_furniture(scenes, preset):
     """Floor-level walkable cells all join the main component (furniture never walls off a
@@ -200,6 +203,7 @@ def test_no_floor_pockets_behind_furniture(scenes, preset):
     assert sizes.max() <= 3, pts[stray][:5]
 
 
+@pytest.mark.slow
 def test_deterministic_bytes(tmp_path):
     a = generate(5, tmp_path / "a", preset="multi-floor", texture_size=64)
     b = generate(5, tmp_path / "b", preset="multi-floor", texture_size=64)
@@ -337,6 +341,7 @@ def test_shelf_is_an_open_unit_with_boards(facing):
 
 
 
+@pytest.mark.slow
 def test_windows_show_a_backdrop_at_its_recorded_depth(scenes):
     """Exterior walls have windows; a ray through a window's centre ends on the backdrop recorded
     in rooms.json (finite, exact depth), unless furniture stands in front; nothing behind a

@@ -19,6 +19,8 @@ import torch
 from train_fixtures import (ENV, REPO, TINY_RUN_STEPS, metrics, run, tiny_run_config, train_cmd,  # noqa: F401
                             weights, write_config)
 
+pytestmark = pytest.mark.slow  # every test runs the trainer's CLI
+
 
 @pytest.fixture(scope="module")
 def dataset(train_dataset):

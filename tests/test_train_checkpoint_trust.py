@@ -98,6 +98,7 @@ def test_verify_names_the_damaged_file(tmp_path):
 
 
 # ---------------------------------------------------------------- the trainer, as a user runs it
+@pytest.mark.slow
 def test_resume_reads_no_pickle_skips_a_damaged_checkpoint_and_stays_exact(tmp_path, dataset,  # noqa: F811
                                                                            tiny_train_run):
     """On a copy of conftest's `tiny_train_run` (8 steps, checkpoints step-4, 6 and 8 kept)."""
@@ -145,6 +146,7 @@ def test_resume_reads_no_pickle_skips_a_damaged_checkpoint_and_stays_exact(tmp_p
     assert not (cut / "model.safetensors").exists() and not marker.exists()
 
 
+@pytest.mark.slow
 def test_a_run_whose_weights_stop_being_numbers_does_not_end_done(tmp_path, dataset):  # noqa: F811
     """lr 1e30: the first update blows the weights up, the second step's loss is non-finite and
     skipped, and the final validation is NaN: an error, not "done" with NaN weights."""
@@ -195,6 +197,7 @@ def test_a_full_disk_while_saving_is_an_os_error_naming_the_folder(tmp_path):
                                       trainer_state={})
 
 
+@pytest.mark.slow
 def test_a_bad_frame_in_a_loader_worker_is_one_line(tmp_path, dataset):  # noqa: F811
     """The DataLoader re-raises a worker's error with the worker's whole traceback in its
     message: the trainer prints the error's own line."""

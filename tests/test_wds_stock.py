@@ -82,6 +82,7 @@ def test_stock_webdataset_with_wds_decoders_reads_what_the_project_reads(tmp_pat
         assert np.array_equal(K, src.K) and np.array_equal(cam2world, src.cam2world)
 
 
+@pytest.mark.slow
 def test_stock_webdataset_reads_depth_exr(tmp_path):
     """depth.exr (a member converters may pass through): OpenCV reads EXR only when built with
     it (the pip opencv-python-headless wheels are not) and with OPENCV_IO_ENABLE_OPENEXR=1 set
