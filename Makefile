@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(PY) -m training.demo --config configs/demo.yaml out=$(DEMO_OUT)
 
-# The suite in parallel: pytest-xdist, one worker per core (TEST_WORKERS=1 for one process).
+# The suite in parallel: pytest-xdist, one worker per core (TEST_WORKERS=0: all in one process).
 # Tests are handed out one by one; a file whose module-scoped fixture is expensive (a generated
 # dataset) keeps its tests on one worker (`pytestmark = pytest.mark.xdist_group(...)`).
 # tests/conftest.py gives each worker one torch thread and hands the slow files out first.

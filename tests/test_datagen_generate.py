@@ -535,8 +535,9 @@ def test_fixing_an_unreadable_scene_keeps_every_sequence_identity(dataset, tmp_p
 
 def test_a_run_without_sequences_fails_and_says_why(dataset, tmp_path):
     out = tmp_path / "empty"
+    # (no pair is 400 m apart in these scenes: 20 geodesic queries find that as well as 200)
     r = _run(_cli(out, extra=["scenes.count=1", "start_goal.min_geodesic_m=400", "start_goal.max_geodesic_m=500",
-                              f"scenes.cache_dir={dataset / 'scenes'}"]))
+                              "start_goal.max_tries=20", f"scenes.cache_dir={dataset / 'scenes'}"]))
     assert r.returncode == 1, r.stderr
     assert "no sequences were generated" in r.stderr and "no start/goal pair" in r.stderr and "Traceback" not in r.stderr
     (skip,) = read_manifest(out)["skipped"]
