@@ -57,6 +57,11 @@ def _state(folder: Path) -> dict:
             for p in sorted(folder.rglob("*"))}
 
 
+# Every test here runs the CLIs on a generated or converted dataset (slow). The module-scoped
+# dataset is built once: the file's tests stay on one xdist worker (`make test`).
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("dataset_readonly")]
+
+
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("ro") / "ds"

@@ -3,7 +3,11 @@
 optimiser: depth AbsRel <= 0.3 x the batch's constant-depth AbsRel, rotation error <= 0.3 x the
 identity poses', translation direction <= 20 deg, with `configs/train/tiny.yaml`'s model and
 from-scratch loss settings (main's tiny model and published loss stayed at the constant-depth
-floor on such a batch). About 2.5 minutes for 300 steps on two cores."""
+floor on such a batch).
+
+Four views of 56x42 (4 x 3 patches): the bar still tells the settings apart at that size (after
+300 steps: 0.28 x constant depth; the linear patch head 0.55 x, the published loss 0.59 x), in
+about 80 s of one core (six views of 84x56 took 155 s and ended at the same 0.28 x)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -22,7 +26,7 @@ from training.config import TrainConfig
 from training.overfit import baseline_scores, first_batch, is_overfit, overfit_batch
 
 REPO = Path(__file__).resolve().parents[1]
-W, H, VIEWS = 84, 56, 6
+W, H, VIEWS = 56, 42, 4
 
 
 def rendered_walk(root: Path, seed: int = 3, n: int = VIEWS) -> Path:
@@ -71,8 +75,7 @@ def batch(tmp_path_factory):
 
 def run(batch, cfg, loss_cfg, steps):
     """The config's model (tiny, the V1.1 conv point head) from its random init."""
-    torch.manual_seed(0)
-    torch.set_num_threads(2)
+    torch.manual_seed(0)  # torch's thread count is the session's (one per `make test` worker)
     model = SLAMFormer(cfg.model.size, conv_point_head=cfg.model.conv_point_head, init_std=cfg.model.init_std).train()
     return overfit_batch(model, batch, loss_cfg, steps=steps, lr=cfg.optim.lr, min_lr=cfg.optim.min_lr, warmup_steps=10)
 

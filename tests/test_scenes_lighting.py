@@ -14,6 +14,8 @@ from datagen.scenes.lighting import AreaLight, LightingParams, bake_vertex_light
 from datagen.scenes.textures import TEXTURE_TILE_M
 from datagen.sim.camera import look_at
 
+# The module-scoped scenes below are built once: the file's tests stay on one xdist worker (`make test`).
+pytestmark = pytest.mark.xdist_group("scenes_lighting")
 PARAMS = LightingParams()
 
 
@@ -216,6 +218,7 @@ def lit_and_unlit(tmp_path_factory):
             procedural.generate(3, out / "unlit", preset="apartment", texture_size=64, lighting=False))
 
 
+@pytest.mark.slow
 def test_colour_0_survives_export_and_reload(lit_and_unlit):
     from datagen.sim.render_mesh import KIND_TEXTURE, KIND_TEXTURE_VERTEX_COLOR, load_render_mesh
 
@@ -314,6 +317,7 @@ def test_rendered_corner_shows_an_edge_only_when_lit(lit_and_unlit):
     assert checked >= 6
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset", procedural.PRESETS)
 def test_triangle_budget_of_every_preset(preset):
     """Meshing alone (no bake), a few seeds per preset: lit scenes stay under TRIANGLE_BUDGET

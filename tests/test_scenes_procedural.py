@@ -18,6 +18,10 @@ from datagen.scenes.textures import KINDS, make_texture
 PRESET_FLOORS = {"apartment": {1}, "loft": {1}, "multi-floor": {2, 3}, "house": {2}}
 
 
+# Its module-scoped fixture is built once: the file's tests stay on one xdist worker (`make test`).
+pytestmark = pytest.mark.xdist_group("scenes_procedural")
+
+
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
     out = tmp_path_factory.mktemp("proc")
@@ -108,6 +112,7 @@ def _region_by_rect(doc, p):
     return -1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset", list(PRESET_FLOORS))
 def test_preset_files_semantics_and_layout(scenes, preset):
     s = scenes[preset]
@@ -150,6 +155,7 @@ def test_preset_files_semantics_and_layout(scenes, preset):
     assert n_tris == s.metadata["num_triangles"] < 50_000
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset", list(PRESET_FLOORS))
 def test_walkable_and_long_routes(scenes, preset):
     """Independent check: all rooms walkable and connected, a route of >= 10 m between rooms."""
@@ -178,6 +184,7 @@ def test_walkable_and_long_routes(scenes, preset):
     assert np.mean(got == regions[sample]) > 0.97
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset", ["apartment", "house"])
 def test_no_floor_pockets_behind_furniture(scenes, preset):
     """Floor-level walkable cells all join the main component (furniture never walls off a
@@ -196,6 +203,7 @@ def test_no_floor_pockets_behind_furniture(scenes, preset):
     assert sizes.max() <= 3, pts[stray][:5]
 
 
+@pytest.mark.slow
 def test_deterministic_bytes(tmp_path):
     a = generate(5, tmp_path / "a", preset="multi-floor", texture_size=64)
     b = generate(5, tmp_path / "b", preset="multi-floor", texture_size=64)
@@ -333,6 +341,7 @@ def test_shelf_is_an_open_unit_with_boards(facing):
 
 
 
+@pytest.mark.slow
 def test_windows_show_a_backdrop_at_its_recorded_depth(scenes):
     """Exterior walls have windows; a ray through a window's centre ends on the backdrop recorded
     in rooms.json (finite, exact depth), unless furniture stands in front; nothing behind a
