@@ -93,6 +93,7 @@ def test_the_memory_planner_counts_the_adapters():
     assert lora.optimizer_mb < 0.1 * full.optimizer_mb
 
 
+@pytest.mark.slow
 def test_a_lora_run_checkpoints_adapters_resumes_exactly_and_ends_merged(tmp_path, dataset):
     torch.manual_seed(7)
     init = tmp_path / "init.safetensors"

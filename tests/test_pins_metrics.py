@@ -192,6 +192,10 @@ def _backproject(depth, K, T):
     return cam @ T[:3, :3].T + T[:3, 3]
 
 
+# the module-scoped SLAM run is made once, on one worker
+pytestmark = pytest.mark.xdist_group("pins_metrics")
+
+
 @pytest.fixture(scope="module")
 def scripted_run(tmp_path_factory):
     from data_fixtures import PLANE_D, PLANE_N, make_frames

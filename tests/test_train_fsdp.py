@@ -17,6 +17,10 @@ import torch
 from safetensors.torch import load_file
 
 from test_train import ENV, REPO, dataset, metrics, run, write_config  # noqa: F401 (dataset: the fixture)
+from train_fixtures import free_port
+
+# 2-process runs of the trainer; the module's runs are made once, on one worker
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("train_fsdp")]
 
 FSDP_CONFIG = REPO / "configs" / "accelerate" / "fsdp_cpu_2proc.yaml"
 STEPS = 4
@@ -25,7 +29,7 @@ STEPS = 4
 def launch(config: Path, *overrides: str, fsdp: bool = True) -> list[str]:
     strategy = ["--config_file", str(FSDP_CONFIG)] if fsdp else ["--multi_gpu", "--num_processes", "2"]
     return [sys.executable, "-m", "accelerate.commands.launch", *strategy,
-            "--main_process_port", str(29500 + (os.getpid() + (7 if fsdp else 13)) % 1000), "-m", "training.train",
+            "--main_process_port", str(free_port()), "-m", "training.train",
             "--config", str(config), "--quiet", *overrides]
 
 

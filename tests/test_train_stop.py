@@ -10,6 +10,7 @@ import signal
 import subprocess
 import time
 
+import pytest
 import torch
 from safetensors.torch import load_file
 
@@ -18,6 +19,7 @@ from test_train import ENV, REPO, dataset, metrics, run, train_cmd, write_config
 STEPS = 8
 
 
+@pytest.mark.slow
 def test_sigterm_checkpoints_the_step_reached_and_the_rerun_ends_exact(tmp_path, dataset):
     # Checkpoints only at the end (save_every > steps): the one written on the signal is the
     # only thing a resume can start from. One loader worker, which gets the signal too.

@@ -32,6 +32,10 @@ def _datagen(*args, env=ENV):
                           text=True, timeout=300)
 
 
+# the module-scoped recordings are made once, on one worker
+pytestmark = pytest.mark.xdist_group("viewer_datagen")
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     if not rerun_available():

@@ -20,6 +20,10 @@ needs_rerun = pytest.mark.skipif(not rerun_available(), reason="rerun-sdk is not
                                                                 "pip install -e '.[viz]')")
 
 
+# the module-scoped recordings are made once, on one worker
+pytestmark = pytest.mark.xdist_group("viewer_eval")
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     return make_dataset(tmp_path_factory.mktemp("evalrec") / "ds", {"seqA": 6}, seqs_per_shard=1)

@@ -24,6 +24,10 @@ needs_rerun = pytest.mark.skipif(not rerun_available(), reason="rerun-sdk is not
 N = 7
 
 
+# the module-scoped recordings are made once, on one worker
+pytestmark = pytest.mark.xdist_group("viewer_slam")
+
+
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     from slamformer.checkpoint import save_model

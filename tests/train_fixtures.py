@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -68,12 +69,20 @@ def tiny_run_config(path: Path, dataset: Path) -> Path:
     return write_config(path, dataset, validation=False, max_steps=TINY_RUN_STEPS, checkpoint={"keep_last": 3})
 
 
+def free_port() -> int:
+    """A TCP port nobody listens on now, for a launcher's rendezvous: tests run in parallel
+    (pytest-xdist), and a port derived from the process id could be another worker's."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def train_cmd(config: Path, *overrides: str, processes: int = 1, quiet: bool = True) -> list[str]:
     if processes == 1:
         head = [sys.executable, "-m", "training.train"]
     else:
         head = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", str(processes),
-                "--main_process_port", str(29500 + os.getpid() % 1000), "-m", "training.train"]
+                "--main_process_port", str(free_port()), "-m", "training.train"]
     return head + ["--config", str(config), *(["--quiet"] if quiet else []), *overrides]
 
 
