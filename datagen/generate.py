@@ -583,8 +583,14 @@ def generate(cfg: DatagenConfig, workers: int = 1, shard_index: int = 0, num_sha
     if not 0 <= shard_index < num_shards:
         raise ValueError(f"--shard-index {shard_index} must be in [0, --num-shards {num_shards})")
     out = Path(cfg.out)
-    chash = prepare_output(cfg)
     scenes = list_scenes(cfg)
+    if num_shards > 1 and num_shards > len(scenes):
+        # said before anything is written: an array task given no scene would end "no sequences
+        # were generated", which reads as a generation failure and not as the split's mistake
+        raise ValueError(f"--num-shards {num_shards} is more than the {len(scenes)} scene(s) to generate: "
+                         f"array tasks split the scene list (scene i goes to task i % {num_shards}), so some "
+                         f"would have none; use --num-shards {len(scenes)} or fewer")
+    chash = prepare_output(cfg)
     jobs = plan_jobs(cfg, scenes)
     pending: dict[int, list[SequenceJob]] = {}
     for job in jobs:

@@ -306,6 +306,11 @@ def test_array_job_split_and_merge(dataset, tmp_path):
     subprocess.run([sys.executable, "-m", "datagen", "merge", str(out)], check=True, env=ENV, cwd=REPO)
     m = read_manifest(out)
     assert m["complete"] and m["sequences"] == _sequences(dataset)
+    # more array tasks than scenes: said at start (it ended "no sequences were generated", exit 1,
+    # as if generation had failed), naming both counts, before the folder exists
+    r = _run(_cli(tmp_path / "too_many", "--shard-index", "2", "--num-shards", "3"))
+    assert r.returncode == 2 and "--num-shards 3 is more than the 2 scene(s)" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "too_many").exists()
 
 
 def test_corrupt_scene_is_skipped_with_reason(dataset, tmp_path):
