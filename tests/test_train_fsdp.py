@@ -145,3 +145,39 @@ def test_each_strategy_refuses_the_others_checkpoints(tmp_path, runs, folder, fs
     assert len(lines) == 1 and said in lines[0] and "Resume it with" in lines[0], r.stderr[-3000:]
     assert ("fsdp_cpu_2proc.yaml" if folder == "fsdp" else "cpu_2proc.yaml") in lines[0]
     assert str(REPO / "training") not in r.stderr  # no traceback of ours
+
+
+def test_lora_under_fsdp_shards_the_adapters_and_ends_merged(tmp_path, dataset):
+    """LoRA (`model.lora`) under FSDP: each process's checkpoint part holds its rows of the
+    adapters and nothing of the frozen base; the final model is the base with B A folded in,
+    computed here from the two parts put end to end."""
+    from slamformer.checkpoint import save_model
+    from slamformer.model import SLAMFormer
+
+    torch.manual_seed(7)
+    init = tmp_path / "init.safetensors"
+    save_model(SLAMFormer("tiny"), init)
+    cfg = write_config(tmp_path / "cfg.yaml", dataset, validation=False, max_steps=2, save_every=2, init=str(init),
+                       model={"size": "auto", "lora": {"rank": 4, "alpha": 8.0}},
+                       optim={"lr": 1e-2, "min_lr": 1e-4, "warmup_epochs": 0.0})
+    r = run(launch(cfg), timeout=900)
+    assert r.returncode == 0, r.stderr[-4000:]
+    ckpt = tmp_path / "run" / "checkpoints" / "step-00000002"
+    parts = [load_file(str(ckpt / f"model-{rank}.safetensors")) for rank in (0, 1)]
+    assert parts[0].keys() == parts[1].keys() and len(parts[0]) == 56  # 28 adapted layers, A and B each
+    assert all(k.endswith((".lora_a", ".lora_b")) for k in parts[0])
+    adapters = {k.removeprefix("model."): torch.cat([parts[0][k], parts[1][k]]) for k in parts[0]}
+    base = load_file(str(init))
+    final = load_file(str(tmp_path / "run" / "model.safetensors"))
+    assert final.keys() == base.keys()
+    adapted = 0
+    for k, w in base.items():
+        prefix = k[: -len("weight")]
+        if not (k.endswith(".weight") and prefix + "lora_a" in adapters):
+            assert torch.equal(final[k], w), k  # frozen and not adapted: the base, bit for bit
+            continue
+        a, b = adapters[prefix + "lora_a"], adapters[prefix + "lora_b"]
+        assert a.shape == (4, w.shape[1]) and b.shape == (w.shape[0], 4) and b.abs().max() > 0, k
+        assert torch.allclose(final[k], w + (8.0 / 4) * (b @ a), rtol=1e-5, atol=1e-7), k
+        adapted += 1
+    assert adapted == 28
