@@ -99,12 +99,37 @@ def test_fsdp_divides_the_states_and_ddp_adds_its_buckets():
     assert fsdp.activations_mb == one.activations_mb
 
 
-def test_most_views_is_the_largest_that_fits():
+def test_most_views_is_the_largest_that_fits(monkeypatch):
+    """The search gives a scan's answer with few estimates (each a meta-device step: minutes for
+    `large`): on growing peak curves of three shapes, for budgets between every two view counts
+    up to 128, then once on the real estimates."""
+    import types
+
+    import training.memory as memory
+
     cfg = tiny_cfg()
-    gb = estimate(cfg, views=6, resolution=(W, H)).peak_mb / 1024
-    n = most_views(cfg, (W, H), gb, 1, "ddp", limit=16)
-    assert n == 6 or (n > 6 and estimate(cfg, n, (W, H)).peak_mb <= gb * 1024)
-    assert estimate(cfg, n + 1, (W, H)).peak_mb > gb * 1024
+    real = {n: estimate(cfg, n, (W, H)).peak_mb for n in (2, 3, 6, 7)}
+    assert real[2] < real[3] < real[6] < real[7]
+    calls = []
+    curves = {"linear": lambda n: 500.0 + 90.0 * n,   # what the estimates are like
+              "convex": lambda n: 500.0 + 2.0 * n * n,
+              "cubic": lambda n: 500.0 + 0.01 * n ** 3,
+              "concave": lambda n: 500.0 + 900.0 * n ** 0.5}
+    for name, curve in curves.items():
+        monkeypatch.setattr(memory, "estimate", lambda c, n, *a: calls.append(n) or types.SimpleNamespace(peak_mb=curve(n)))
+        most = 0
+        for views in range(2, 128):
+            calls.clear()
+            budget_mb = (curve(views) + curve(views + 1)) / 2
+            assert most_views(cfg, (W, H), budget_mb / 1024, 1, "ddp") == views, (name, views)
+            assert len(set(calls)) == len(calls), (name, views, calls)
+            most = max(most, len(calls))
+        assert most <= (4 if name == "linear" else 11), (name, most)  # bisection: 9
+        assert most_views(cfg, (W, H), curve(128) / 1024, 1, "ddp") == 128
+        assert most_views(cfg, (W, H), curve(2) / 2 / 1024, 1, "ddp") == 0
+    monkeypatch.undo()
+    assert most_views(cfg, (W, H), (real[6] + real[7]) / 2 / 1024, 1, "ddp", limit=8) == 6
+    assert most_views(cfg, (W, H), (real[2] + real[3]) / 2 / 1024, 1, "ddp", limit=8) == 2
 
 
 def test_cli_prints_the_figures_and_json_last():

@@ -257,18 +257,37 @@ def estimate(cfg: TrainConfig, views: int | None = None, resolution: tuple[int, 
 
 
 def most_views(cfg: TrainConfig, resolution, gpu_gb: float, processes: int, strategy: str, limit: int = 128) -> int:
-    """The most views (>= 2) whose peak fits in `gpu_gb`, 0 if not even 2 (bisection: the peak
-    grows with the views)."""
+    """The most views (>= 2) whose peak fits in `gpu_gb`, 0 if not even 2.
+
+    Each estimate is a meta-device step (minutes for `large`), so few are made. The peak grows
+    with the views nearly in proportion (the activations of both attention kinds are linear in
+    the views with fused kernels): the first view count tried is where the line through the
+    peaks at 2 and `limit` crosses the budget, then its neighbour on the other side; on such a
+    line that settles it (4 estimates instead of bisection's 9 up to 128). What is left of the
+    bracket is bisected, so any growing curve gets the same answer (at most 11 estimates)."""
     budget = gpu_gb * 1024.0
+    peaks: dict[int, float] = {}
 
-    def fits(n):
-        return estimate(cfg, n, resolution, processes, strategy).peak_mb <= budget
+    def fits(n: int) -> bool:
+        if n not in peaks:
+            peaks[n] = estimate(cfg, n, resolution, processes, strategy).peak_mb
+        return peaks[n] <= budget
 
-    if not fits(2):
+    lo, hi = 2, limit  # fits(lo), not fits(hi)
+    if not fits(lo):
         return 0
-    lo, hi = 2, limit
     if fits(hi):
         return hi
+    crossing = lo + (budget - peaks[lo]) * (hi - lo) / (peaks[hi] - peaks[lo])
+    guess = min(max(int(crossing), lo + 1), hi - 1)
+    if fits(guess):
+        lo = guess
+        if guess + 1 < hi:
+            lo, hi = (guess + 1, hi) if fits(guess + 1) else (lo, guess + 1)
+    else:
+        hi = guess
+        if guess - 1 > lo:
+            lo, hi = (guess - 1, hi) if fits(guess - 1) else (lo, guess - 1)
     while hi - lo > 1:
         mid = (lo + hi) // 2
         lo, hi = (mid, hi) if fits(mid) else (lo, mid)
