@@ -72,7 +72,9 @@ def write_loss_curve(metrics_path: str | Path, png_path: str | Path, title: str 
     axes[1].legend(fontsize=8)
     axes[1].grid(alpha=0.3)
     fig.suptitle(title or str(Path(metrics_path).parent))
-    fig.tight_layout()
+    # Fixed margins, not tight_layout: its text measuring of the log axes' ticks took ~0.4 s, and
+    # the curve is rewritten at every checkpoint (most of a short run's time, e.g. the tests')
+    fig.subplots_adjust(left=0.07, right=0.985, bottom=0.12, top=0.89, wspace=0.16)
     png_path = Path(png_path)
     with atomic_path(png_path) as tmp:
         fig.savefig(tmp, format="png", dpi=90)

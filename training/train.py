@@ -43,6 +43,7 @@ from training.config import TrainConfig, check_train_config
 log = logging.getLogger("training.train")
 
 CHECKPOINT_DIR = "checkpoints"
+CURVE_EVERY_S = 60.0  # loss_curve.png is redrawn at a checkpoint at most this often (and at the end)
 COMPLETE_MARKER = "COMPLETE"
 # Keys that may differ on resume without changing what the run computes.
 RESUME_FREE_KEYS = ("num_workers", "logging.", "data.pin_memory", "data.prefetch_factor")
@@ -542,6 +543,7 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
     window = new_log_window()
     last_val = None
     last_saved = state.step if resumed is not None else -1
+    curve_drawn = -math.inf  # the first checkpoint draws loss_curve.png
     with StopSignals() as stop:  # SIGTERM / SIGUSR1: checkpoint at the next step boundary, exit 143
         while state.step < total_steps:
             loader = epoch_loader(state.epoch)
@@ -636,8 +638,11 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
                     save_checkpoint(accelerator, out, state, cfg.checkpoint.keep_last, accelerator.unwrap_model(step_module),
                                     optimizer, trainable_only=lora, config=resolved)
                     last_saved = state.step
-                    if main_process:
+                    # the curve follows the checkpoints, at most once a minute: drawing it takes
+                    # ~0.3 s, most of a short run's checkpoint time; the end of a run always draws it
+                    if main_process and time.monotonic() - curve_drawn >= CURVE_EVERY_S:
                         write_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
+                        curve_drawn = time.monotonic()
                 if stopping and state.step < total_steps:
                     bar.close()
                     raise StopRequested(f"{stop.received or 'a stop signal'} received: stopped after step {state.step} "
