@@ -639,8 +639,9 @@ def train(cfg: TrainConfig, allow_config_change: bool = False) -> dict:
                                     optimizer, trainable_only=lora, config=resolved)
                     last_saved = state.step
                     # the curve follows the checkpoints, at most once a minute: drawing it takes
-                    # ~0.3 s, most of a short run's checkpoint time; the end of a run always draws it
-                    if main_process and time.monotonic() - curve_drawn >= CURVE_EVERY_S:
+                    # ~0.3 s, most of a short run's checkpoint time; a stop and the end of a run
+                    # always draw it
+                    if main_process and (stopping or time.monotonic() - curve_drawn >= CURVE_EVERY_S):
                         write_loss_curve(out / "metrics.jsonl", out / "loss_curve.png")
                         curve_drawn = time.monotonic()
                 if stopping and state.step < total_steps:
