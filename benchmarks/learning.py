@@ -371,10 +371,12 @@ def main(argv: list[str] | None = None) -> None:
     targets["finetune: heldout metrics degrade <= 10 %"] = max(gains["heldout AbsRel change"], gains["heldout rotation change"]) <= 0.10
     runs = {"pretrain": pretrained.parent, "finetune": out / "finetune", "finetune_lora": out / "finetune_lora"}
     curves_png({k: v for k, v in runs.items() if (v / "metrics.jsonl").is_file()}, RESULTS / f"{cfg.results}_curves.png")
+    from training.curves import read_metrics
+
     comparison = {}
     for name, lr in (("finetune", cfg.finetune_lr), ("finetune_lora", cfg.lora_lr)):
         summary = json.loads((out / name / "summary.json").read_text())
-        records = [json.loads(line) for line in (out / name / "metrics.jsonl").read_text().splitlines()]
+        records = read_metrics(out / name / "metrics.jsonl")
         sc = scores[name]
         comparison[name] = {"parameters": summary["parameters"], "trainable_parameters": summary["trainable_parameters"],
                             "lr": lr, "time_s": times[name], "load_average": loads[name],

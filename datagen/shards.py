@@ -258,8 +258,9 @@ def check_camera(info: dict) -> tuple[np.ndarray, np.ndarray]:
     err = float(np.abs(R.T @ R - np.eye(3)).max())
     if err > 1e-3:
         raise ShardFormatError(f"cam2world's rotation is not orthonormal (max |R^T R - I| = {err:.2e})")
-    if np.linalg.det(R) <= 0:
-        raise ShardFormatError(f"cam2world's rotation has determinant {np.linalg.det(R):.4f}, not +1 (a mirror)")
+    det = float(np.linalg.det(R))
+    if det <= 0:
+        raise ShardFormatError(f"cam2world's rotation has determinant {det:.4f}, not +1 (a mirror)")
     return K, T
 
 

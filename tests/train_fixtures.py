@@ -6,13 +6,15 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import yaml
 
+# a port nobody listens on, for a launcher's rendezvous (tests run in parallel under xdist: a port
+# derived from the process id could be the other worker's)
+from benchmarks.viewer_screenshot import free_port
 from data_fixtures import make_dataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -67,14 +69,6 @@ def tiny_run_config(path: Path, dataset: Path) -> Path:
     """The config of `tiny_train_run` (its run folder `path.parent / "run"`): a copy of that run
     next to this file resumes, or reruns, as the same run."""
     return write_config(path, dataset, validation=False, max_steps=TINY_RUN_STEPS, checkpoint={"keep_last": 3})
-
-
-def free_port() -> int:
-    """A TCP port nobody listens on now, for a launcher's rendezvous: tests run in parallel
-    (pytest-xdist), and a port derived from the process id could be another worker's."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def train_cmd(config: Path, *overrides: str, processes: int = 1, quiet: bool = True) -> list[str]:

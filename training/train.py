@@ -43,7 +43,7 @@ from training.config import TrainConfig, check_train_config
 log = logging.getLogger("training.train")
 
 CHECKPOINT_DIR = "checkpoints"
-CURVE_EVERY_S = 60.0  # loss_curve.png is redrawn at a checkpoint at most this often (and at the end)
+CURVE_EVERY_S = 60.0  # loss_curve.png is redrawn at a checkpoint at most this often (always on a stop and at the end)
 COMPLETE_MARKER = "COMPLETE"
 # Keys that may differ on resume without changing what the run computes.
 RESUME_FREE_KEYS = ("num_workers", "logging.", "data.pin_memory", "data.prefetch_factor")

@@ -108,9 +108,7 @@ def _worker_kwargs(num_workers: int, prefetch_factor: int) -> dict[str, Any]:
     global _exit_hook_registered
     if not _exit_hook_registered:
         import atexit
-        import multiprocessing.util  # its exit handler is registered at its import: before ours, so it runs after
-
-        assert multiprocessing.util  # (imported for that order)
+        import multiprocessing.util  # noqa: F401 (its exit handler is registered at its import: before ours, so it runs after)
 
         atexit.register(_end_workers_at_exit)
         _exit_hook_registered = True
