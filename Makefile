@@ -12,17 +12,19 @@ setup: $(STAMP)
 
 # torch is pinned to the CPU wheel that lies on this kind of machine's disk, before the project
 # is installed, so the range in pyproject.toml is already satisfied and no CUDA build is pulled.
-# The installer is uv (from PyPI, into the venv) where it can be had: it downloads and unpacks in
-# parallel, ~10 s for the whole set-up on 2 cores against pip's ~80-115 s (measured here, cold
-# caches both). pip's find-links (PIP_FIND_LINKS, where the CPU wheel lies) are passed on to uv,
-# which does not read pip's configuration. Without uv (no PyPI) it falls back to pip.
+# The installer is uv (from PyPI, into the venv) where it can be had: it downloads, unpacks and
+# byte-compiles in parallel, ~38 s for the whole set-up on 2 cores against pip's ~80-115 s
+# (measured here, cold caches both). --compile-bytecode does what pip does (without it the set-up
+# takes 8 s, but every first import in the tests compiles instead). pip's find-links
+# (PIP_FIND_LINKS, where the CPU wheel lies) are passed on to uv, which does not read pip's
+# configuration. Without uv (no PyPI) it falls back to pip.
 UV := $(VENV)/bin/uv
 UV_LINKS = $(if $(PIP_FIND_LINKS),--find-links $(PIP_FIND_LINKS))
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	if $(PY) -m pip install -q uv; then \
-		$(UV) pip install --python $(PY) -q $(UV_LINKS) torch==2.13.0 && \
-		$(UV) pip install --python $(PY) -q $(UV_LINKS) -e ".[dev]"; \
+		$(UV) pip install --python $(PY) -q --compile-bytecode $(UV_LINKS) torch==2.13.0 && \
+		$(UV) pip install --python $(PY) -q --compile-bytecode $(UV_LINKS) -e ".[dev]"; \
 	else \
 		$(PY) -m pip install -q --upgrade pip && \
 		$(PY) -m pip install -q torch==2.13.0 && \
