@@ -1,0 +1,100 @@
+"""A floor above constant depth: one fixed depth map for every view (no network).
+
+    .venv/bin/python benchmarks/depth_prior.py [config=configs/train/tiny.yaml] [key=value ...]
+
+The map is the per-pixel mean of log(depth / the view's median depth) over the training views
+of a train config's data (its first source, its first bucket's resolution); it is scored on the
+config's validation sources with the trainer's own depth metric (`training.validation.
+depth_metrics`: AbsRel after a per-view median scale fit), beside constant depth of the same views.
+A model whose depth scores no better than this map has learned where depth lies in a picture on
+average (the floor near the bottom, walls in the middle), not depth from the image.
+
+Any other key=value is a `TrainConfig` override (e.g. the demo's dataset and resolution:
+`data.sources.0.paths=[outputs/demo/dataset] val.sources.0.paths=[outputs/demo/dataset]
+data.buckets.resolutions=[[112,84]] data.buckets.weights=[1.0] data.sources.0.num_views=6
+val.sources.0.num_views=6`). `train_samples=N` / `val_samples=N` set how many samples of the
+training / validation sources are drawn (default 400 / 40). Results: `benchmarks/results/
+depth_prior.json` and `.md` (`results=NAME` for another name).
+"""
+from __future__ import annotations
+
+import copy
+import json
+import platform
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from slamformer.core.config import load_config  # noqa: E402
+from training.config import TrainConfig  # noqa: E402
+from training.data.loader import build_train_loader  # noqa: E402
+from training.validation import depth_metrics  # noqa: E402
+
+
+def mean_log_depth_map(data_cfg) -> torch.Tensor:
+    """(H, W) exp of the per-pixel mean of log(depth / median) over the loader's views."""
+    total, count = None, None
+    for batch in build_train_loader(data_cfg, epoch=0, seed=0):
+        depth, valid = batch["depth"].flatten(0, 1), batch["valid"].flatten(0, 1)
+        for d, v in zip(depth, valid):
+            if not v.any():
+                continue
+            log_rel = torch.where(v, torch.log(d.clamp_min(1e-8) / d[v].median()), torch.zeros_like(d))
+            total = log_rel if total is None else total + log_rel
+            count = v.double() if count is None else count + v.double()
+    if total is None:
+        raise SystemExit("depth_prior: the training sources gave no valid depth")
+    return torch.exp(total / count.clamp_min(1)).float()
+
+
+def main(argv: list[str]) -> None:
+    args = dict(a.split("=", 1) for a in argv if "=" in a and not a.startswith(("data.", "val.")))
+    overrides = [a for a in argv if a.startswith(("data.", "val."))]
+    config = args.pop("config", "configs/train/tiny.yaml")
+    train_samples = int(args.pop("train_samples", 400))
+    val_samples = int(args.pop("val_samples", 40))
+    results = args.pop("results", "depth_prior")
+    if args:
+        raise SystemExit(f"depth_prior: unknown arguments {sorted(args)}")
+    cfg = load_config(TrainConfig, str(ROOT / config) if not Path(config).is_absolute() else config,
+                      overrides + [f"data.sources.0.samples_per_epoch={train_samples}"])
+    data = copy.deepcopy(cfg.data)
+    data.sources = data.sources[:1]
+    prior = mean_log_depth_map(data)
+    val_data = copy.deepcopy(cfg.data)
+    val_data.sources = copy.deepcopy(cfg.val.sources[:1])
+    val_data.sources[0].samples_per_epoch = val_samples
+    ours, const = [], []
+    for batch in build_train_loader(val_data, epoch=0, seed=cfg.val.seed):
+        depth, valid = batch["depth"], batch["valid"]
+        if depth.shape[-2:] != prior.shape:
+            raise SystemExit(f"depth_prior: validation views are {tuple(depth.shape[-2:])}, the map {tuple(prior.shape)}: "
+                             "give both one resolution (data.buckets.resolutions)")
+        ours.append(depth_metrics(prior.expand_as(depth), depth, valid)["abs_rel"].flatten())
+        const.append(depth_metrics(torch.ones_like(depth), depth, valid)["abs_rel"].flatten())
+    ours_v, const_v = torch.cat(ours).nanmean().item(), torch.cat(const).nanmean().item()
+    out = {"config": config, "overrides": overrides, "train_samples": train_samples, "val_samples": val_samples,
+           "views": int(torch.cat(ours).isfinite().sum()), "resolution_hw": list(prior.shape),
+           "abs_rel_fixed_map": ours_v, "abs_rel_constant": const_v, "ratio": ours_v / const_v,
+           "machine": f"{platform.machine()}, {torch.get_num_threads()} threads"}
+    res = ROOT / "benchmarks" / "results"
+    res.mkdir(parents=True, exist_ok=True)
+    (res / f"{results}.json").write_text(json.dumps(out, indent=2) + "\n")
+    (res / f"{results}.md").write_text(
+        f"# A fixed depth map against constant depth ({out['machine']})\n\n"
+        f"`benchmarks/depth_prior.py config={config} {' '.join(overrides)}`\n\n"
+        f"Map: per-pixel mean log(depth / median) of {train_samples} training samples; scored on {out['views']} "
+        f"validation views ({val_samples} samples) at {prior.shape[1]}x{prior.shape[0]}, AbsRel after the "
+        "per-view median scale fit.\n\n"
+        "| predictor | AbsRel | / constant |\n|---|---|---|\n"
+        f"| constant depth | {const_v:.4f} | 1.00 |\n| fixed mean map | {ours_v:.4f} | {ours_v / const_v:.2f} |\n")
+    print(f"depth_prior: fixed map AbsRel {ours_v:.4f} vs constant {const_v:.4f} ({ours_v / const_v:.2f} x) "
+          f"on {out['views']} views -> {res / (results + '.md')}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
