@@ -29,7 +29,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from slamformer.core.config import load_config  # noqa: E402
+from slamformer.core.config import ConfigError, load_config  # noqa: E402
 from training.config import TrainConfig  # noqa: E402
 from training.data.loader import build_train_loader  # noqa: E402
 from training.validation import depth_metrics  # noqa: E402
@@ -60,8 +60,13 @@ def main(argv: list[str]) -> None:
     results = args.pop("results", "depth_prior")
     if args:
         raise SystemExit(f"depth_prior: unknown arguments {sorted(args)}")
-    cfg = load_config(TrainConfig, str(ROOT / config) if not Path(config).is_absolute() else config,
-                      overrides + [f"data.sources.0.samples_per_epoch={train_samples}"])
+    try:
+        cfg = load_config(TrainConfig, str(ROOT / config) if not Path(config).is_absolute() else config,
+                          overrides + [f"data.sources.0.samples_per_epoch={train_samples}"])
+    except (ConfigError, OSError) as exc:
+        raise SystemExit(f"depth_prior: {exc}")
+    if not cfg.data.sources or not cfg.val.sources:
+        raise SystemExit(f"depth_prior: {config} needs data.sources and val.sources")
     data = copy.deepcopy(cfg.data)
     data.sources = data.sources[:1]
     prior = mean_log_depth_map(data)
@@ -97,4 +102,9 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    try:
+        main(sys.argv[1:])
+    except KeyboardInterrupt:
+        raise SystemExit("depth_prior: interrupted (nothing written)")
+    except (ValueError, OSError) as exc:   # a source that is not a dataset folder, a bad shard
+        raise SystemExit(f"depth_prior: {exc}")
