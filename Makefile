@@ -19,7 +19,7 @@ setup: $(STAMP)
 # (PIP_FIND_LINKS, where the CPU wheel lies) are passed on to uv, which does not read pip's
 # configuration. Without uv (no PyPI) it falls back to pip.
 UV := $(VENV)/bin/uv
-UV_LINKS = $(if $(PIP_FIND_LINKS),--find-links $(PIP_FIND_LINKS))
+UV_LINKS = $(foreach links,$(PIP_FIND_LINKS),--find-links $(links))
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	if $(PY) -m pip install -q uv; then \
